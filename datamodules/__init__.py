@@ -1,0 +1,1 @@
+"""Dataset readers, the shared graph builder, caches and LightningDataModules for GAMDTP."""

@@ -1,0 +1,33 @@
+"""GAMDTP: Graph Attention Mamba network for Dynamic Trajectory Prediction.
+
+The public API is imported lazily so that ``import gamdtp`` (and the ``gamdtp`` command) stays fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0.dev0"
+
+_EXPORTS: dict[str, str] = {
+    "GAMLayer": "gamdtp.layers",
+    "GraphAttention": "gamdtp.layers",
+    "Mamba2": "gamdtp.layers",
+    "ssd_scan": "gamdtp.layers",
+    "radius": "gamdtp.layers",
+    "radius_graph": "gamdtp.layers",
+    "knn": "gamdtp.layers",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'gamdtp' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -1,0 +1,5 @@
+import sys
+
+from gamdtp.cli import main
+
+sys.exit(main())

@@ -1,0 +1,33 @@
+"""Shared test fixtures.
+
+Tests that need the real dataset samples take the ``sample_data`` fixture: it reads the folder from
+``GAMDTP_SAMPLE_DATA`` and skips, with the reason, when the variable is unset or wrong. Such tests
+derive every expected count from the raw files themselves, never from these particular samples.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+SAMPLE_DATA_VARIABLE = "GAMDTP_SAMPLE_DATA"
+
+
+@pytest.fixture(autouse=True)
+def _seed_and_threads() -> None:
+    torch.manual_seed(0)
+
+
+@pytest.fixture(scope="session")
+def sample_data() -> Path:
+    """The root of the real dataset samples (``av2/``, ``argoverse1/``, ``interaction/``)."""
+    value = os.environ.get(SAMPLE_DATA_VARIABLE)
+    if not value:
+        pytest.skip(f"{SAMPLE_DATA_VARIABLE} is not set: the real-sample tests need the dataset samples")
+    root = Path(value).expanduser().resolve()
+    if not root.is_dir():
+        pytest.skip(f"{SAMPLE_DATA_VARIABLE}={value} is not a folder")
+    return root
