@@ -1,0 +1,256 @@
+"""The Mamba2 state-space scan (SSD, "state-space duality"), in pure PyTorch.
+
+Every head :math:`h` carries a state :math:`\\mathbf{h}_t \\in \\mathbb{R}^{P \\times N}` updated by the scalar-decay
+recurrence
+
+.. math::
+    \\mathbf{h}_t = \\exp(\\Delta_t A)\\, \\mathbf{h}_{t-1} + \\Delta_t\\, \\mathbf{x}_t \\mathbf{B}_t^\\top,
+    \\qquad \\mathbf{y}_t = \\mathbf{h}_t \\mathbf{C}_t,
+
+with :math:`\\Delta_t > 0`, :math:`A < 0`, :math:`\\mathbf{x}_t \\in \\mathbb{R}^P` and
+:math:`\\mathbf{B}_t, \\mathbf{C}_t \\in \\mathbb{R}^N` shared by the ``heads // groups`` heads of a group (no
+:math:`D` skip term here: :class:`~gamdtp.layers.mamba2.Mamba2` adds it).
+
+:func:`ssd_scan` evaluates it chunk by chunk (the "chunk-recurrent" SSD, the fastest form on CPU, see
+``docs`` / the reference notes): inside a chunk of length :math:`Q` it uses the quadratic "attention" form, and only
+one carried state crosses chunk boundaries. :func:`ssd_step` is one step of the recurrence (streaming inference) and
+:func:`ssd_scan_reference` the naive sequential loop used by the tests and the benchmark.
+
+A later backend (for example ``mamba-ssm``'s fused GPU kernels) plugs in by replacing :func:`ssd_scan` alone:
+:class:`~gamdtp.layers.mamba2.Mamba2` calls nothing else for the sequence scan.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["ssd_scan", "ssd_scan_reference", "ssd_step"]
+
+
+def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    """fp32 for half precision and fp32 inputs, fp64 for fp64 inputs (never downcast)."""
+    return torch.promote_types(dtype, torch.float32)
+
+
+def _check_inputs(
+    x: Tensor,
+    dt: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    initial_state: Tensor | None,
+    mask: Tensor | None,
+) -> None:
+    """Raise a ``ValueError`` naming the first argument whose shape does not fit the others."""
+    if x.dim() != 4:
+        raise ValueError(f"ssd_scan: x must be [batch, length, heads, head_dim], got shape {tuple(x.shape)}")
+    batch, length, heads, head_dim = x.shape
+    if dt.shape != (batch, length, heads):
+        raise ValueError(f"ssd_scan: dt must be {(batch, length, heads)} (like x), got {tuple(dt.shape)}")
+    if A.shape != (heads,):
+        raise ValueError(f"ssd_scan: A must be ({heads},), got {tuple(A.shape)}")
+    if B.dim() != 4 or B.shape[:2] != (batch, length):
+        raise ValueError(f"ssd_scan: B must be [{batch}, {length}, groups, d_state], got {tuple(B.shape)}")
+    if C.shape != B.shape:
+        raise ValueError(f"ssd_scan: C must have the shape of B {tuple(B.shape)}, got {tuple(C.shape)}")
+    groups, d_state = B.shape[2:]
+    if groups == 0 or heads % groups != 0:
+        raise ValueError(f"ssd_scan: heads ({heads}) must be a multiple of groups ({groups})")
+    state_shape = (batch, heads, head_dim, d_state)
+    if initial_state is not None and initial_state.shape != state_shape:
+        raise ValueError(f"ssd_scan: initial_state must be {state_shape}, got {tuple(initial_state.shape)}")
+    if mask is not None and (mask.shape != (batch, length) or mask.dtype != torch.bool):
+        raise ValueError(
+            f"ssd_scan: mask must be a bool tensor of shape {(batch, length)}, got {mask.dtype} {tuple(mask.shape)}"
+        )
+
+
+def ssd_scan(
+    x: Tensor,
+    dt: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    *,
+    chunk_size: int = 64,
+    initial_state: Tensor | None = None,
+    mask: Tensor | None = None,
+    return_final_state: bool = True,
+) -> tuple[Tensor, Tensor | None]:
+    r"""Chunked SSD scan of :math:`\mathbf{h}_t = e^{\Delta_t A}\mathbf{h}_{t-1} + \Delta_t\mathbf{x}_t
+    \mathbf{B}_t^\top`, :math:`\mathbf{y}_t = \mathbf{h}_t\mathbf{C}_t`.
+
+    With the log-decay :math:`a_t = \Delta_t A \le 0`, the scaled input :math:`\tilde{\mathbf{x}}_t = \Delta_t
+    \mathbf{x}_t` and, inside a chunk :math:`[t_0, t_0 + Q)`, the cumulative log-decay
+    :math:`s_l = \sum_{k=t_0}^{l} a_k` and the carried state :math:`\mathbf{h}_{t_0-1}`:
+
+    1. diagonal block (intra-chunk, quadratic form), with the segment sum
+       :math:`\mathrm{seg}_{ls} = s_l - s_s` for :math:`l \ge s` and :math:`-\infty` above the diagonal:
+       :math:`\mathbf{Y}^{\mathrm{diag}} = (e^{\mathrm{seg}} \circ \mathbf{C}\mathbf{B}^\top)\,\tilde{\mathbf{X}}`;
+    2. state to output: :math:`\mathbf{y}^{\mathrm{off}}_l = e^{s_l}\, \mathbf{h}_{t_0-1}\mathbf{C}_l`;
+    3. chunk state and inter-chunk recurrence:
+       :math:`\mathbf{h}_{t_0+Q-1} = e^{s_{\mathrm{last}}}\,\mathbf{h}_{t_0-1}
+       + \sum_s e^{s_{\mathrm{last}} - s_s}\, \tilde{\mathbf{x}}_s \mathbf{B}_s^\top`.
+
+    The segment sums are differences of cumulative sums *within one chunk* (bounded by :math:`Q` steps), computed
+    in at least fp32, and the upper triangle is set to :math:`-\infty` **before** ``exp``, so that large
+    :math:`|\Delta A|` can neither overflow nor produce ``0 * inf = NaN`` gradients. The last chunk may be
+    shorter than ``chunk_size`` (no padding). The final state is only computed when asked for.
+
+    Masking: at a step with ``mask == False``, :math:`\Delta_t` is set to 0, i.e. :math:`e^{\Delta_t A} = 1` and
+    no input is added, so the state is carried unchanged, and the output there is set to exactly 0. Hence a
+    padded sequence gives, at its valid steps, the outputs of the compacted sequence of valid steps, whatever the
+    padding layout (left, right or holes). Inputs at invalid steps may hold any *finite* values.
+
+    Args:
+        x: inputs, ``[batch, length, heads, head_dim]``.
+        dt: step sizes :math:`\Delta`, positive, ``[batch, length, heads]``.
+        A: decay rates, negative, ``[heads]``.
+        B: input projections, ``[batch, length, groups, d_state]``, ``heads % groups == 0``; head ``h`` uses
+            group ``h // (heads // groups)``.
+        C: output projections, same shape as ``B``.
+        chunk_size: chunk length :math:`Q` (64 is the CPU sweet spot for ``d_state = head_dim = 64``).
+        initial_state: :math:`\mathbf{h}_{-1}`, ``[batch, heads, head_dim, d_state]`` (zeros when ``None``).
+        mask: valid steps, bool ``[batch, length]`` (all valid when ``None``).
+        return_final_state: also return :math:`\mathbf{h}_{L-1}` (costs extra time; off in training).
+
+    Returns:
+        ``(y, final_state)``: ``y`` ``[batch, length, heads, head_dim]`` in the dtype of ``x``; ``final_state``
+        ``[batch, heads, head_dim, d_state]`` in the compute dtype (fp32, or fp64 for fp64 inputs), or ``None``
+        when ``return_final_state`` is ``False``.
+    """
+    _check_inputs(x, dt, A, B, C, initial_state, mask)
+    if chunk_size < 1:
+        raise ValueError(f"ssd_scan: chunk_size must be >= 1, got {chunk_size}")
+    batch, length, heads, head_dim = x.shape
+    groups, d_state = B.shape[2:]
+    rep = heads // groups  # heads per group
+    cdtype = _compute_dtype(x.dtype)
+
+    dt = dt.to(cdtype)  # [b, L, H]
+    if mask is not None:
+        dt = dt * mask.unsqueeze(-1).to(cdtype)  # Δ_t = 0 at invalid steps: decay 1, no input
+    a = (dt * A.to(cdtype)).view(batch, length, groups, rep).permute(0, 2, 3, 1)  # a_t = Δ_t A, [b, G, R, L]
+    x_dt = (x.to(cdtype) * dt.unsqueeze(-1)).view(batch, length, groups, rep, head_dim)  # x̃_t = Δ_t x_t
+    x_dt = x_dt.permute(0, 2, 3, 1, 4).contiguous()  # [b, G, R, L, P]
+    B = B.to(cdtype).transpose(1, 2)  # [b, G, L, N]
+    C = C.to(cdtype).transpose(1, 2)  # [b, G, L, N]
+    state = None
+    if initial_state is not None:
+        state = initial_state.to(cdtype).reshape(batch, groups, rep * head_dim, d_state)  # [b, G, R·P, N]
+
+    causal = torch.ones(chunk_size, chunk_size, dtype=torch.bool, device=x.device).tril()  # [Q, Q]
+    ys: list[Tensor] = []
+    for start in range(0, length, chunk_size):
+        end = min(start + chunk_size, length)
+        q = end - start
+        x_c = x_dt[:, :, :, start:end]  # [b, G, R, q, P]
+        B_c, C_c = B[:, :, start:end], C[:, :, start:end]  # [b, G, q, N]
+        s = a[..., start:end].cumsum(-1)  # s_l = Σ_{k≤l} a_k, [b, G, R, q]
+        # 1. diagonal block: Y = (exp(seg) ∘ C Bᵀ) X̃ with seg_ls = s_l − s_s (l ≥ s), −inf above the diagonal
+        seg = (s.unsqueeze(-1) - s.unsqueeze(-2)).masked_fill(~causal[:q, :q], float("-inf"))  # [b, G, R, q, q]
+        scores = C_c @ B_c.transpose(-1, -2)  # C_l · B_s, [b, G, q, q]
+        y = (seg.exp() * scores.unsqueeze(2)) @ x_c  # [b, G, R, q, P]
+        if state is not None:
+            # 2. state to output: y_l += exp(s_l) · h_{t0−1} C_l
+            y_off = (state @ C_c.transpose(-1, -2)).view(batch, groups, rep, head_dim, q)  # [b, G, R, P, q]
+            y = y + y_off.transpose(-1, -2) * s.exp().unsqueeze(-1)  # [b, G, R, q, P]
+        ys.append(y)
+        if end < length or return_final_state:
+            # 3. chunk state: h_end = exp(s_last) h_{t0−1} + Σ_s exp(s_last − s_s) x̃_s B_sᵀ
+            decay_to_end = (s[..., -1:] - s).exp()  # [b, G, R, q]
+            x_w = (x_c * decay_to_end.unsqueeze(-1)).transpose(-1, -2).reshape(batch, groups, rep * head_dim, q)
+            chunk_state = x_w @ B_c  # [b, G, R·P, N]
+            if state is None:
+                state = chunk_state
+            else:
+                carry = s[..., -1].exp()[..., None, None]  # exp(s_last), [b, G, R, 1, 1]
+                state = (state.view(batch, groups, rep, head_dim, d_state) * carry).view_as(chunk_state) + chunk_state
+
+    if ys:
+        y = torch.cat(ys, dim=3).permute(0, 3, 1, 2, 4).reshape(batch, length, heads, head_dim)  # [b, L, H, P]
+    else:
+        y = x_dt.new_zeros(batch, length, heads, head_dim)
+    if mask is not None:
+        y = y.masked_fill(~mask[:, :, None, None], 0.0)  # outputs at invalid steps are exactly 0
+    final_state = None
+    if return_final_state:
+        if state is None:
+            state = x_dt.new_zeros(batch, groups, rep * head_dim, d_state)
+        final_state = state.reshape(batch, heads, head_dim, d_state)  # [b, H, P, N]
+    return y.to(x.dtype), final_state
+
+
+def ssd_step(
+    x: Tensor,
+    dt: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    state: Tensor,
+    mask: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
+    r"""One step of the recurrence: :math:`\mathbf{h} \leftarrow e^{\Delta A}\mathbf{h} + \Delta\,\mathbf{x}
+    \mathbf{B}^\top`, :math:`\mathbf{y} = \mathbf{h}\mathbf{C}`.
+
+    Where ``mask`` is ``False`` the state is kept and the output is 0 (as in :func:`ssd_scan`).
+
+    Args:
+        x: ``[batch, heads, head_dim]``.
+        dt: ``[batch, heads]``, positive.
+        A: ``[heads]``, negative.
+        B: ``[batch, groups, d_state]``.
+        C: ``[batch, groups, d_state]``.
+        state: ``[batch, heads, head_dim, d_state]``.
+        mask: bool ``[batch]`` or ``None``.
+
+    Returns:
+        ``(y, new_state)``: ``y`` ``[batch, heads, head_dim]`` in the dtype of ``x``, ``new_state`` like ``state``
+        in the compute dtype.
+    """
+    batch, heads, head_dim = x.shape
+    groups = B.shape[1]
+    cdtype = _compute_dtype(x.dtype)
+    dt = dt.to(cdtype)  # [b, H]
+    B_h = B.to(cdtype).repeat_interleave(heads // groups, dim=1)  # B of each head, [b, H, N]
+    C_h = C.to(cdtype).repeat_interleave(heads // groups, dim=1)  # [b, H, N]
+    decay = torch.exp(dt * A.to(cdtype))  # exp(Δ A), [b, H]
+    update = (dt.unsqueeze(-1) * x.to(cdtype)).unsqueeze(-1) * B_h.unsqueeze(-2)  # Δ x Bᵀ, [b, H, P, N]
+    new_state = decay[:, :, None, None] * state.to(cdtype) + update  # [b, H, P, N]
+    if mask is not None:
+        new_state = torch.where(mask[:, None, None, None], new_state, state.to(cdtype))
+    y = (new_state @ C_h.unsqueeze(-1)).squeeze(-1)  # h C, [b, H, P]
+    if mask is not None:
+        y = y.masked_fill(~mask[:, None, None], 0.0)
+    return y.to(x.dtype), new_state
+
+
+def ssd_scan_reference(
+    x: Tensor,
+    dt: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    *,
+    chunk_size: int = 64,
+    initial_state: Tensor | None = None,
+    mask: Tensor | None = None,
+    return_final_state: bool = True,
+) -> tuple[Tensor, Tensor | None]:
+    """The same contract as :func:`ssd_scan`, computed by the naive sequential loop over time with
+    :func:`ssd_step` (``chunk_size`` is accepted and ignored). For tests and benchmarks: slow, and its autograd
+    graph keeps one state per step."""
+    _check_inputs(x, dt, A, B, C, initial_state, mask)
+    batch, length, heads, head_dim = x.shape
+    cdtype = _compute_dtype(x.dtype)
+    state = x.new_zeros(batch, heads, head_dim, B.shape[-1], dtype=cdtype)  # [b, H, P, N]
+    if initial_state is not None:
+        state = initial_state.to(cdtype)
+    ys = []
+    for t in range(length):
+        mask_t = None if mask is None else mask[:, t]
+        y_t, state = ssd_step(x[:, t], dt[:, t], A, B[:, t], C[:, t], state, mask_t)  # [b, H, P]
+        ys.append(y_t)
+    y = torch.stack(ys, dim=1) if ys else x.new_zeros(x.shape)  # [b, L, H, P]
+    return y, (state if return_final_state else None)
