@@ -209,6 +209,9 @@ class Mamba2(nn.Module):
             raise ValueError(f"Mamba2: x must be [batch, length, {self.d_model}], got {tuple(x.shape)}")
         if mask is not None and (mask.shape != x.shape[:2] or mask.dtype != torch.bool):
             raise ValueError(f"Mamba2: mask must be bool {tuple(x.shape[:2])}, got {mask.dtype} {tuple(mask.shape)}")
+        if x.shape[1] == 0:  # nothing to run: an empty output and the caches unchanged
+            state = self.allocate_state(x.shape[0], x.device, x.dtype) if initial_state is None else initial_state
+            return (x.new_zeros(x.shape), state) if return_state else x.new_zeros(x.shape)
         order = None
         if mask is not None:
             if bool(mask.all()):
