@@ -1,0 +1,382 @@
+"""Argoverse 1.1 motion forecasting: one sequence csv + the city map -> :class:`RawScenario`.
+
+Input: a csv with the columns ``TIMESTAMP, TRACK_ID, OBJECT_TYPE, X, Y, CITY_NAME`` (any further
+columns are ignored) and the city's map (:mod:`datamodules.readers.argoverse1_map`: the official
+XML + bbox table + table json, or the derived centerline npz).
+
+Steps
+    Steps are the file's **sorted unique timestamps**; the first ``num_historical_steps`` are
+    observed (the last of them is the current step). Real files can have irregular, longer spacing:
+    ``timestamps`` keeps the real values (seconds) and every derivative uses the real differences.
+    A split whose name starts with ``test`` (``test``, ``test_obs``) holds the observed steps only:
+    it needs exactly ``num_historical_steps`` timestamps, and its future steps are invisible with
+    ``nan`` timestamps. Any other split needs exactly ``num_historical_steps + num_future_steps``.
+
+Agents
+    Every track with a row at one or more observed steps, in order of first appearance in the file.
+    ``focal_index`` is the ``AGENT`` track (exactly one is required, and it must be observed),
+    ``av_index`` the ``AV`` track (-1 if absent); only the ``AGENT`` is scored.
+
+    ========== ===================== ==========================================================
+    OBJECT_TYPE agent_type           agent_category
+    ========== ===================== ==========================================================
+    AGENT      vehicle               focal
+    AV         vehicle               unscored
+    OTHERS     unknown (the csv does unscored if visible at the current step, else track_fragment
+               not say)
+    ========== ===================== ==========================================================
+
+    Length and width are unknown (``nan``): the csv has none.
+
+    ``agent_ids`` (int64): a ``TRACK_ID`` that is a UUID whose 128-bit value is below 2**63 (every
+    Argoverse 1 forecasting id, ``00000000-0000-0000-0000-0000000xxxxx``, and the AV's all-zero id)
+    maps to that value, so the id is the track id read as a number. Any other track id maps to a
+    negative number, ``-1 - h`` with ``h`` the first 63 bits of the BLAKE2b-64 digest of the id's
+    UTF-8 text; the two ranges cannot collide, and ids are checked to be unique per scenario.
+
+Velocity and heading (from positions only; the csv has neither)
+    * ``velocity[t] = (p[t] - p[s]) / (timestamp[t] - timestamp[s])`` with ``s`` the agent's previous
+      visible step (across a gap too: the real time difference makes it the mean velocity). At an
+      agent's first visible step there is no earlier position: the velocity is unknown (``nan``).
+      Only earlier steps are used, so no feature leaks information from later steps.
+    * ``heading[t]`` is the direction of ``p[t] - p[a]`` with ``a`` the latest earlier visible step at
+      least ``min_heading_displacement`` metres away from ``p[t]`` (default 1 m, above the tracker's
+      jitter: on the real samples the step-to-step noise of stationary tracks is ~0.05 m at 10 Hz,
+      with spikes of ~0.2-0.8 m). A stationary or barely moving agent has no such step: it keeps the
+      last heading it had at an earlier step, or is ``nan`` (unknown) if it never had one. So an
+      agent seen at a single step, or one that never moves, has ``nan`` velocity there (heading:
+      ``nan`` throughout), never a heading made from zero or noise displacement.
+
+Lanes
+    As HPNet: the square centred on the bounding box of all visible observed agent positions, of
+    half-size ``max(width, height) / 2 + map_radius``, queried against the halluc lane bboxes
+    (touching counts). Lanes are sorted by id; each lane's centerline is both its
+    ``lane_centerline`` and its single ``center`` polyline. Left/right/predecessor/successor
+    relations are kept where both lanes are inside the crop. ``lane_type`` is ``UNKNOWN``: the
+    Argoverse 1 map has no lane types. Intersection / turn / traffic-control codes are the map's
+    (``UNKNOWN`` with the derived map). A crop with no lane raises
+    :class:`~datamodules.errors.ScenarioSkipped` (reason ``"no map lanes around the agents"``).
+
+``extras``: ``map_source`` (``"official"`` | ``"derived"``), ``lane_neighbors_known`` (False with the
+derived map: there are no left/right relations to give, which is not the same as "none"), and
+``map_crop`` ``[xmin, ymin, xmax, ymax]`` (float list).
+
+Bad input raises :class:`~datamodules.errors.ScenarioReadError` naming the csv and the problem: a
+missing or unreadable file, a missing column, missing / non-numeric / non-finite values, an
+``OBJECT_TYPE`` other than AGENT / AV / OTHERS or one that changes within a track, a ``CITY_NAME``
+other than MIA / PIT (or several), duplicate (TRACK_ID, TIMESTAMP) rows, no or several AGENT tracks,
+several AV tracks, an AGENT not observed, and a number of timestamps other than the split needs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from datamodules.errors import ScenarioReadError, ScenarioSkipped
+from datamodules.readers.argoverse1_map import CITY_IDS, ArgoverseMap, load_argoverse_map
+from datamodules.scenario import AGENT_CATEGORIES, AGENT_TYPES, POLYLINE_SIDES, UNKNOWN, RawScenario
+
+COLUMNS: tuple[str, ...] = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
+OBJECT_TYPES: tuple[str, ...] = ("AGENT", "AV", "OTHERS")
+DEFAULT_MAP_DIRS: tuple[str, ...] = ("map_files", "map_derived")
+"""Folders, under the dataset root, searched for the map when none is given (in this order)."""
+
+_TYPE_OF = {"AGENT": "vehicle", "AV": "vehicle", "OTHERS": "unknown"}
+
+
+def read_argoverse1_scenario(
+    csv_path: str | Path,
+    map_source: ArgoverseMap | str | Path | None = None,
+    *,
+    split: str = "train",
+    num_historical_steps: int = 20,
+    num_future_steps: int = 30,
+    map_radius: float = 50.0,
+    min_heading_displacement: float = 1.0,
+    map_dir: str | Path | None = None,
+) -> RawScenario:
+    """Read one Argoverse 1 sequence csv (see the module docstring for every rule).
+
+    Args:
+        csv_path: the sequence file; its stem is the scenario id.
+        map_source: a loaded :class:`ArgoverseMap` of the csv's city, or a folder holding the map
+            files. ``None``: ``map_dir``, else the first of ``<root>/map_files``, ``<root>/map_derived``
+            that holds the city's map, ``<root>`` being the folder above the split folder.
+        split: the split name (``test*`` means observed steps only).
+        num_historical_steps: observed steps (20 in Argoverse 1).
+        num_future_steps: steps to predict (30 in Argoverse 1).
+        map_radius: margin (m) added around the agents' bounding box for the lane crop.
+        min_heading_displacement: displacement (m) that makes a heading reliable.
+        map_dir: the same as ``map_source`` given as a folder (the name the scenario sources use).
+
+    Raises:
+        ScenarioReadError: the csv or the map is missing or inconsistent (message names the file).
+        ScenarioSkipped: no map lane lies in the crop.
+    """
+    csv_path = Path(csv_path)
+    if map_source is not None and map_dir is not None:
+        raise TypeError("give the map as map_source or map_dir, not both")
+    frame = _read_csv(csv_path)
+    city = _city(csv_path, frame)
+    observed_only = split.startswith("test")
+    num_steps = num_historical_steps + num_future_steps
+    timestamps = np.sort(frame["TIMESTAMP"].unique())  # [T_file]
+    needed = num_historical_steps if observed_only else num_steps
+    if len(timestamps) != needed:
+        raise ScenarioReadError(
+            csv_path,
+            f"{len(timestamps)} distinct timestamps, but split {split!r} needs {needed} "
+            f"({num_historical_steps} observed" + ("" if observed_only else f" + {num_future_steps} future") + ")",
+        )
+    track_code, track_ids = pd.factorize(frame["TRACK_ID"], sort=False)
+    step = np.searchsorted(timestamps, frame["TIMESTAMP"].to_numpy())  # [R]
+    position = np.full((len(track_ids), num_steps, 2), np.nan)  # [K, T, 2]
+    position[track_code, step] = frame[["X", "Y"]].to_numpy(dtype=np.float64)
+    visible = np.zeros((len(track_ids), num_steps), dtype=bool)  # [K, T]
+    visible[track_code, step] = True
+    object_type = _track_object_types(csv_path, frame, track_code, len(track_ids))  # [K]
+
+    kept = visible[:, :num_historical_steps].any(axis=1)  # [K]
+    focal = np.flatnonzero(object_type == "AGENT")
+    if not kept[focal[0]]:
+        raise ScenarioReadError(csv_path, "the AGENT track has no row at the observed steps")
+    position, visible, object_type = position[kept], visible[kept], object_type[kept]
+    agent_track_ids = [str(track_id) for track_id in np.asarray(track_ids)[kept]]
+    step_times = np.full(num_steps, np.nan)
+    step_times[: len(timestamps)] = timestamps
+    velocity = derive_velocity(position, visible, step_times)  # [N, T, 2]
+    heading = derive_heading(position, visible, min_heading_displacement)  # [N, T]
+    av = np.flatnonzero(object_type == "AV")
+
+    argoverse_map = _resolve_map(csv_path, map_source if map_source is not None else map_dir, city)
+    lanes = _crop_lanes(csv_path, argoverse_map, position[:, :num_historical_steps][visible[:, :num_historical_steps]], map_radius)
+    scenario = RawScenario(
+        dataset="argoverse1",
+        split=split,
+        scenario_id=csv_path.stem,
+        city=city,
+        num_historical_steps=num_historical_steps,
+        num_future_steps=num_future_steps,
+        timestamps=step_times,
+        agent_track_ids=agent_track_ids,
+        agent_ids=numeric_track_ids(csv_path, agent_track_ids),
+        agent_position=position,
+        agent_heading=heading,
+        agent_velocity=velocity,
+        agent_visible=visible,
+        agent_type=np.array([AGENT_TYPES.index(_TYPE_OF[kind]) for kind in object_type], dtype=np.int64),
+        agent_category=_categories(object_type, visible[:, num_historical_steps - 1]),
+        agent_length=np.full(len(agent_track_ids), np.nan),
+        agent_width=np.full(len(agent_track_ids), np.nan),
+        focal_index=int(np.flatnonzero(object_type == "AGENT")[0]),
+        av_index=int(av[0]) if len(av) else -1,
+        agent_scored=object_type == "AGENT",
+        source_files=(str(csv_path), *argoverse_map.files),
+        **lanes,
+    )
+    scenario.validate()
+    return scenario
+
+
+# --- agents ----------------------------------------------------------------------------------------
+
+
+def derive_velocity(position: np.ndarray, visible: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
+    """Backward-difference velocities ``[N, T, 2]`` over each agent's previous visible step.
+
+    ``position`` [N, T, 2], ``visible`` [N, T], ``timestamps`` [T] seconds. ``nan`` where the step is
+    invisible or is the agent's first visible step.
+    """
+    num_steps = visible.shape[1]
+    last_visible = np.maximum.accumulate(np.where(visible, np.arange(num_steps), -1), axis=1)  # [N, T]
+    previous = np.concatenate([np.full((len(visible), 1), -1), last_visible[:, :-1]], axis=1)  # [N, T]
+    known = visible & (previous >= 0)  # [N, T]
+    safe_previous = np.maximum(previous, 0)  # [N, T]
+    displacement = position - np.take_along_axis(position, safe_previous[..., None], axis=1)  # [N, T, 2]
+    elapsed = timestamps[None, :] - timestamps[safe_previous]  # [N, T]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        velocity = displacement / elapsed[..., None]  # [N, T, 2]
+    return np.where(known[..., None], velocity, np.nan)
+
+
+def derive_heading(position: np.ndarray, visible: np.ndarray, min_displacement: float) -> np.ndarray:
+    """Headings ``[N, T]`` from the latest earlier position at least ``min_displacement`` away.
+
+    Steps with no such earlier position keep the agent's last heading (from an earlier step);
+    ``nan`` where the step is invisible or no heading was ever reliable.
+    """
+    num_steps = visible.shape[1]
+    with np.errstate(invalid="ignore"):
+        distance = np.linalg.norm(position[:, :, None] - position[:, None, :], axis=-1)  # [N, T(t), T(a)]
+        far = distance >= min_displacement  # [N, T, T] (False where either step is invisible: nan)
+    earlier = np.tril(np.ones((num_steps, num_steps), dtype=bool), k=-1)  # [T, T]: a < t
+    anchor = np.where(far & earlier, np.arange(num_steps), -1).max(axis=2)  # [N, T]
+    reliable = visible & (anchor >= 0)  # [N, T]
+    chord = position - np.take_along_axis(position, np.maximum(anchor, 0)[..., None], axis=1)  # [N, T, 2]
+    raw = np.where(reliable, np.arctan2(chord[..., 1], chord[..., 0]), np.nan)  # [N, T]
+    last_reliable = np.maximum.accumulate(np.where(reliable, np.arange(num_steps), -1), axis=1)  # [N, T]
+    carried = np.take_along_axis(raw, np.maximum(last_reliable, 0), axis=1)  # [N, T]
+    return np.where(visible & (last_reliable >= 0), carried, np.nan)
+
+
+def numeric_track_ids(csv_path: Path, track_ids: list[str]) -> np.ndarray:
+    """int64 ids for the track ids (mapping in the module docstring); raises on a collision."""
+    ids = np.array([_numeric_track_id(track_id) for track_id in track_ids], dtype=np.int64)
+    unique, counts = np.unique(ids, return_counts=True)
+    if np.any(counts > 1):
+        clashing = [track_ids[i] for i in np.flatnonzero(ids == unique[counts > 1][0])]
+        raise ScenarioReadError(csv_path, f"track ids {clashing} map to the same numeric id")
+    return ids
+
+
+def _numeric_track_id(track_id: str) -> int:
+    try:
+        value = uuid.UUID(track_id).int
+    except ValueError:
+        value = 1 << 63
+    if value < 1 << 63:
+        return value
+    digest = int.from_bytes(hashlib.blake2b(track_id.encode("utf-8"), digest_size=8).digest(), "big")
+    return -1 - (digest >> 1)
+
+
+def _categories(object_type: np.ndarray, visible_now: np.ndarray) -> np.ndarray:
+    categories = np.where(visible_now, AGENT_CATEGORIES.index("unscored"), AGENT_CATEGORIES.index("track_fragment"))
+    categories[object_type == "AV"] = AGENT_CATEGORIES.index("unscored")
+    categories[object_type == "AGENT"] = AGENT_CATEGORIES.index("focal")
+    return categories.astype(np.int64)
+
+
+# --- csv checks ------------------------------------------------------------------------------------
+
+
+def _read_csv(csv_path: Path) -> pd.DataFrame:
+    if not csv_path.is_file():
+        raise ScenarioReadError(csv_path, "file not found")
+    try:
+        frame = pd.read_csv(csv_path, dtype={"TRACK_ID": str, "OBJECT_TYPE": str, "CITY_NAME": str})
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as error:
+        raise ScenarioReadError(csv_path, f"not a readable csv ({error})") from error
+    missing = [column for column in COLUMNS if column not in frame.columns]
+    if missing:
+        raise ScenarioReadError(csv_path, f"missing column(s) {', '.join(missing)} (expected {', '.join(COLUMNS)})")
+    if frame.empty:
+        raise ScenarioReadError(csv_path, "has a header but no rows")
+    for column in ("TIMESTAMP", "X", "Y"):
+        values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=np.float64)
+        bad = ~np.isfinite(values)
+        if bad.any():
+            raise ScenarioReadError(
+                csv_path,
+                f"column {column} has {int(bad.sum())} missing, non-numeric or non-finite value(s) "
+                f"(first at line {int(np.flatnonzero(bad)[0]) + 2})",
+            )
+        frame[column] = values
+    for column in ("TRACK_ID", "OBJECT_TYPE", "CITY_NAME"):
+        empty = frame[column].isna().to_numpy()
+        if empty.any():
+            raise ScenarioReadError(
+                csv_path, f"column {column} has {int(empty.sum())} empty value(s) (first at line {int(np.flatnonzero(empty)[0]) + 2})"
+            )
+    duplicated = frame.duplicated(["TRACK_ID", "TIMESTAMP"], keep=False).to_numpy()
+    if duplicated.any():
+        first = frame.iloc[int(np.flatnonzero(duplicated)[0])]
+        raise ScenarioReadError(
+            csv_path,
+            f"{int(duplicated.sum())} rows repeat a (TRACK_ID, TIMESTAMP) pair, e.g. track {first['TRACK_ID']} "
+            f"at {first['TIMESTAMP']!r}",
+        )
+    return frame
+
+
+def _city(csv_path: Path, frame: pd.DataFrame) -> str:
+    cities = sorted(frame["CITY_NAME"].unique())
+    if len(cities) != 1 or cities[0] not in CITY_IDS:
+        raise ScenarioReadError(csv_path, f"CITY_NAME must be one of {sorted(CITY_IDS)} for all rows, found {cities}")
+    return str(cities[0])
+
+
+def _track_object_types(csv_path: Path, frame: pd.DataFrame, track_code: np.ndarray, num_tracks: int) -> np.ndarray:
+    kinds = frame["OBJECT_TYPE"].to_numpy(dtype=str)  # [R]
+    unknown = sorted(str(kind) for kind in set(kinds) - set(OBJECT_TYPES))
+    if unknown:
+        raise ScenarioReadError(csv_path, f"OBJECT_TYPE values {unknown} are not one of {list(OBJECT_TYPES)}")
+    kind_code = np.searchsorted(np.array(OBJECT_TYPES), kinds)  # [R] (OBJECT_TYPES is sorted)
+    per_track = np.full(num_tracks, -1)
+    per_track[track_code] = kind_code
+    changing = per_track[track_code] != kind_code
+    if changing.any():
+        track = frame["TRACK_ID"].iloc[int(np.flatnonzero(changing)[0])]
+        raise ScenarioReadError(csv_path, f"track {track} changes OBJECT_TYPE between rows")
+    object_type = np.array(OBJECT_TYPES)[per_track]  # [K]
+    num_agent, num_av = int((object_type == "AGENT").sum()), int((object_type == "AV").sum())
+    if num_agent != 1:
+        raise ScenarioReadError(csv_path, f"{num_agent} tracks have OBJECT_TYPE AGENT; exactly one is required")
+    if num_av > 1:
+        raise ScenarioReadError(csv_path, f"{num_av} tracks have OBJECT_TYPE AV; at most one is allowed")
+    return object_type
+
+
+# --- map -------------------------------------------------------------------------------------------
+
+
+def _resolve_map(csv_path: Path, map_source: ArgoverseMap | str | Path | None, city: str) -> ArgoverseMap:
+    if isinstance(map_source, ArgoverseMap):
+        if map_source.city != city:
+            raise ScenarioReadError(csv_path, f"CITY_NAME is {city} but the given map is of {map_source.city}")
+        return map_source
+    if map_source is not None:
+        return load_argoverse_map(map_source, city)
+    split_dir = csv_path.parent.parent if csv_path.parent.name == "data" else csv_path.parent
+    candidates = [split_dir.parent / name for name in DEFAULT_MAP_DIRS]
+    for candidate in candidates:
+        if candidate.is_dir():
+            try:
+                return load_argoverse_map(candidate, city)
+            except ScenarioReadError as error:
+                if Path(error.path) != candidate:
+                    raise
+    raise ScenarioReadError(
+        csv_path, f"no {city} map in {' or '.join(str(c) for c in candidates)}; pass the map folder (map_dir)"
+    )
+
+
+def _crop_lanes(csv_path: Path, argoverse_map: ArgoverseMap, observed: np.ndarray, margin: float) -> dict[str, object]:
+    """The RawScenario lane fields for the lanes around the observed positions ``[K, 2]``."""
+    low, high = observed.min(axis=0), observed.max(axis=0)  # [2], [2]
+    centre = (low + high) / 2.0
+    half_size = float((high - low).max() / 2.0 + margin)
+    lane_ids = np.sort(argoverse_map.lane_ids_in_xy_bbox(float(centre[0]), float(centre[1]), half_size))  # [M]
+    if len(lane_ids) == 0:
+        raise ScenarioSkipped(csv_path, "no map lanes around the agents")
+    rows = argoverse_map.rows(lane_ids)
+    offsets, points = argoverse_map.centerlines(lane_ids)
+    edges = argoverse_map.relation_edges(lane_ids)
+    num_lanes = len(lane_ids)
+    return {
+        "lane_ids": lane_ids,
+        "lane_centerline_offsets": offsets,
+        "lane_centerline_points": points,
+        "lane_type": np.full(num_lanes, UNKNOWN, dtype=np.int64),
+        "lane_is_intersection": argoverse_map.is_intersection_codes[rows],
+        "lane_turn_direction": argoverse_map.turn_direction_codes[rows],
+        "lane_traffic_control": argoverse_map.traffic_control_codes[rows],
+        "polyline_offsets": offsets.copy(),
+        "polyline_points": points.copy(),
+        "polyline_lane": np.arange(num_lanes, dtype=np.int64),
+        "polyline_side": np.full(num_lanes, POLYLINE_SIDES.index("center"), dtype=np.int64),
+        "lane_left": edges["left"],
+        "lane_right": edges["right"],
+        "lane_predecessor": edges["predecessor"],
+        "lane_successor": edges["successor"],
+        "extras": {
+            "map_source": argoverse_map.source,
+            "lane_neighbors_known": argoverse_map.neighbors_known,
+            "map_crop": [float(centre[0] - half_size), float(centre[1] - half_size), float(centre[0] + half_size), float(centre[1] + half_size)],
+        },
+    }
