@@ -1,0 +1,256 @@
+"""The Graph Attention Mamba (GAM) layer of GAMDTP (eq. 5-8 of the paper)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import torch
+from torch import Tensor, nn
+
+from gamdtp.layers.graph_attention import GraphAttention
+from gamdtp.layers.mamba2 import Mamba2
+from gamdtp.layers.mlp import FeedForward
+
+Fusion = Literal["gate", "attention", "mamba", "sum"]
+Residual = Literal["paper", "single"]
+FUSIONS: tuple[str, ...] = ("gate", "attention", "mamba", "sum")
+
+
+def sequences_from_ids(seq_id: Tensor, position: Tensor | None = None) -> Tensor:
+    """Build the ``[num_sequences, length]`` order tensor of :class:`GAMLayer` from per-node ids.
+
+    Args:
+        seq_id: ``[N]`` int64, the sequence of each node, or ``-1`` for a node in no sequence. Ids
+            need not be contiguous.
+        position: ``[N]`` (any real dtype) sort key of each node inside its sequence, e.g. the time
+            step or a distance rank; ties are broken by the node index. ``None``: the node index.
+
+    Returns:
+        ``[S, L]`` int64 node indices, one row per distinct id in ascending id order, each row in
+        ascending ``position`` and right-padded with ``-1``; ``L`` is the longest sequence
+        (``[0, 0]`` when no node has an id).
+    """
+    if seq_id.dim() != 1 or (position is not None and position.shape != seq_id.shape):
+        raise ValueError(
+            f"seq_id must be [N] and position [N], got {list(seq_id.shape)} and "
+            f"{None if position is None else list(position.shape)}"
+        )
+    node = torch.nonzero(seq_id >= 0).flatten()  # [N'] ascending
+    sid = seq_id[node]  # [N']
+    if node.numel() == 0:
+        return torch.empty(0, 0, dtype=torch.long, device=seq_id.device)
+    if position is not None:
+        order = torch.argsort(position[node], stable=True)  # ties keep the node order
+        node, sid = node[order], sid[order]
+    order = torch.argsort(sid, stable=True)
+    node, sid = node[order], sid[order]  # [N'] by (sequence, position, node)
+    counts = torch.unique_consecutive(sid, return_counts=True)[1]  # [S]
+    start = torch.cumsum(counts, 0) - counts  # [S]
+    row = torch.repeat_interleave(torch.arange(counts.numel(), device=node.device), counts)  # [N']
+    col = torch.arange(node.numel(), device=node.device) - start[row]  # [N']
+    sequences = torch.full((counts.numel(), int(counts.max())), -1, dtype=torch.long, device=node.device)
+    sequences[row, col] = node
+    return sequences  # [S, L]
+
+
+class GAMLayer(nn.Module):
+    r"""Graph Attention Mamba layer: graph attention and a Mamba2 sequence model fused by a gate.
+
+    For node features :math:`P` (the destinations), edge features :math:`E` and, in the bipartite
+    case, source features :math:`S` (eq. 5-8 of the paper):
+
+    .. math::
+        P^M &= P + \mathrm{Mamba2}(\mathrm{LN}(P))
+            && \text{along the sequences given by } \texttt{sequences}
+
+        P^A &= P + \mathrm{GAT}\big(\mathrm{LN}_s(S) \text{ or } \mathrm{LN}(P),\ \mathrm{LN}(P),\
+            \mathrm{LN}_e(E)\big)
+
+        G &= \sigma\big(W_g (P^M + P^A) + b_g\big)
+
+        P^G &= P + G \odot P^A + (1 - G) \odot P^M
+
+    followed, when ``ffn=True``, by HPNet's feed-forward block :math:`P^G + \mathrm{FFN}(\mathrm{LN}_f(P^G))`
+    (:class:`~gamdtp.layers.mlp.FeedForward`, 4x, ReLU, dropout). One LayerNorm :math:`\mathrm{LN}`
+    feeds both branches (the paper's figure normalises the node features once); GAT is
+    :class:`~gamdtp.layers.GraphAttention` (softmax over each destination's incoming edges, edge
+    features in keys and values, output projection, dropout on the attention weights).
+
+    Note that eq. 8 taken literally carries :math:`P` twice: :math:`P^G = 2P + G\odot\mathrm{GAT} +
+    (1-G)\odot\mathrm{Mamba2}`. ``residual="paper"`` (default) keeps that; ``residual="single"``
+    removes the duplicate :math:`P` so the residual stream is not doubled by every layer.
+
+    ``fusion`` selects the paper's ablations (``A = P^A - P``, ``M = P^M - P``):
+
+    ==============  ===================================  ============================
+    ``fusion``      ``residual="paper"``                 ``residual="single"``
+    ==============  ===================================  ============================
+    ``"gate"``      :math:`P + G P^A + (1-G) P^M`        :math:`P + G A + (1-G) M`
+    ``"sum"``       :math:`P^A + P^M` (= :math:`P + P^A  :math:`P + A + M`
+                    + P^M` less the duplicate :math:`P`)
+    ``"attention"`` :math:`P^A` (the HPNet baseline)     :math:`P^A`
+    ``"mamba"``     :math:`P^M`                          :math:`P^M`
+    ==============  ===================================  ============================
+
+    Only the branches a fusion uses are built: ``"attention"`` has no Mamba2, ``"mamba"`` no
+    attention (it ignores ``edge_index`` and ``edge_attr``, and cannot be bipartite, where it would
+    ignore the source nodes).
+
+    Sequences for the Mamba branch: ``sequences`` is a ``[num_sequences, length]`` int64 tensor of
+    destination-node indices, one row per sequence in scan order (causal: step ``l`` sees steps
+    ``<= l``), padded with ``-1`` anywhere in a row (left, right or middle). Padding entries are
+    skipped: a row behaves exactly like the compacted sequence of its valid entries. A node may appear
+    at most once; nodes in no row (all nodes when ``sequences is None``) run through Mamba2 as
+    length-1 sequences. Build it with :func:`sequences_from_ids` from a (sequence id, position) pair
+    per node, or by index arithmetic when the layout is a grid.
+
+    Args:
+        hidden_dim: width :math:`D` of the node features and of the output.
+        num_heads: attention heads.
+        edge_dim: width of the edge features (default ``hidden_dim``; ``0`` for a layer without edge
+            features).
+        dropout: dropout on the attention weights and inside the FFN.
+        fusion: one of ``"gate"``, ``"attention"``, ``"mamba"``, ``"sum"`` (see the table).
+        ffn: append the pre-norm feed-forward block.
+        bipartite: attention from separate source nodes ``x_src`` (with their own LayerNorm) to the
+            destinations ``x``; otherwise the nodes attend to each other.
+        src_dim: width of ``x_src`` in the bipartite case (default ``hidden_dim``).
+        residual: ``"paper"`` or ``"single"`` (see above).
+        mamba_kwargs: keyword arguments of :class:`~gamdtp.layers.Mamba2` (``d_state``, ``head_dim``, ...).
+
+    Shapes:
+        - **input:** ``x`` ``[N_dst, D]``; ``edge_index`` ``[2, E]`` (row 0 source, row 1 destination
+          index); ``sequences`` ``[S, L]`` int64 or ``None``; ``edge_attr`` ``[E, edge_dim]``;
+          ``x_src`` ``[N_src, src_dim]`` (bipartite only).
+        - **output:** ``[N_dst, D]``.
+    """
+
+    def __init__(
+        self,
+        hidden_dim: int,
+        num_heads: int = 8,
+        edge_dim: int | None = None,
+        dropout: float = 0.1,
+        fusion: Fusion = "gate",
+        ffn: bool = True,
+        bipartite: bool = False,
+        src_dim: int | None = None,
+        residual: Residual = "paper",
+        mamba_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        if fusion not in FUSIONS:
+            raise ValueError(f"fusion must be one of {FUSIONS}, got {fusion!r}")
+        if residual not in ("paper", "single"):
+            raise ValueError(f"residual must be 'paper' or 'single', got {residual!r}")
+        if fusion == "mamba" and bipartite:
+            raise ValueError("fusion='mamba' has no attention branch, so a bipartite layer would ignore x_src")
+        self.hidden_dim = hidden_dim
+        self.edge_dim = hidden_dim if edge_dim is None else edge_dim
+        self.fusion = fusion
+        self.bipartite = bipartite
+        self.residual = residual
+        self.norm = nn.LayerNorm(hidden_dim)
+        self.norm_src = nn.LayerNorm(hidden_dim if src_dim is None else src_dim) if bipartite else None
+        self.norm_edge = None
+        self.attention = None
+        self.mamba = None
+        self.gate = None
+        if fusion != "mamba":
+            if self.edge_dim > 0:
+                self.norm_edge = nn.LayerNorm(self.edge_dim)
+            self.attention = GraphAttention(
+                hidden_dim, num_heads, edge_dim=self.edge_dim or None, src_dim=src_dim, dropout=dropout
+            )
+        if fusion != "attention":
+            self.mamba = Mamba2(hidden_dim, **(mamba_kwargs or {}))
+        if fusion == "gate":
+            self.gate = nn.Linear(hidden_dim, hidden_dim)
+        self.norm_ffn = nn.LayerNorm(hidden_dim) if ffn else None
+        self.ffn = FeedForward(hidden_dim, dropout=dropout) if ffn else None
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Re-initialise every sub-module (LayerNorm (1, 0); xavier-uniform gate with zero bias)."""
+        for module in (self.norm, self.norm_src, self.norm_edge, self.norm_ffn):
+            if module is not None:
+                module.reset_parameters()
+        for module in (self.attention, self.mamba, self.ffn):
+            if module is not None:
+                module.reset_parameters()
+        if self.gate is not None:
+            nn.init.xavier_uniform_(self.gate.weight)
+            nn.init.zeros_(self.gate.bias)
+
+    def forward(
+        self,
+        x: Tensor,
+        edge_index: Tensor,
+        sequences: Tensor | None = None,
+        edge_attr: Tensor | None = None,
+        x_src: Tensor | None = None,
+    ) -> Tensor:
+        """Fuse graph attention and Mamba2 for the destination nodes ``x``; see the class docstring."""
+        if (x_src is not None) != self.bipartite:
+            raise ValueError(f"x_src must be given exactly when the layer is bipartite (bipartite={self.bipartite})")
+        h = self.norm(x)  # [N, D] LN(P)
+        p_attention = p_mamba = None
+        if self.attention is not None:
+            if edge_attr is not None and self.norm_edge is None:
+                raise ValueError("edge_attr given to a GAMLayer built with edge_dim=0")
+            source = h if x_src is None else self.norm_src(x_src)  # [N_src, D_src]
+            edges = None if edge_attr is None else self.norm_edge(edge_attr)  # [E, edge_dim] LN(E)
+            p_attention = x + self.attention((source, h), edge_index, edges)  # [N, D] eq. 6
+        if self.mamba is not None:
+            p_mamba = x + self._mamba_along(h, sequences)  # [N, D] eq. 5
+        out = self._fuse(x, p_attention, p_mamba)  # [N, D]
+        if self.ffn is not None:
+            out = out + self.ffn(self.norm_ffn(out))  # [N, D]
+        return out
+
+    def _fuse(self, x: Tensor, p_attention: Tensor | None, p_mamba: Tensor | None) -> Tensor:
+        if p_mamba is None:
+            return p_attention
+        if p_attention is None:
+            return p_mamba
+        if self.gate is None:  # "sum": P + A + M
+            fused = p_attention + p_mamba - x  # [N, D]
+        else:
+            g = torch.sigmoid(self.gate(p_mamba + p_attention))  # [N, D] eq. 7
+            fused = g * p_attention + (1 - g) * p_mamba  # [N, D]
+        return fused + x if self.residual == "paper" else fused  # eq. 8 keeps the second P
+
+    def _mamba_along(self, h: Tensor, sequences: Tensor | None) -> Tensor:
+        """Mamba2 over the given sequences of node features ``h [N, D]`` -> ``[N, D]``."""
+        num_nodes = h.size(0)
+        if sequences is None:
+            return self.mamba(h.unsqueeze(1)).squeeze(1)  # [N, D], every node a length-1 sequence
+        _check_sequences(sequences, num_nodes)
+        valid = sequences >= 0  # [S, L]
+        members = sequences[valid]  # [N_seq]
+        covered = torch.zeros(num_nodes, dtype=torch.bool, device=h.device)
+        covered[members] = True
+        singles = torch.nonzero(~covered).flatten()  # [N - N_seq]
+        index, values = [], []
+        if members.numel():
+            y = self.mamba(h[sequences.clamp(min=0)], mask=valid)  # [S, L, D]
+            index.append(members)
+            values.append(y[valid])  # [N_seq, D]
+        if singles.numel():
+            index.append(singles)
+            values.append(self.mamba(h[singles].unsqueeze(1)).squeeze(1))  # [N - N_seq, D]
+        if not index:
+            return torch.zeros_like(h)
+        return torch.zeros_like(h).index_copy(0, torch.cat(index), torch.cat(values))  # [N, D]
+
+
+def _check_sequences(sequences: Tensor, num_nodes: int) -> None:
+    if sequences.dim() != 2 or sequences.dtype != torch.long:
+        raise ValueError(f"sequences must be an int64 [S, L] tensor, got {sequences.dtype} {list(sequences.shape)}")
+    if sequences.numel() == 0:
+        return
+    if int(sequences.min()) < -1 or int(sequences.max()) >= num_nodes:
+        raise ValueError(f"sequences hold indices outside [-1, {num_nodes}) (N = {num_nodes} nodes)")
+    members = sequences[sequences >= 0]
+    if members.numel() and int(torch.bincount(members, minlength=num_nodes).max()) > 1:
+        raise ValueError("a node appears more than once in sequences")
