@@ -99,6 +99,33 @@ def _check_against_raw_files(folder: Path, raw: RawScenario, split: str) -> None
     assert data[AGENT].focal_mask.sum() == 1 and data[AGENT].track_id[int(data[AGENT].focal_mask.nonzero())] == raw.agent_track_ids[raw.focal_index]
 
 
+def _check_against_av2_api(folder: Path, raw: RawScenario) -> None:
+    """The vectorised track reading and the centerlines agree with av2's own loader and map API."""
+    from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+    from av2.map.map_api import ArgoverseStaticMap
+
+    parquet, archive = _files(folder)
+    scenario = load_argoverse_scenario_parquet(parquet)
+    assert raw.agent_track_ids == [track.track_id for track in scenario.tracks]
+    assert (raw.scenario_id, raw.city) == (scenario.scenario_id, scenario.city_name)
+    assert raw.agent_track_ids[raw.focal_index] == scenario.focal_track_id
+    count = min(len(scenario.timestamps_ns), raw.num_steps)
+    np.testing.assert_array_equal(raw.timestamps[:count], np.asarray(scenario.timestamps_ns[:count]) * 1e-9)
+    for row, track in enumerate(scenario.tracks):
+        assert AGENT_TYPES[raw.agent_type[row]] == track.object_type.value
+        assert raw.agent_category[row] == AGENT_CATEGORIES.index(_CATEGORY_OF_CODE[track.category.value])
+        states = [state for state in track.object_states if raw.split != "test" or state.timestep < H]
+        assert raw.agent_visible[row].sum() == len(states)
+        steps = [state.timestep for state in states]
+        np.testing.assert_array_equal(raw.agent_position[row, steps], [state.position for state in states])
+        np.testing.assert_array_equal(raw.agent_heading[row, steps], [state.heading for state in states])
+        np.testing.assert_array_equal(raw.agent_velocity[row, steps], [state.velocity for state in states])
+    static_map = ArgoverseStaticMap.from_json(archive)
+    for row, lane_id in enumerate(raw.lane_ids):
+        centerline = raw.lane_centerline_points[raw.lane_centerline_offsets[row] : raw.lane_centerline_offsets[row + 1]]
+        np.testing.assert_array_equal(centerline, static_map.get_lane_segment_centerline(int(lane_id))[:, :2])
+
+
 def _sample_folders(sample_data: Path) -> list[tuple[str, Path]]:
     folders = [(split, folder) for split in ("train", "val", "test") for folder in sorted((sample_data / "av2" / split).glob("*")) if folder.is_dir()]
     assert {split for split, _ in folders} == {"train", "val", "test"}, "the samples should hold all three splits"
@@ -107,7 +134,9 @@ def _sample_folders(sample_data: Path) -> list[tuple[str, Path]]:
 
 def test_every_real_sample_matches_its_raw_files(sample_data: Path) -> None:
     for split, folder in _sample_folders(sample_data):
-        _check_against_raw_files(folder, read_av2_scenario(folder, split=split), split)
+        raw = read_av2_scenario(folder, split=split)
+        _check_against_raw_files(folder, raw, split)
+        _check_against_av2_api(folder, raw)
 
 
 @pytest.mark.parametrize("split", ["train", "test"])
@@ -115,6 +144,7 @@ def test_synthetic_scenario_matches_its_raw_files(tmp_path: Path, split: str) ->
     folder = write_av2_scenario(tmp_path, seed=3, split=split, num_lanes_across=3, num_segments_along=2)
     raw = read_av2_scenario(folder, split=split)
     _check_against_raw_files(folder, raw, split)
+    _check_against_av2_api(folder, raw)
     assert raw.num_lanes == 6 and len(raw.lane_successor.T) == 3  # the last segments lead outside the map
     if split == "train":
         assert not raw.agent_visible[raw.agent_track_ids.index("10259"), :H].any()  # the future-only track
@@ -237,12 +267,45 @@ def test_timestep_outside_the_scenario(folder: Path) -> None:
     _raises(_rewrite(folder, change), folder, "timestep 110 outside the scenario's 110 steps")
 
 
+def test_missing_timestep_value(folder: Path) -> None:
+    def change(table: pd.DataFrame) -> pd.DataFrame:
+        table["timestep"] = table["timestep"].astype("Int64")
+        table.loc[4, "timestep"] = pd.NA
+        return table
+
+    _raises(_rewrite(folder, change), folder, "column timestep has missing values")
+
+
+def test_object_type_changing_within_a_track(folder: Path) -> None:
+    def change(table: pd.DataFrame) -> pd.DataFrame:
+        table.loc[(table["track_id"] == "10074") & (table["timestep"] == 30), "object_type"] = "bus"
+        return table
+
+    _raises(_rewrite(folder, change), folder, "track '10074' has several values in column object_type")
+
+
+def test_two_cities_in_one_scenario(folder: Path) -> None:
+    def change(table: pd.DataFrame) -> pd.DataFrame:
+        table.loc[7, "city"] = "miami"
+        return table
+
+    _raises(_rewrite(folder, change), folder, "column city should hold one value per scenario, found 2")
+
+
+def test_unknown_category(folder: Path) -> None:
+    def change(table: pd.DataFrame) -> pd.DataFrame:
+        table.loc[table["track_id"] == "10111", "object_category"] = 7
+        return table
+
+    _raises(_rewrite(folder, change), folder, "track '10111' has the unknown object category 7")
+
+
 def test_unknown_object_type(folder: Path) -> None:
     def change(table: pd.DataFrame) -> pd.DataFrame:
         table.loc[table["track_id"] == table["track_id"].iloc[0], "object_type"] = "spaceship"
         return table
 
-    _raises(_rewrite(folder, change), folder, "spaceship")
+    _raises(_rewrite(folder, change), folder, "has the unknown object type 'spaceship'")
 
 
 def test_non_numeric_track_id(folder: Path) -> None:
@@ -280,6 +343,6 @@ def test_track_with_one_observed_step_is_read_as_is(folder: Path) -> None:
 
 
 def test_missing_av2_extra_names_the_extra(folder: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(sys.modules, "av2.datasets.motion_forecasting.scenario_serialization", None)
+    monkeypatch.setitem(sys.modules, "av2.datasets.motion_forecasting.data_schema", None)
     with pytest.raises(MissingExtraError, match=r"gamdtp\[av2\]"):
         read_av2_scenario(folder, split="train")

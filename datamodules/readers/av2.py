@@ -1,7 +1,13 @@
 """Argoverse 2 motion-forecasting reader: scenario parquet + ``log_map_archive`` json -> RawScenario.
 
-Reads with the official ``av2`` API (an optional extra, imported lazily):
-``load_argoverse_scenario_parquet`` for the tracks and ``ArgoverseStaticMap.from_json`` for the map.
+Uses the official ``av2`` package (an optional extra, imported lazily): ``ArgoverseStaticMap.from_json``
+reads the map, ``compute_midpoint_line`` interpolates the centerlines, and av2's ``ObjectType`` /
+``TrackCategory`` enums define the valid object types and categories. The tracks are read from the
+parquet with pyarrow in one vectorised pass that reproduces ``load_argoverse_scenario_parquet``
+(tracks sorted by track id, timestamps interpolated between the start and end timestamps); the
+tests check it against that function. av2's loader builds one Python object per row and is about
+ten times slower (~90 ms against ~8 ms for a 2,400-row scenario), which alone would use a third of
+the preprocessing budget (a 200k-scenario train split in under an hour on 16 cores).
 
 What is read
 ------------
@@ -19,7 +25,7 @@ What is read
   With ``split="test"`` only the first ``num_historical_steps`` steps are visible, whatever the file
   holds; rows past ``num_historical_steps + num_future_steps`` are left out (a shorter horizon).
 * **Lanes**: every lane segment of the map archive, sorted by lane id. The centerline is the one
-  ``av2`` interpolates from the two boundaries (``get_lane_segment_centerline``, 10 points). Each
+  ``av2`` interpolates from the two boundaries (as ``get_lane_segment_centerline``: 10 points). Each
   lane has three polylines (pieces): left boundary (side ``left``), centerline (``center``) and
   right boundary (``right``). ``lane_type`` is ``VEHICLE / BIKE / BUS``, ``lane_is_intersection``
   the archive's flag; Argoverse 2 has no turn direction or traffic control (``-1``, unknown).
@@ -58,7 +64,6 @@ from datamodules.scenario import AGENT_CATEGORIES, AGENT_TYPES, LANE_TYPES, POLY
 from gamdtp._optional import require
 
 REQUIRED_COLUMNS: tuple[str, ...] = (
-    "observed",
     "track_id",
     "object_type",
     "object_category",
@@ -75,7 +80,7 @@ REQUIRED_COLUMNS: tuple[str, ...] = (
     "focal_track_id",
     "city",
 )
-"""The parquet columns the reader (and ``av2``'s loader) needs."""
+"""The parquet columns the reader needs (``observed`` is redundant with ``timestep`` and not read)."""
 
 AV_TRACK_ID = "AV"
 AV_NUMERIC_ID = -1
@@ -86,6 +91,7 @@ _CATEGORY_NAMES = {
     "SCORED_TRACK": "scored",
     "FOCAL_TRACK": "focal",
 }
+_STATE_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
 _PURPOSE = "Reading Argoverse 2 scenarios"
 
 
@@ -112,7 +118,8 @@ def _scenario_files(path: Path) -> tuple[Path, Path]:
     return parquet, archive
 
 
-def _check_parquet(parquet: Path) -> None:
+def _read_table(parquet: Path) -> Any:
+    """The parquet's required columns as a DataFrame, after checking the file and its schema."""
     pq = require("pyarrow.parquet", _PURPOSE)
     try:
         metadata = pq.read_metadata(parquet)
@@ -123,6 +130,10 @@ def _check_parquet(parquet: Path) -> None:
         raise ScenarioReadError(parquet, f"missing column(s) {', '.join(missing)}")
     if metadata.num_rows == 0:
         raise ScenarioReadError(parquet, "the scenario has no rows")
+    try:
+        return pq.read_table(parquet, columns=list(REQUIRED_COLUMNS)).to_pandas()
+    except Exception as error:  # damaged column chunks surface only when the data is read
+        raise ScenarioReadError(parquet, f"not a readable parquet file ({error})") from error
 
 
 def _numeric_id(parquet: Path, track_id: str) -> int:
@@ -134,44 +145,69 @@ def _numeric_id(parquet: Path, track_id: str) -> int:
         raise ScenarioReadError(parquet, f"track id {track_id!r} is neither numeric nor {AV_TRACK_ID!r}") from None
 
 
-def _read_agents(parquet: Path, scenario: Any, split: str, num_historical_steps: int, num_steps: int) -> dict[str, Any]:
-    tracks = scenario.tracks
-    n = len(tracks)
-    num_timestamps = len(scenario.timestamps_ns)
-    visible_steps = num_historical_steps if split == "test" else num_steps
+def _scenario_value(parquet: Path, table: Any, column: str) -> Any:
+    """A per-scenario column's value; it must be the same on every row."""
+    values = table[column].unique()
+    if len(values) != 1:
+        raise ScenarioReadError(parquet, f"column {column} should hold one value per scenario, found {len(values)}")
+    return values[0]
+
+
+def _track_attribute(parquet: Path, table: Any, codes: np.ndarray, track_ids: list[str], column: str) -> np.ndarray:
+    """A per-track column's value for each track; it must be the same on all rows of a track."""
+    values = table[column].to_numpy()  # [R]
+    first_row = np.zeros(len(track_ids), dtype=np.int64)
+    first_row[codes[::-1]] = np.arange(len(codes) - 1, -1, -1)  # the earliest row of each track wins
+    per_track = values[first_row]  # [n]
+    varying = np.flatnonzero(values != per_track[codes])
+    if len(varying):
+        raise ScenarioReadError(parquet, f"track {track_ids[codes[varying[0]]]!r} has several values in column {column}")
+    return per_track
+
+
+def _read_agents(parquet: Path, split: str, num_historical_steps: int, num_steps: int) -> dict[str, Any]:
+    """Agent arrays from the scenario table, vectorised over rows (same result as av2's loader)."""
+    schema = require("av2.datasets.motion_forecasting.data_schema", _PURPOSE)
+    table = _read_table(parquet)
+    missing = [column for column in REQUIRED_COLUMNS if column not in _STATE_COLUMNS and table[column].isna().any()]
+    if missing:
+        raise ScenarioReadError(parquet, f"column {missing[0]} has missing values")
+    unique_ids, codes = np.unique(table["track_id"].astype(str).to_numpy(dtype=object), return_inverse=True)  # [n], [R]
+    track_ids = [str(track_id) for track_id in unique_ids]  # sorted, as av2 orders them
+    n = len(track_ids)
+    steps = table["timestep"].to_numpy(dtype=np.int64)  # [R]
+    values = table[list(_STATE_COLUMNS)].to_numpy(dtype=np.float64)  # [R, 5]
+    num_timestamps = int(_scenario_value(parquet, table, "num_timestamps"))
+    outside = np.flatnonzero((steps < 0) | (steps >= num_timestamps))
+    if len(outside):
+        row = outside[0]
+        raise ScenarioReadError(
+            parquet, f"track {track_ids[codes[row]]!r} has timestep {steps[row]} outside the scenario's {num_timestamps} steps"
+        )
+    cell = codes * num_timestamps + steps  # [R]
+    _, first_row, counts = np.unique(cell, return_index=True, return_counts=True)
+    if np.any(counts > 1):
+        row = first_row[np.argmax(counts > 1)]
+        raise ScenarioReadError(parquet, f"track {track_ids[codes[row]]!r} has duplicate rows for timestep {steps[row]}")
+    bad = np.argwhere(~np.isfinite(values))  # [B, 2]
+    if len(bad):
+        row, column = bad[0]
+        raise ScenarioReadError(
+            parquet, f"track {track_ids[codes[row]]!r} has a non-finite {_STATE_COLUMNS[column]} at timestep {steps[row]}"
+        )
+    agent_type = _agent_types(parquet, schema, track_ids, _track_attribute(parquet, table, codes, track_ids, "object_type"))
+    category = _categories(parquet, schema, track_ids, _track_attribute(parquet, table, codes, track_ids, "object_category"))
+    keep = steps < (num_historical_steps if split == "test" else num_steps)  # [R]
+    agent, step = codes[keep], steps[keep]
     position = np.full((n, num_steps, 2), np.nan)
     heading = np.full((n, num_steps), np.nan)
     velocity = np.full((n, num_steps, 2), np.nan)
     visible = np.zeros((n, num_steps), dtype=bool)
-    for row, track in enumerate(tracks):
-        states = track.object_states
-        steps = np.array([state.timestep for state in states], dtype=np.int64)  # [n_rows]
-        values = np.array([(*state.position, state.heading, *state.velocity) for state in states], dtype=np.float64)
-        values = values.reshape(-1, 5)  # [n_rows, 5]
-        where = f"track {track.track_id!r}"
-        unique, counts = np.unique(steps, return_counts=True)
-        if np.any(counts > 1):
-            raise ScenarioReadError(parquet, f"{where} has duplicate rows for timestep {int(unique[counts > 1][0])}")
-        outside = (steps < 0) | (steps >= num_timestamps)
-        if outside.any():
-            raise ScenarioReadError(
-                parquet, f"{where} has timestep {int(steps[outside][0])} outside the scenario's {num_timestamps} steps"
-            )
-        bad = ~np.isfinite(values)  # [n_rows, 5]
-        if bad.any():
-            bad_row, column = np.argwhere(bad)[0]
-            name = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")[column]
-            raise ScenarioReadError(parquet, f"{where} has a non-finite {name} at timestep {int(steps[bad_row])}")
-        keep = steps < visible_steps
-        steps, values = steps[keep], values[keep]
-        position[row, steps] = values[:, 0:2]
-        heading[row, steps] = values[:, 2]
-        velocity[row, steps] = values[:, 3:5]
-        visible[row, steps] = True
-    track_ids = [str(track.track_id) for track in tracks]
-    ids = np.array([_numeric_id(parquet, track_id) for track_id in track_ids], dtype=np.int64)
-    categories = np.array([AGENT_CATEGORIES.index(_CATEGORY_NAMES[t.category.name]) for t in tracks], dtype=np.int64)
-    focal_id = str(scenario.focal_track_id)
+    position[agent, step] = values[keep, 0:2]
+    heading[agent, step] = values[keep, 2]
+    velocity[agent, step] = values[keep, 3:5]
+    visible[agent, step] = True
+    focal_id = str(_scenario_value(parquet, table, "focal_track_id"))
     if focal_id not in track_ids:
         raise ScenarioReadError(parquet, f"the focal track {focal_id!r} has no rows")
     focal_index = track_ids.index(focal_id)
@@ -179,22 +215,48 @@ def _read_agents(parquet: Path, scenario: Any, split: str, num_historical_steps:
         raise ScenarioReadError(
             parquet, f"the focal track {focal_id!r} is not observed at the current step {num_historical_steps - 1}"
         )
-    scored = np.isin(categories, [AGENT_CATEGORIES.index("scored"), AGENT_CATEGORIES.index("focal")])
+    start_ns = float(_scenario_value(parquet, table, "start_timestamp"))
+    end_ns = float(_scenario_value(parquet, table, "end_timestamp"))
+    seconds = np.linspace(start_ns, end_ns, num=num_timestamps)[:num_steps] * 1e-9  # as av2 interpolates them
+    timestamps = np.full(num_steps, np.nan)
+    timestamps[: len(seconds)] = seconds
+    scored = np.isin(category, [AGENT_CATEGORIES.index("scored"), AGENT_CATEGORIES.index("focal")])
     return {
+        "scenario_id": str(_scenario_value(parquet, table, "scenario_id")),
+        "city": str(_scenario_value(parquet, table, "city")),
+        "timestamps": timestamps,
         "agent_track_ids": track_ids,
-        "agent_ids": ids,
+        "agent_ids": np.array([_numeric_id(parquet, track_id) for track_id in track_ids], dtype=np.int64),
         "agent_position": position,
         "agent_heading": heading,
         "agent_velocity": velocity,
         "agent_visible": visible,
-        "agent_type": np.array([AGENT_TYPES.index(track.object_type.value) for track in tracks], dtype=np.int64),
-        "agent_category": categories,
+        "agent_type": agent_type,
+        "agent_category": category,
         "agent_length": np.full(n, np.nan),
         "agent_width": np.full(n, np.nan),
         "focal_index": focal_index,
         "av_index": track_ids.index(AV_TRACK_ID) if AV_TRACK_ID in track_ids else -1,
         "agent_scored": scored,
     }
+
+
+def _agent_types(parquet: Path, schema: Any, track_ids: list[str], names: np.ndarray) -> np.ndarray:
+    """av2 object type names -> indices into AGENT_TYPES; an unknown name is an error."""
+    known = {member.value for member in schema.ObjectType}
+    for track_id, name in zip(track_ids, names):
+        if name not in known:
+            raise ScenarioReadError(parquet, f"track {track_id!r} has the unknown object type {name!r}")
+    return np.array([AGENT_TYPES.index(str(name)) for name in names], dtype=np.int64)
+
+
+def _categories(parquet: Path, schema: Any, track_ids: list[str], codes: np.ndarray) -> np.ndarray:
+    """av2 track category codes -> indices into AGENT_CATEGORIES; an unknown code is an error."""
+    known = {member.value: _CATEGORY_NAMES[member.name] for member in schema.TrackCategory}
+    for track_id, code in zip(track_ids, codes):
+        if int(code) not in known:
+            raise ScenarioReadError(parquet, f"track {track_id!r} has the unknown object category {int(code)}")
+    return np.array([AGENT_CATEGORIES.index(known[int(code)]) for code in codes], dtype=np.int64)
 
 
 def _flat(polylines: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -209,6 +271,7 @@ def _relation(pairs: list[tuple[int, int]]) -> np.ndarray:
 
 
 def _read_lanes(archive: Path, static_map: Any) -> dict[str, Any]:
+    interpolate = require("av2.geometry.interpolate", _PURPOSE)
     segments = static_map.vector_lane_segments
     lane_ids = sorted(int(lane_id) for lane_id in segments)
     row_of = {lane_id: row for row, lane_id in enumerate(lane_ids)}
@@ -216,9 +279,12 @@ def _read_lanes(archive: Path, static_map: Any) -> dict[str, Any]:
     relations: dict[str, list[tuple[int, int]]] = {"left": [], "right": [], "predecessor": [], "successor": []}
     for row, lane_id in enumerate(lane_ids):
         segment = segments[lane_id]
-        left = np.asarray(segment.left_lane_boundary.xyz, dtype=np.float64)[:, :2]
-        right = np.asarray(segment.right_lane_boundary.xyz, dtype=np.float64)[:, :2]
-        centerline = np.asarray(static_map.get_lane_segment_centerline(lane_id), dtype=np.float64)[:, :2]
+        left_xyz = np.asarray(segment.left_lane_boundary.xyz, dtype=np.float64)  # [L, 3]
+        right_xyz = np.asarray(segment.right_lane_boundary.xyz, dtype=np.float64)  # [R, 3]
+        centerline_xyz, _ = interpolate.compute_midpoint_line(
+            left_ln_boundary=left_xyz, right_ln_boundary=right_xyz, num_interp_pts=interpolate.NUM_CENTERLINE_INTERP_PTS
+        )  # [10, 3]
+        left, right, centerline = left_xyz[:, :2], right_xyz[:, :2], np.asarray(centerline_xyz, dtype=np.float64)[:, :2]
         for name, points in (("left boundary", left), ("right boundary", right), ("centerline", centerline)):
             if not np.all(np.isfinite(points)):
                 raise ScenarioReadError(archive, f"lane segment {lane_id} has a non-finite {name} coordinate")
@@ -261,14 +327,6 @@ def _load_map(archive: Path) -> Any:
         raise ScenarioReadError(archive, f"av2 cannot parse the map archive ({type(error).__name__}: {error})") from error
 
 
-def _load_scenario(parquet: Path) -> Any:
-    serialization = require("av2.datasets.motion_forecasting.scenario_serialization", _PURPOSE)
-    try:
-        return serialization.load_argoverse_scenario_parquet(parquet)
-    except (ValueError, KeyError, TypeError) as error:
-        raise ScenarioReadError(parquet, f"av2 cannot load the scenario ({type(error).__name__}: {error})") from error
-
-
 def read_av2_scenario(
     directory_or_parquet: str | Path,
     *,
@@ -291,22 +349,13 @@ def read_av2_scenario(
         gamdtp._optional.MissingExtraError: the ``av2`` extra is not installed.
     """
     parquet, archive = _scenario_files(Path(directory_or_parquet))
-    _check_parquet(parquet)
-    scenario = _load_scenario(parquet)
-    num_steps = num_historical_steps + num_future_steps
-    agents = _read_agents(parquet, scenario, split, num_historical_steps, num_steps)
+    agents = _read_agents(parquet, split, num_historical_steps, num_historical_steps + num_future_steps)
     lanes = _read_lanes(archive, _load_map(archive))
-    seconds = np.asarray(scenario.timestamps_ns, dtype=np.float64)[:num_steps] * 1e-9
-    timestamps = np.full(num_steps, np.nan)
-    timestamps[: len(seconds)] = seconds
     raw = RawScenario(
         dataset="av2",
         split=split,
-        scenario_id=str(scenario.scenario_id),
-        city=str(scenario.city_name),
         num_historical_steps=num_historical_steps,
         num_future_steps=num_future_steps,
-        timestamps=timestamps,
         source_files=(str(parquet), str(archive)),
         **agents,
         **lanes,
