@@ -59,7 +59,9 @@ def demo_lanes() -> list[SyntheticLane]:
         SyntheticLane(300, turn, turn_direction="LEFT", is_intersection=True, traffic_control=True, predecessors=[201])
     )
     lanes.append(SyntheticLane(400, _line((90.0, 8.0), (0.0, 8.0)), turn_direction="NONE"))
-    lanes.append(SyntheticLane(500, _line((1000.0, 1000.0), (1030.0, 1000.0)), turn_direction="RIGHT"))
+    lanes.append(
+        SyntheticLane(500, _line((1000.0, 1000.0), (1030.0, 1000.0)), turn_direction="RIGHT", bbox=(998.0, 998.0, 1032.0, 1002.0))
+    )
     return lanes
 
 

@@ -86,7 +86,7 @@ def test_official_map_values_lane_by_lane(official_dir: Path) -> None:
         assert argoverse_map.successors(lane.lane_id) == lane.successors
     np.testing.assert_array_equal(
         argoverse_map.halluc_bboxes,
-        [(*(lane.points.min(axis=0) - 1.9), *(lane.points.max(axis=0) + 1.9)) for lane in lanes],
+        [lane.bbox or (*(lane.points.min(axis=0) - 1.9), *(lane.points.max(axis=0) + 1.9)) for lane in lanes],
     )
     with pytest.raises(KeyError, match="lane 777"):
         argoverse_map.centerline(777)
@@ -100,11 +100,13 @@ def test_official_map_with_height_attribute(tmp_path: Path) -> None:
 
 def test_bbox_query_touching_counts_and_matches_naive_overlap(official_dir: Path) -> None:
     argoverse_map = load_argoverse_map(official_dir, "PIT")
-    far = demo_lanes()[-1]
-    xmax_far = float(far.points[:, 0].max() + 1.9)
-    # a square whose left edge touches lane 500's right edge
-    assert 500 in argoverse_map.lane_ids_in_xy_bbox(xmax_far + 5.0, 1000.0, 5.0).tolist()
-    assert 500 not in argoverse_map.lane_ids_in_xy_bbox(xmax_far + 5.0 + 1e-9, 1000.0, 5.0).tolist()
+    xmin, ymin, xmax, ymax = 998.0, 998.0, 1032.0, 1002.0  # lane 500's box (exact binary numbers)
+    for box in ((xmax, ymin, xmax + 5, ymax), (xmin - 5, ymin, xmin, ymax), (xmin, ymax, xmax, ymax + 5), (xmin, ymin - 5, xmax, ymin)):
+        assert argoverse_map.lane_ids_in_box(*box).tolist() == [500]  # touching one side counts
+    for box in ((xmax + 0.25, ymin, xmax + 5, ymax), (xmin - 5, ymin, xmin - 0.25, ymax), (xmin, ymax + 0.25, xmax, ymax + 5), (xmin, ymin - 5, xmax, ymin - 0.25)):
+        assert argoverse_map.lane_ids_in_box(*box).tolist() == []
+    assert argoverse_map.lane_ids_in_xy_bbox(xmax + 4.0, 1000.0, 4.0).tolist() == [500]
+    assert argoverse_map.lane_ids_in_xy_bbox(xmax + 4.25, 1000.0, 4.0).tolist() == []
     rng = np.random.default_rng(0)
     for x, y, half in zip(rng.uniform(-20, 120, 40), rng.uniform(-20, 30, 40), rng.uniform(0.0, 30.0, 40)):
         box = (x - half, y - half, x + half, y + half)
@@ -142,6 +144,7 @@ def test_relation_edges_restricted_to_the_given_lanes(official_dir: Path) -> Non
         ("bad_turn", "tag value that is not valid"),
         ("unknown_node", "refers to node 999"),
         ("missing_tag", "lacks the tag"),
+        ("one_waypoint", "lane 100 has 1 <nd> waypoint"),
         ("bbox_shape", r"shape \(3, 4\), expected \(9, 4\)"),
         ("table_extra_lane", "lane ids .* are not in pruned_argoverse_PIT"),
         ("table_not_json", "not a table-index"),
@@ -160,6 +163,8 @@ def test_broken_official_files_name_the_file(official_dir: Path, damage: str, ma
         xml_path.write_text(text.replace('v="LEFT"', 'v="SIDEWAYS"'))
     elif damage == "unknown_node":
         xml_path.write_text(text.replace('<nd ref="5" />', '<nd ref="999" />', 1))
+    elif damage == "one_waypoint":
+        xml_path.write_text(text.replace("".join(f'    <nd ref="{i}" />\n' for i in range(1, 10)), "", 1))
     elif damage == "missing_tag":
         xml_path.write_text(text.replace('<tag k="is_intersection" v="False" />', "", 1))
     elif damage == "bbox_shape":
@@ -237,6 +242,7 @@ def test_halluc_bboxes_match_the_official_construction_on_odd_lanes() -> None:
     ("arrays", "match"),
     [
         ({"lane_ids": [1], "offsets": [0, 3], "points": np.zeros((2, 2))}, "offsets"),
+        ({"lane_ids": [1, 2], "offsets": [0, 1, 3], "points": np.zeros((3, 2))}, ">= 2 points per lane"),
         ({"lane_ids": [1], "offsets": [0, 2], "points": [[0.0, np.nan], [1.0, 1.0]]}, "not all finite"),
         ({"lane_ids": [1, 1], "offsets": [0, 2, 4], "points": np.arange(8.0).reshape(4, 2)}, "lane id 1 appears more"),
         ({"lane_ids": [1], "offsets": [0, 2]}, "not a derived centerline archive"),

@@ -318,6 +318,15 @@ def _replace_field(text: str, line: int, column: int, value: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+def test_extra_columns_are_ignored(tmp_path: Path, map_dir: Path) -> None:
+    csv_path = write_demo(tmp_path)
+    reference = read_argoverse1_scenario(csv_path, map_dir)
+    lines = csv_path.read_text().splitlines()
+    csv_path.write_text("\n".join([lines[0] + ",EXTRA"] + [line + ",1" for line in lines[1:]]) + "\n")
+    scenario = read_argoverse1_scenario(csv_path, map_dir)
+    np.testing.assert_array_equal(scenario.agent_position, reference.agent_position)
+
+
 def test_object_type_changing_within_a_track(tmp_path: Path, map_dir: Path) -> None:
     csv_path = write_demo(tmp_path)
     lines = csv_path.read_text().splitlines()

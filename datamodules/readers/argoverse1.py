@@ -135,6 +135,7 @@ def read_argoverse1_scenario(
         )
     track_code, track_ids = pd.factorize(frame["TRACK_ID"], sort=False)
     step = np.searchsorted(timestamps, frame["TIMESTAMP"].to_numpy())  # [R]
+    _check_unique_rows(csv_path, frame, track_code * needed + step, len(track_ids) * needed)
     position = np.full((len(track_ids), num_steps, 2), np.nan)  # [K, T, 2]
     position[track_code, step] = frame[["X", "Y"]].to_numpy(dtype=np.float64)
     visible = np.zeros((len(track_ids), num_steps), dtype=bool)  # [K, T]
@@ -142,8 +143,7 @@ def read_argoverse1_scenario(
     object_type = _track_object_types(csv_path, frame, track_code, len(track_ids))  # [K]
 
     kept = visible[:, :num_historical_steps].any(axis=1)  # [K]
-    focal = np.flatnonzero(object_type == "AGENT")
-    if not kept[focal[0]]:
+    if not kept[np.flatnonzero(object_type == "AGENT")[0]]:
         raise ScenarioReadError(csv_path, "the AGENT track has no row at the observed steps")
     position, visible, object_type = position[kept], visible[kept], object_type[kept]
     agent_track_ids = [str(track_id) for track_id in np.asarray(track_ids)[kept]]
@@ -211,9 +211,10 @@ def derive_heading(position: np.ndarray, visible: np.ndarray, min_displacement: 
     ``nan`` where the step is invisible or no heading was ever reliable.
     """
     num_steps = visible.shape[1]
+    x, y = position[..., 0], position[..., 1]  # [N, T], [N, T]
     with np.errstate(invalid="ignore"):
-        distance = np.linalg.norm(position[:, :, None] - position[:, None, :], axis=-1)  # [N, T(t), T(a)]
-        far = distance >= min_displacement  # [N, T, T] (False where either step is invisible: nan)
+        squared = np.square(x[:, :, None] - x[:, None, :]) + np.square(y[:, :, None] - y[:, None, :])  # [N, T(t), T(a)]
+        far = squared >= min_displacement**2  # [N, T, T] (False where either step is invisible: nan)
     earlier = np.tril(np.ones((num_steps, num_steps), dtype=bool), k=-1)  # [T, T]: a < t
     anchor = np.where(far & earlier, np.arange(num_steps), -1).max(axis=2)  # [N, T]
     reliable = visible & (anchor >= 0)  # [N, T]
@@ -259,7 +260,11 @@ def _read_csv(csv_path: Path) -> pd.DataFrame:
     if not csv_path.is_file():
         raise ScenarioReadError(csv_path, "file not found")
     try:
-        frame = pd.read_csv(csv_path, dtype={"TRACK_ID": str, "OBJECT_TYPE": str, "CITY_NAME": str})
+        frame = pd.read_csv(
+            csv_path,
+            usecols=lambda column: column in COLUMNS,
+            dtype={"TRACK_ID": str, "OBJECT_TYPE": str, "CITY_NAME": str},
+        )
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as error:
         raise ScenarioReadError(csv_path, f"not a readable csv ({error})") from error
     missing = [column for column in COLUMNS if column not in frame.columns]
@@ -268,7 +273,9 @@ def _read_csv(csv_path: Path) -> pd.DataFrame:
     if frame.empty:
         raise ScenarioReadError(csv_path, "has a header but no rows")
     for column in ("TIMESTAMP", "X", "Y"):
-        values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=np.float64)
+        values = frame[column].to_numpy()
+        if values.dtype != np.float64:
+            values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=np.float64)
         bad = ~np.isfinite(values)
         if bad.any():
             raise ScenarioReadError(
@@ -283,15 +290,20 @@ def _read_csv(csv_path: Path) -> pd.DataFrame:
             raise ScenarioReadError(
                 csv_path, f"column {column} has {int(empty.sum())} empty value(s) (first at line {int(np.flatnonzero(empty)[0]) + 2})"
             )
-    duplicated = frame.duplicated(["TRACK_ID", "TIMESTAMP"], keep=False).to_numpy()
-    if duplicated.any():
-        first = frame.iloc[int(np.flatnonzero(duplicated)[0])]
+    return frame
+
+
+def _check_unique_rows(csv_path: Path, frame: pd.DataFrame, row_key: np.ndarray, num_keys: int) -> None:
+    """Raise if two rows share a (track, step) key, i.e. repeat a (TRACK_ID, TIMESTAMP) pair."""
+    counts = np.bincount(row_key, minlength=num_keys)  # [K * T]
+    if np.any(counts > 1):
+        repeated = counts[row_key] > 1  # [R]
+        first = frame.iloc[int(np.flatnonzero(repeated)[0])]
         raise ScenarioReadError(
             csv_path,
-            f"{int(duplicated.sum())} rows repeat a (TRACK_ID, TIMESTAMP) pair, e.g. track {first['TRACK_ID']} "
+            f"{int(repeated.sum())} rows repeat a (TRACK_ID, TIMESTAMP) pair, e.g. track {first['TRACK_ID']} "
             f"at {first['TIMESTAMP']!r}",
         )
-    return frame
 
 
 def _city(csv_path: Path, frame: pd.DataFrame) -> str:

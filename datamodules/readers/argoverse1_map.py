@@ -158,11 +158,11 @@ class ArgoverseMap:
             offsets.shape != (num_lanes + 1,)
             or offsets[0] != 0
             or offsets[-1] != len(points)
-            or np.any(np.diff(offsets) < 1)
+            or np.any(np.diff(offsets) < 2)
             or points.ndim != 2
             or points.shape[1] != 2
         ):
-            raise ScenarioReadError(npz_path, "offsets [L + 1] do not index points [P, 2] with >= 1 point per lane")
+            raise ScenarioReadError(npz_path, "offsets [L + 1] do not index points [P, 2] with >= 2 points per lane")
         if not np.all(np.isfinite(points)):
             raise ScenarioReadError(npz_path, "centerline points are not all finite")
         predecessor_offsets, predecessor_ids, successor_offsets, successor_ids = _endpoint_connectivity(
@@ -485,8 +485,8 @@ def _parse_way(xml_path: Path, lane_id: int, element: ElementTree.Element, nodes
     unknown_refs = [ref for ref in refs if ref not in nodes]
     if unknown_refs:
         raise ScenarioReadError(xml_path, f"{where} refers to node {unknown_refs[0]}, not defined before it")
-    if not refs:
-        raise ScenarioReadError(xml_path, f"{where} has no <nd> waypoints")
+    if len(refs) < 2:
+        raise ScenarioReadError(xml_path, f"{where} has {len(refs)} <nd> waypoint(s); a centerline needs 2 at least")
     required = ("has_traffic_control", "turn_direction", "is_intersection", "l_neighbor_id", "r_neighbor_id")
     absent = [key for key in required if key not in tags]
     if absent:
