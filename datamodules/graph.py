@@ -112,8 +112,14 @@ Batching
 :class:`ScenarioData` increments each edge store's ``edge_index`` by the number of source and
 target nodes already in the batch and increments nothing else: the layout has no node-level
 attribute that points at nodes (the focal / scored / AV agents are boolean masks). Strings become
-lists (``batch.scenario_id``), ``track_id`` a list of lists, ``origin`` ``[B, 2]`` and
-``timestamps`` ``[B, T]``.
+lists (``batch.scenario_id``), ``track_id`` a list of lists, integers (``case_id``,
+``num_historical_steps``, ``num_future_steps``) ``[B]`` tensors, ``origin`` ``[B, 2]`` and
+``timestamps`` ``[B, T]``; ``batch[node_type].batch`` / ``.ptr`` give each node's scenario.
+
+Caching
+-------
+:func:`graph_to_dict` / :func:`graph_from_dict` convert to and from a plain dict that loads with
+``torch.load(weights_only=True)``. :data:`LAYOUT_VERSION` changes whenever this layout does.
 """
 
 from __future__ import annotations
