@@ -144,6 +144,41 @@ def test_mamba_branch_is_causal_along_the_order() -> None:
     assert not torch.allclose(out[[3, 2]], reference[[3, 2]])
 
 
+@pytest.mark.parametrize("fusion", ["gate", "mamba"])
+def test_streaming_two_frames_equals_one_pass(fusion: str) -> None:
+    """Frames 0-2, then frame 3 alone (with the caches and the earlier inputs as sources), equal one pass."""
+    layer = _layer(fusion=fusion)
+    num_agents, num_steps = 3, 4
+    node = torch.arange(num_agents * num_steps).view(num_agents, num_steps)  # node = agent * T + t
+    step = node % num_steps
+    x = torch.randn(node.numel(), D, dtype=torch.float64)
+    # causal edges: every node receives from all nodes of earlier or the same step (no self-loop)
+    src, dst = torch.meshgrid(node.flatten(), node.flatten(), indexing="ij")
+    keep = (step.flatten()[src] <= step.flatten()[dst]) & (src != dst)
+    edge_index = torch.stack([src[keep], dst[keep]])  # [2, E]
+    edge_attr = torch.randn(edge_index.size(1), D, dtype=torch.float64)
+    full = layer(x, edge_index, node, edge_attr)
+
+    old = node[:, :3].flatten()  # frames 0-2 as one call; new = frame 3
+    in_old = step.flatten()[edge_index[1]] < 3
+    remap = torch.full((node.numel(),), -1).index_copy(0, old, torch.arange(old.numel()))
+    first, state = layer(
+        x[old], remap[edge_index[:, in_old]], remap[node[:, :3]], edge_attr[in_old], return_mamba_state=True
+    )
+    torch.testing.assert_close(first, full[old], rtol=1e-10, atol=1e-10)
+    new = node[:, 3]
+    sources = torch.cat([old, new])  # cached inputs of earlier frames, then the new nodes
+    source_position = torch.full((node.numel(),), -1).index_copy(0, sources, torch.arange(sources.numel()))
+    target_position = torch.full((node.numel(),), -1).index_copy(0, new, torch.arange(new.numel()))
+    into_new = ~in_old
+    frame_edges = torch.stack([source_position[edge_index[0, into_new]], target_position[edge_index[1, into_new]]])
+    second = layer(
+        x[new], frame_edges, torch.arange(num_agents).unsqueeze(-1), edge_attr[into_new], x_src=x[sources],
+        mamba_state=state,
+    )
+    torch.testing.assert_close(second, full[new], rtol=1e-10, atol=1e-10)
+
+
 def test_no_sequences_and_no_edges() -> None:
     layer = _layer(ffn=False)
     x = torch.randn(5, D, dtype=torch.float64)
@@ -191,8 +226,10 @@ def test_bad_arguments() -> None:
     layer = GAMLayer(D, num_heads=4, mamba_kwargs=MAMBA)
     x, edge_index = torch.randn(4, D), torch.tensor([[0], [1]])
     edge_attr = torch.randn(1, D)
-    with pytest.raises(ValueError, match="x_src"):
-        layer(x, edge_index, edge_attr=edge_attr, x_src=torch.randn(2, D))
+    with pytest.raises(ValueError, match="mamba_state"):
+        layer(x, edge_index, None, edge_attr, return_mamba_state=True)
+    with pytest.raises(ValueError, match="mamba_state"):
+        GAMLayer(D, 4, fusion="attention")(x, edge_index, torch.tensor([[0, 1]]), edge_attr, return_mamba_state=True)
     with pytest.raises(ValueError, match="more than once"):
         layer(x, edge_index, torch.tensor([[0, 1], [1, -1]]), edge_attr)
     with pytest.raises(ValueError, match="outside"):

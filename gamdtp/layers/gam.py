@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from gamdtp.layers.graph_attention import GraphAttention
-from gamdtp.layers.mamba2 import Mamba2
+from gamdtp.layers.mamba2 import Mamba2, Mamba2State
 from gamdtp.layers.mlp import FeedForward
 
 Fusion = Literal["gate", "attention", "mamba", "sum"]
@@ -104,6 +104,13 @@ class GAMLayer(nn.Module):
     length-1 sequences. Build it with :func:`sequences_from_ids` from a (sequence id, position) pair
     per node, or by index arithmetic when the layout is a grid.
 
+    Streaming (one frame at a time): ``return_mamba_state=True`` also returns the Mamba2 caches after
+    the last valid entry of every row of ``sequences``, and ``mamba_state`` continues each row from
+    such caches (rows of ``mamba_state`` match rows of ``sequences``; loose nodes always start from
+    zero). A non-bipartite layer may take ``x_src``: source nodes of the *same* kind as ``x``
+    (normalised by the same :math:`\mathrm{LN}`), for example the cached layer inputs of earlier
+    frames followed by ``x`` itself, so that the new nodes attend to them exactly as in a full pass.
+
     Args:
         hidden_dim: width :math:`D` of the node features and of the output.
         num_heads: attention heads.
@@ -113,7 +120,8 @@ class GAMLayer(nn.Module):
         fusion: one of ``"gate"``, ``"attention"``, ``"mamba"``, ``"sum"`` (see the table).
         ffn: append the pre-norm feed-forward block.
         bipartite: attention from separate source nodes ``x_src`` (with their own LayerNorm) to the
-            destinations ``x``; otherwise the nodes attend to each other.
+            destinations ``x``; otherwise the nodes attend to each other (or to ``x_src`` of the same
+            kind, see Streaming).
         src_dim: width of ``x_src`` in the bipartite case (default ``hidden_dim``).
         residual: ``"paper"`` or ``"single"`` (see above).
         mamba_kwargs: keyword arguments of :class:`~gamdtp.layers.Mamba2` (``d_state``, ``head_dim``, ...).
@@ -121,8 +129,9 @@ class GAMLayer(nn.Module):
     Shapes:
         - **input:** ``x`` ``[N_dst, D]``; ``edge_index`` ``[2, E]`` (row 0 source, row 1 destination
           index); ``sequences`` ``[S, L]`` int64 or ``None``; ``edge_attr`` ``[E, edge_dim]``;
-          ``x_src`` ``[N_src, src_dim]`` (bipartite only).
-        - **output:** ``[N_dst, D]``.
+          ``x_src`` ``[N_src, src_dim]``; ``mamba_state`` ``(conv [S, C, d_conv], ssm [S, H, P, N])``.
+        - **output:** ``[N_dst, D]``, and the Mamba2 caches of the ``S`` rows when
+          ``return_mamba_state``.
     """
 
     def __init__(
@@ -189,23 +198,31 @@ class GAMLayer(nn.Module):
         sequences: Tensor | None = None,
         edge_attr: Tensor | None = None,
         x_src: Tensor | None = None,
-    ) -> Tensor:
+        mamba_state: Mamba2State | None = None,
+        return_mamba_state: bool = False,
+    ) -> Tensor | tuple[Tensor, Mamba2State]:
         """Fuse graph attention and Mamba2 for the destination nodes ``x``; see the class docstring."""
-        if (x_src is not None) != self.bipartite:
-            raise ValueError(f"x_src must be given exactly when the layer is bipartite (bipartite={self.bipartite})")
+        if self.bipartite and x_src is None:
+            raise ValueError("a bipartite GAMLayer needs x_src")
+        if (mamba_state is not None or return_mamba_state) and (self.mamba is None or sequences is None):
+            raise ValueError("mamba_state / return_mamba_state need a Mamba branch and sequences")
         h = self.norm(x)  # [N, D] LN(P)
-        p_attention = p_mamba = None
+        p_attention = p_mamba = state = None
         if self.attention is not None:
             if edge_attr is not None and self.norm_edge is None:
                 raise ValueError("edge_attr given to a GAMLayer built with edge_dim=0")
-            source = h if x_src is None else self.norm_src(x_src)  # [N_src, D_src]
+            norm_src = self.norm_src if self.bipartite else self.norm
+            source = h if x_src is None else norm_src(x_src)  # [N_src, D_src]
             edges = None if edge_attr is None else self.norm_edge(edge_attr)  # [E, edge_dim] LN(E)
             p_attention = x + self.attention((source, h), edge_index, edges)  # [N, D] eq. 6
         if self.mamba is not None:
-            p_mamba = x + self._mamba_along(h, sequences)  # [N, D] eq. 5
+            mixed, state = self._mamba_along(h, sequences, mamba_state, return_mamba_state)  # [N, D]
+            p_mamba = x + mixed  # eq. 5
         out = self._fuse(x, p_attention, p_mamba)  # [N, D]
         if self.ffn is not None:
             out = out + self.ffn(self.norm_ffn(out))  # [N, D]
+        if return_mamba_state:
+            return out, state
         return out
 
     def _fuse(self, x: Tensor, p_attention: Tensor | None, p_mamba: Tensor | None) -> Tensor:
@@ -220,11 +237,14 @@ class GAMLayer(nn.Module):
             fused = g * p_attention + (1 - g) * p_mamba  # [N, D]
         return fused + x if self.residual == "paper" else fused  # eq. 8 keeps the second P
 
-    def _mamba_along(self, h: Tensor, sequences: Tensor | None) -> Tensor:
-        """Mamba2 over the given sequences of node features ``h [N, D]`` -> ``[N, D]``."""
+    def _mamba_along(
+        self, h: Tensor, sequences: Tensor | None, state: Mamba2State | None, return_state: bool
+    ) -> tuple[Tensor, Mamba2State | None]:
+        """Mamba2 over the given sequences of node features ``h [N, D]`` -> ``[N, D]`` (and the caches
+        of the sequence rows when ``return_state``)."""
         num_nodes = h.size(0)
         if sequences is None:
-            return self.mamba(h.unsqueeze(1)).squeeze(1)  # [N, D], every node a length-1 sequence
+            return self.mamba(h.unsqueeze(1)).squeeze(1), None  # [N, D], every node a length-1 sequence
         _check_sequences(sequences, num_nodes)
         valid = sequences >= 0  # [S, L]
         members = sequences[valid]  # [N_seq]
@@ -232,16 +252,19 @@ class GAMLayer(nn.Module):
         covered[members] = True
         singles = torch.nonzero(~covered).flatten()  # [N - N_seq]
         index, values = [], []
-        if members.numel():
-            y = self.mamba(h[sequences.clamp(min=0)], mask=valid)  # [S, L, D]
+        if members.numel() or return_state:
+            y = self.mamba(h[sequences.clamp(min=0)], mask=valid, initial_state=state, return_state=return_state)
+            if return_state:
+                y, state = y
             index.append(members)
             values.append(y[valid])  # [N_seq, D]
         if singles.numel():
             index.append(singles)
             values.append(self.mamba(h[singles].unsqueeze(1)).squeeze(1))  # [N - N_seq, D]
-        if not index:
-            return torch.zeros_like(h)
-        return torch.zeros_like(h).index_copy(0, torch.cat(index), torch.cat(values))  # [N, D]
+        out = torch.zeros_like(h)
+        if index:
+            out = out.index_copy(0, torch.cat(index), torch.cat(values))  # [N, D]
+        return out, state if return_state else None
 
 
 def _check_sequences(sequences: Tensor, num_nodes: int) -> None:
