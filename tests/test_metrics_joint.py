@@ -78,10 +78,19 @@ def _oracle(pred, target, valid, batch, exclude, heading, velocity, yaw, length,
                 speed = float(np.hypot(*velocity[i, last]))
                 misses.append(abs(lat) > 1.0 or abs(lon) > _lon_threshold(speed))
             collided = any(
-                valid[i, t] and valid[j, t]
-                and _official_collide(pred[i, k, t], yaw[i, k, t], (length[i], width[i]),
-                                      pred[j, k, t], yaw[j, k, t], (length[j], width[j]))
-                for ii, i in enumerate(agents) for j in agents[ii + 1:] for t in range(steps)
+                valid[i, t]
+                and valid[j, t]
+                and _official_collide(
+                    pred[i, k, t],
+                    yaw[i, k, t],
+                    (length[i], width[i]),
+                    pred[j, k, t],
+                    yaw[j, k, t],
+                    (length[j], width[j]),
+                )
+                for ii, i in enumerate(agents)
+                for j in agents[ii + 1 :]
+                for t in range(steps)
             )
             ade_k.append(np.mean(errors))
             fde_k.append(np.mean(finals))
@@ -112,7 +121,9 @@ def _collection() -> MetricCollection:
 
 def _random_scenes(generator: torch.Generator, num_scenes: int = 5, k: int = 6, f: int = 8) -> dict:
     sizes = torch.randint(1, 6, (num_scenes,), generator=generator)
-    batch = torch.repeat_interleave(torch.arange(num_scenes), sizes)[torch.randperm(int(sizes.sum()), generator=generator)]
+    batch = torch.repeat_interleave(torch.arange(num_scenes), sizes)[
+        torch.randperm(int(sizes.sum()), generator=generator)
+    ]
     n = batch.numel()
     start = 6.0 * torch.rand(n, 2, generator=generator, dtype=torch.float64)  # crowded: collisions happen
     velocity = 3.0 * torch.randn(n, f, 2, generator=generator, dtype=torch.float64)
@@ -150,9 +161,16 @@ def test_joint_metrics_equal_per_scene_loops() -> None:
     for scenes in parts:
         _update(metrics, scenes)
         for name, value in _oracle(
-            scenes["pred"].numpy(), scenes["target"].numpy(), scenes["valid_mask"].numpy(), scenes["batch"].numpy(),
-            scenes["exclude_mask"].numpy(), scenes["target_heading"].numpy(), scenes["target_velocity"].numpy(),
-            scenes["yaw"].numpy(), scenes["length"].numpy(), scenes["width"].numpy(),
+            scenes["pred"].numpy(),
+            scenes["target"].numpy(),
+            scenes["valid_mask"].numpy(),
+            scenes["batch"].numpy(),
+            scenes["exclude_mask"].numpy(),
+            scenes["target_heading"].numpy(),
+            scenes["target_velocity"].numpy(),
+            scenes["yaw"].numpy(),
+            scenes["length"].numpy(),
+            scenes["width"].numpy(),
         ).items():
             expected.setdefault(name, []).append(value)
     result = metrics.compute()
@@ -192,8 +210,15 @@ def test_collision_rate_counts_modes_and_excludes_the_ego() -> None:
     ccr.update(s["pred"], s["target"], batch=s["batch"], yaw=s["yaw"], length=s["length"], width=s["width"])
     assert ccr.compute().item() == pytest.approx(1 / 6)
     ego = CrossCollisionRate()
-    ego.update(s["pred"], s["target"], batch=s["batch"], yaw=s["yaw"], length=s["length"], width=s["width"],
-               exclude_mask=torch.tensor([False, True]))
+    ego.update(
+        s["pred"],
+        s["target"],
+        batch=s["batch"],
+        yaw=s["yaw"],
+        length=s["length"],
+        width=s["width"],
+        exclude_mask=torch.tensor([False, True]),
+    )
     assert ego.compute().item() == 0.0  # one counted agent left: nothing can collide, scene still counted
     assert int(ego.count) == 1
 
@@ -211,8 +236,14 @@ def test_collision_circles_match_the_official_helper() -> None:
         ours = pair_collisions(position[:, :, t : t + 1], yaw[:, :, t : t + 1], length, width, pairs)  # [P, K]
         for p, (i, j) in enumerate(pairs.T.tolist()):
             for m in range(k):
-                official = _official_collide(position[i, m, t].numpy(), float(yaw[i, m, t]), sizes[i],
-                                             position[j, m, t].numpy(), float(yaw[j, m, t]), sizes[j])
+                official = _official_collide(
+                    position[i, m, t].numpy(),
+                    float(yaw[i, m, t]),
+                    sizes[i],
+                    position[j, m, t].numpy(),
+                    float(yaw[j, m, t]),
+                    sizes[j],
+                )
                 assert bool(ours[p, m]) == official, (i, j, m, t)
 
 
@@ -258,8 +289,13 @@ def _one_car(offset: tuple[float, float], speed: float, heading: float = math.pi
 def test_miss_rule_in_ground_truth_yaw_frame(offset, speed, missed) -> None:
     car = _one_car(offset, speed)
     mr = MinJointMR()
-    mr.update(car["pred"], car["target"], batch=car["batch"], target_heading=car["target_heading"],
-              target_velocity=car["target_velocity"])
+    mr.update(
+        car["pred"],
+        car["target"],
+        batch=car["batch"],
+        target_heading=car["target_heading"],
+        target_velocity=car["target_velocity"],
+    )
     assert mr.compute().item() == float(missed)
 
 
@@ -319,14 +355,26 @@ def test_bad_joint_inputs_are_named() -> None:
     with pytest.raises(ValueError, match="batch"):
         MinJointADE().update(s["pred"], s["target"], batch=torch.zeros(3, dtype=torch.long))
     with pytest.raises(ValueError, match="yaw"):
-        CrossCollisionRate().update(s["pred"], s["target"], batch=s["batch"], yaw=s["yaw"][:, :, :1],
-                                    length=s["length"], width=s["width"])
+        CrossCollisionRate().update(
+            s["pred"], s["target"], batch=s["batch"], yaw=s["yaw"][:, :, :1], length=s["length"], width=s["width"]
+        )
     with pytest.raises(ValueError, match="finite length"):
-        CrossCollisionRate().update(s["pred"], s["target"], batch=s["batch"], yaw=s["yaw"],
-                                    length=torch.tensor([4.5, float("nan")]), width=s["width"])
+        CrossCollisionRate().update(
+            s["pred"],
+            s["target"],
+            batch=s["batch"],
+            yaw=s["yaw"],
+            length=torch.tensor([4.5, float("nan")]),
+            width=s["width"],
+        )
     with pytest.raises(ValueError, match="target_heading"):
-        MinJointMR().update(s["pred"], s["target"], batch=s["batch"], target_heading=torch.zeros(2),
-                            target_velocity=torch.zeros(2, 4, 2))
+        MinJointMR().update(
+            s["pred"],
+            s["target"],
+            batch=s["batch"],
+            target_heading=torch.zeros(2),
+            target_velocity=torch.zeros(2, 4, 2),
+        )
 
 
 def test_complete_scenes_equal_av2_world_metrics() -> None:

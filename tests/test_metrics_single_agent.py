@@ -152,8 +152,9 @@ def test_compute_groups_false_keeps_equal_looking_metrics_apart() -> None:
     # after the first batch (no misses) MR2 and MR5 have equal states; the second batch separates them
     pred1, target = _fan([1.0])
     pred2, _ = _fan([3.0])
-    collection = MetricCollection({"MR2": MissRate(miss_threshold=2.0), "MR5": MissRate(miss_threshold=5.0)},
-                                  compute_groups=False)
+    collection = MetricCollection(
+        {"MR2": MissRate(miss_threshold=2.0), "MR5": MissRate(miss_threshold=5.0)}, compute_groups=False
+    )
     collection.update(pred1, target)
     collection.update(pred2, target)
     result = collection.compute()

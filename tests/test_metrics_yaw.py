@@ -26,8 +26,9 @@ def test_smoothed_yaw_is_the_tangent_of_a_circular_arc() -> None:
 
 def test_diff_yaw_is_the_direction_of_each_step() -> None:
     points = torch.tensor([[1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
-    assert torch.allclose(trajectory_yaw(points, mode="diff", start_position=torch.zeros(2)),
-                          torch.tensor([0.0, math.pi / 2, math.pi]))
+    assert torch.allclose(
+        trajectory_yaw(points, mode="diff", start_position=torch.zeros(2)), torch.tensor([0.0, math.pi / 2, math.pi])
+    )
     assert torch.allclose(trajectory_yaw(points, mode="diff"), torch.tensor([math.pi / 2, math.pi / 2, math.pi]))
 
 

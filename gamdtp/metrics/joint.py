@@ -204,7 +204,9 @@ def _scene_mode_collisions(s: _Scenes, yaw: Tensor, length: Tensor, width: Tenso
     """Per scene and mode, whether any pair of counted agents collides at a step both are valid: [S, K']."""
     n = s.keep.numel()
     if yaw.shape != (n, s.num_modes, s.pred.size(2)):
-        raise ValueError(f"yaw must be [{n}, {s.num_modes}, {s.pred.size(2)}] (predicted yaw per mode), got {tuple(yaw.shape)}")
+        raise ValueError(
+            f"yaw must be [{n}, {s.num_modes}, {s.pred.size(2)}] (predicted yaw per mode), got {tuple(yaw.shape)}"
+        )
     if length.shape != (n,) or width.shape != (n,):
         raise ValueError(f"length and width must be [{n}], got {tuple(length.shape)} and {tuple(width.shape)}")
     length, width = s.select(length).double(), s.select(width).double()  # [N] each
@@ -236,7 +238,8 @@ class MinJointMR(JointMetric):
         target_velocity: Tensor,
         exclude_mask: Tensor | None = None,
     ) -> None:
-        """Shapes as :class:`MinJointADE`, plus ground-truth ``target_heading`` [N, F] and ``target_velocity`` [N, F, 2]."""
+        """Shapes as :class:`MinJointADE`, plus the ground-truth yaw ``target_heading`` [N, F] and
+        velocity ``target_velocity`` [N, F, 2]."""
         s = self._scenes(pred, target, prob, valid_mask, batch, exclude_mask)
         self._add(_scene_miss_fraction(s, target_heading, target_velocity, self.lateral_threshold).min(-1).values)
 
