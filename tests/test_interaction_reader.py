@@ -153,6 +153,7 @@ def _edit_csv(path: Path, edit) -> Path:  # noqa: ANN001
         (lambda f: f.loc.__setitem__((3, "x"), ""), "non-finite x/y for track 1 at frame 4"),
         (lambda f: f.loc.__setitem__((3, "y"), "nan"), "non-finite x/y"),
         (lambda f: f.loc.__setitem__((4, "frame_id"), "4"), "duplicate rows for track 1 at frame 4"),
+        (lambda f: f.loc.__setitem__((4, ["frame_id", "track_id"]), ["4", "1.0"]), "duplicate rows for track 1.0 at frame 4"),
         (lambda f: f.loc.__setitem__((0, "frame_id"), "41"), "frame_id 41 outside 1..40"),
         (lambda f: f.loc.__setitem__((0, "case_id"), "1.5"), "non-integer value '1.5'"),
         (lambda f: f.loc.__setitem__((0, "track_id"), "A7"), "column track_id has a non-integer"),

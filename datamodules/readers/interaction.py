@@ -84,7 +84,7 @@ import math
 import os
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -236,21 +236,23 @@ def lane_fields(lanelet_map: LaneletMap) -> dict[str, np.ndarray]:
 
 @dataclass
 class _Rows:
-    """The rows of one case as arrays (one entry per row)."""
+    """Rows of a case file or recording as arrays (one entry per row)."""
 
-    track_ids: list[str]  # raw ids as written
-    agent_ids: np.ndarray  # int64
-    step: np.ndarray  # int64 frame_id - 1
-    timestamp: np.ndarray  # float64 seconds
-    agent_type: np.ndarray  # int64 index into AGENT_TYPES
+    track_ids: np.ndarray  # [R] object: raw ids as written
+    agent_ids: np.ndarray  # [R] int64
+    step: np.ndarray  # [R] int64: frame_id - 1 (recordings: the absolute frame until a window is cut)
+    timestamp: np.ndarray  # [R] float64 seconds
+    agent_type: np.ndarray  # [R] int64 index into AGENT_TYPES
     xy: np.ndarray  # [R, 2]
     velocity: np.ndarray  # [R, 2]
-    psi: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
-    to_predict: np.ndarray | None = None  # int64 0/1
-    interesting: np.ndarray | None = None
-    extras: dict[str, object] = field(default_factory=dict)
+    psi: np.ndarray  # [R]
+    length: np.ndarray  # [R]
+    width: np.ndarray  # [R]
+    to_predict: np.ndarray | None = None  # [R] int64 0/1
+    interesting: np.ndarray | None = None  # [R] int64 0/1
+
+    def take(self, index: np.ndarray | slice) -> _Rows:
+        return _Rows(**{name: None if value is None else value[index] for name, value in vars(self).items()})
 
 
 def _agent_types(path: Path, values: pd.Series) -> np.ndarray:
@@ -260,22 +262,32 @@ def _agent_types(path: Path, values: pd.Series) -> np.ndarray:
     return values.map(_AGENT_TYPE).to_numpy(dtype=np.int64)
 
 
-def _rows_from_frame(path: Path, frame: pd.DataFrame, num_steps: int) -> _Rows:
-    """Validate a case table (v1.2 columns; track ids already integers or renumbered)."""
+def _first_duplicate(keys: Sequence[np.ndarray]) -> int:
+    """The first row whose ``keys`` repeat an earlier row's, or -1."""
+    duplicated = pd.DataFrame({str(i): key for i, key in enumerate(keys)}).duplicated().to_numpy()
+    return int(np.flatnonzero(duplicated)[0]) if np.any(duplicated) else -1
+
+
+def _rows_from_frame(path: Path, frame: pd.DataFrame, integer_ids: bool = True) -> _Rows:
+    """Validate and convert a whole table with the v1.2 columns (``case_id`` optional)."""
+    where = (lambda i: f" (case {frame['case_id'].iloc[i]})") if "case_id" in frame.columns else (lambda i: "")
+    if frame["track_id"].isna().any():
+        row = int(np.flatnonzero(frame["track_id"].isna().to_numpy())[0])
+        raise ScenarioReadError(path, f"empty track_id (row {row + 2})")
+    frames = _integers(path, frame["frame_id"], "frame_id")
+    track_ids = frame["track_id"].astype(str).to_numpy(dtype=object)
     xy = np.stack([_floats(frame["x"]), _floats(frame["y"])], axis=-1)  # [R, 2]
     bad = ~np.all(np.isfinite(xy), axis=-1)
     if np.any(bad):
-        row = frame.iloc[int(np.flatnonzero(bad)[0])]
-        raise ScenarioReadError(
-            path, f"non-finite x/y for track {row['track_id']} at frame {row['frame_id']} (case {row['case_id']})"
-        )
-    frames = _integers(path, frame["frame_id"], "frame_id")
-    outside = (frames < 1) | (frames > num_steps)
-    if np.any(outside):
-        raise ScenarioReadError(path, f"frame_id {frames[outside][0]} outside 1..{num_steps} (case {frame['case_id'].iloc[0]})")
+        row = int(np.flatnonzero(bad)[0])
+        raise ScenarioReadError(path, f"non-finite x/y for track {track_ids[row]} at frame {frames[row]}{where(row)}")
+    keys = [frame["case_id"].to_numpy()] if "case_id" in frame.columns else []
+    row = _first_duplicate([*keys, track_ids, frames])
+    if row >= 0:
+        raise ScenarioReadError(path, f"duplicate rows for track {track_ids[row]} at frame {frames[row]}{where(row)}")
     rows = _Rows(
-        track_ids=frame["track_id"].astype(str).tolist(),
-        agent_ids=_integers(path, frame["track_id"], "track_id"),
+        track_ids=track_ids,
+        agent_ids=_integers(path, frame["track_id"], "track_id") if integer_ids else np.zeros(len(frame), np.int64),
         step=frames - 1,
         timestamp=_floats(frame["timestamp_ms"]) / 1000.0,
         agent_type=_agent_types(path, frame["agent_type"]),
@@ -314,6 +326,7 @@ def _build_scenario(
     num_future_steps: int,
     source_files: tuple[str, ...],
 ) -> RawScenario:
+    """One scenario from the rows of one case or window (``lanes`` are copied)."""
     t = num_historical_steps + num_future_steps
     unique_ids, first_row, inverse = np.unique(rows.agent_ids, return_index=True, return_inverse=True)
     observed = np.zeros(len(unique_ids), dtype=bool)
@@ -333,7 +346,7 @@ def _build_scenario(
         raise ScenarioReadError(
             path, f"duplicate rows for track {rows.track_ids[row]} at frame {rows.step[row] + 1} (case {case_id})"
         )
-    # tracks that are not observed can still hold duplicates; they are dropped, so they cannot mislead
+    # (the files are checked for duplicates as written; this catches ids that differ only in spelling, 1 / 1.0)
     types = _per_track_constant(path, case_id, "agent_type", rows.agent_type, first_row, inverse)[keep]
     position = np.full((n, t, 2), np.nan)
     velocity = np.full((n, t, 2), np.nan)
@@ -345,9 +358,7 @@ def _build_scenario(
     visible[a, s] = True
     is_car = types[a] == _CAR
     speed_known = np.any(rows.velocity[use] != 0.0, axis=-1) & np.all(np.isfinite(rows.velocity[use]), axis=-1)
-    from_velocity = np.where(
-        speed_known, np.arctan2(rows.velocity[use][:, 1], rows.velocity[use][:, 0]), np.nan
-    )
+    from_velocity = np.where(speed_known, np.arctan2(rows.velocity[use][:, 1], rows.velocity[use][:, 0]), np.nan)
     heading[a, s] = np.where(is_car, rows.psi[use], from_velocity)
     timestamps = np.full(t, np.nan)
     timestamps[rows.step] = rows.timestamp
@@ -390,8 +401,8 @@ def _build_scenario(
         agent_scored=scored,
         case_id=case_id,
         source_files=source_files,
-        extras={"frame_ids": np.arange(1, t + 1, dtype=np.int64), **rows.extras},
-        **lanes,
+        extras={"frame_ids": np.arange(1, t + 1, dtype=np.int64)},
+        **{name: value.copy() for name, value in lanes.items()},
     )
     scenario.validate()
     return scenario
@@ -418,13 +429,21 @@ def read_interaction_cases(
     frame = _read_csv(path, CASE_COLUMNS, "case")
     lanes = _lane_fields_cached(load_lanelet2_map(osm))
     cases = _integers(path, frame["case_id"], "case_id")
-    groups = {int(case): index for case, index in pd.Series(np.arange(len(cases))).groupby(cases).groups.items()}
-    wanted = sorted(groups) if case_ids is None else [int(case) for case in case_ids]
+    all_rows = _rows_from_frame(path, frame)
+    num_steps = num_historical_steps + num_future_steps
+    outside = (all_rows.step < 0) | (all_rows.step >= num_steps)
+    if np.any(outside):
+        row = int(np.flatnonzero(outside)[0])
+        raise ScenarioReadError(path, f"frame_id {all_rows.step[row] + 1} outside 1..{num_steps} (case {cases[row]})")
+    order = np.argsort(cases, kind="stable")
+    present, starts = np.unique(cases[order], return_index=True)
+    bounds = {int(case): (start, end) for case, start, end in zip(present, starts, [*starts[1:], len(order)])}
+    wanted = present.tolist() if case_ids is None else [int(case) for case in case_ids]
     scenarios = []
     for case_id in wanted:
-        if case_id not in groups:
+        if case_id not in bounds:
             raise ScenarioReadError(path, f"case {case_id} is not in the file")
-        rows = _rows_from_frame(path, frame.iloc[np.asarray(groups[case_id])], num_historical_steps + num_future_steps)
+        rows = all_rows.take(order[bounds[case_id][0] : bounds[case_id][1]])
         try:
             scenarios.append(
                 _build_scenario(
@@ -434,7 +453,7 @@ def read_interaction_cases(
                     scenario_id=f"{location}_{case_id}",
                     location=location,
                     split=split,
-                    lanes={name: value.copy() for name, value in lanes.items()},
+                    lanes=lanes,
                     num_historical_steps=num_historical_steps,
                     num_future_steps=num_future_steps,
                     source_files=(str(path), str(osm)),
@@ -460,40 +479,41 @@ def read_recording(vehicle_csv: str | os.PathLike[str], pedestrian_csv: str | os
     """The rows of a raw recording (vehicles, and pedestrians when the file exists) in one table.
 
     ``pedestrian_csv`` defaults to the sibling ``pedestrian_tracks_<n>.csv``; a missing default
-    file means "no pedestrians", a missing explicit one is an error. Columns: the v1.0 vehicle
-    columns plus ``source`` (0 vehicle, 1 pedestrian) and ``file`` (the file of each row).
+    file means "no pedestrians", a missing explicit one is an error. Each file is validated (errors
+    name it). Columns: the v1.0 vehicle columns plus ``source`` (0 vehicle, 1 pedestrian) and
+    ``file``; rows sorted by frame (stable).
     """
     vehicle_path = Path(vehicle_csv)
-    vehicles = _read_csv(vehicle_path, VEHICLE_TRACK_COLUMNS, "vehicle track")
-    vehicles = vehicles.assign(source=0, file=str(vehicle_path))
-    tables = [vehicles]
+    tables = [_read_csv(vehicle_path, VEHICLE_TRACK_COLUMNS, "vehicle track").assign(source=0, file=str(vehicle_path))]
     pedestrian_path = Path(pedestrian_csv) if pedestrian_csv is not None else pedestrian_file_of(vehicle_path)
     if pedestrian_csv is not None or pedestrian_path.is_file():
         pedestrians = _read_csv(pedestrian_path, PEDESTRIAN_TRACK_COLUMNS, "pedestrian track")
-        pedestrians = pedestrians.assign(psi_rad=np.nan, length=np.nan, width=np.nan, source=1, file=str(pedestrian_path))
-        tables.append(pedestrians)
-    for table in tables:
-        _check_track_file(Path(table["file"].iloc[0]) if len(table) else vehicle_path, table)
+        tables.append(pedestrians.assign(psi_rad=np.nan, length=np.nan, width=np.nan, source=1, file=str(pedestrian_path)))
+    for table, path in zip(tables, (vehicle_path, pedestrian_path)):
+        _rows_from_frame(path, table, integer_ids=False)
     recording = pd.concat(tables, ignore_index=True)
-    recording["frame_id"] = recording["frame_id"].astype(np.int64)
-    return recording
+    recording["frame_id"] = _integers(vehicle_path, recording["frame_id"], "frame_id")
+    return recording.iloc[np.argsort(recording["frame_id"].to_numpy(), kind="stable")].reset_index(drop=True)
 
 
-def _check_track_file(path: Path, table: pd.DataFrame) -> None:
-    """Errors naming the track file: bad frames, non-finite x/y, unknown types, duplicate rows."""
-    table["frame_id"] = _integers(path, table["frame_id"], "frame_id")
-    _agent_types(path, table["agent_type"])
-    if table["track_id"].isna().any():
-        raise ScenarioReadError(path, f"empty track_id (row {int(np.flatnonzero(table['track_id'].isna())[0]) + 2})")
-    xy = np.stack([_floats(table["x"]), _floats(table["y"])], axis=-1)
-    bad = ~np.all(np.isfinite(xy), axis=-1)
-    if np.any(bad):
-        row = table.iloc[int(np.flatnonzero(bad)[0])]
-        raise ScenarioReadError(path, f"non-finite x/y for track {row['track_id']} at frame {row['frame_id']}")
-    duplicated = table.duplicated(["track_id", "frame_id"]).to_numpy()
-    if np.any(duplicated):
-        row = table.iloc[int(np.flatnonzero(duplicated)[0])]
-        raise ScenarioReadError(path, f"duplicate rows for track {row['track_id']} at frame {row['frame_id']}")
+def _recording_rows(recording: pd.DataFrame) -> tuple[_Rows, np.ndarray]:
+    """Rows of a (frame-sorted) recording with ``agent_ids`` = a track code, and each code's rank.
+
+    The rank orders tracks: vehicles before pedestrians, then by the number in the id, then the id.
+    """
+    rows = _rows_from_frame(Path(recording["file"].iloc[0]), recording, integer_ids=False)
+    rows.step = rows.step + 1  # absolute frames
+    codes, uniques = pd.factorize(pd.MultiIndex.from_arrays([recording["source"].to_numpy(), rows.track_ids]))
+    rows.agent_ids = codes.astype(np.int64)
+
+    def key(track: tuple[int, str]) -> tuple[int, float, str]:
+        number = pd.to_numeric(track[1].lstrip("P"), errors="coerce")
+        return track[0], float(number) if np.isfinite(number) else math.inf, track[1]
+
+    ranked = sorted(range(len(uniques)), key=lambda code: key(uniques[code]))
+    rank = np.empty(len(uniques), dtype=np.int64)
+    rank[ranked] = np.arange(len(uniques))
+    return rows, rank
 
 
 def recording_window_starts(first_frame: int, last_frame: int, window_frames: int, stride: int) -> list[int]:
@@ -536,81 +556,43 @@ def cut_recording(
     recording = read_recording(vehicle_path, pedestrian_csv)
     window = num_historical_steps + num_future_steps
     frames = recording["frame_id"].to_numpy()
-    candidates = recording_window_starts(int(frames.min()), int(frames.max()), window, stride) if len(frames) else []
+    candidates = recording_window_starts(int(frames[0]), int(frames[-1]), window, stride) if len(frames) else []
     index_of = {start: index for index, start in enumerate(candidates)}
     wanted = candidates if start_frames is None else [int(start) for start in start_frames]
-    files = tuple(sorted(set(recording["file"]))) + (str(osm),)
-    order = np.argsort(frames, kind="stable")
-    sorted_frames = frames[order]
+    files = (*sorted(set(recording["file"])), str(osm))
+    all_rows, rank = _recording_rows(recording) if len(frames) else (None, None)
     scenarios: list[RawScenario] = []
     skipped: list[tuple[int, str]] = []
     for start in wanted:
         if start not in index_of:
             raise ValueError(f"{vehicle_path}: {start} is not a window start (stride {stride}, first {candidates[:1]})")
-        lo, hi = np.searchsorted(sorted_frames, [start, start + window - 1], side="left")[0], np.searchsorted(
-            sorted_frames, start + window - 1, side="right"
-        )
-        table = recording.iloc[order[lo:hi]]
+        lo, hi = np.searchsorted(frames, [start, start + window])
+        rows = all_rows.take(slice(lo, hi))
+        codes, first = np.unique(rows.agent_ids, return_index=True)
+        renumber = np.empty(len(codes), dtype=np.int64)
+        renumber[np.lexsort((rank[codes], rows.step[first]))] = np.arange(1, len(codes) + 1)
+        rows.agent_ids = renumber[np.searchsorted(codes, rows.agent_ids)]
+        rows.step = rows.step - start
+        rows.timestamp = (rows.step + 1) * 0.1
         try:
-            scenarios.append(
-                _window_scenario(
-                    vehicle_path, table, start, index_of[start] + 1, stride, location, split, lanes,
-                    num_historical_steps, num_future_steps, files,
-                )  # fmt: skip
+            scenario = _build_scenario(
+                vehicle_path,
+                rows,
+                case_id=index_of[start] + 1,
+                scenario_id=f"{location}_f{start}",
+                location=location,
+                split=split,
+                lanes=lanes,
+                num_historical_steps=num_historical_steps,
+                num_future_steps=num_future_steps,
+                source_files=files,
             )
         except ScenarioSkipped as skip:
             skipped.append((start, skip.reason))
+            continue
+        scenario.extras.update({"start_frame": start, "stride": stride, "recording": vehicle_path.stem})
+        scenarios.append(scenario)
     return RecordingWindows(scenarios=scenarios, skipped=skipped, start_frames=candidates)
-
-
-def _window_scenario(
-    path: Path,
-    table: pd.DataFrame,
-    start: int,
-    case_id: int,
-    stride: int,
-    location: str,
-    split: str,
-    lanes: dict[str, np.ndarray],
-    num_historical_steps: int,
-    num_future_steps: int,
-    files: tuple[str, ...],
-) -> RawScenario:
-    """Renumber one window like a v1.2 case and build it."""
-    raw_ids = table["track_id"].astype(str)
-    key = pd.DataFrame({"first": table["frame_id"], "source": table["source"], "raw": raw_ids})
-    key["number"] = pd.to_numeric(raw_ids.str.lstrip("P"), errors="coerce")
-    tracks = key.groupby(["source", "raw"], sort=False).agg(first=("first", "min"), number=("number", "first"))
-    tracks = tracks.reset_index().sort_values(["first", "source", "number", "raw"], kind="stable")
-    new_id = {(s, r): i + 1 for i, (s, r) in enumerate(zip(tracks["source"], tracks["raw"]))}
-    frame_in_window = table["frame_id"].to_numpy() - start + 1
-    case = pd.DataFrame(
-        {
-            "case_id": case_id,
-            "track_id": [str(new_id[(s, r)]) for s, r in zip(table["source"], raw_ids)],
-            "frame_id": frame_in_window,
-            "timestamp_ms": frame_in_window * 100,
-            "agent_type": table["agent_type"].to_numpy(),
-            **{column: table[column].to_numpy() for column in ("x", "y", "vx", "vy", "psi_rad", "length", "width")},
-        }
-    )
-    rows = _rows_from_frame(path, case, num_historical_steps + num_future_steps)
-    scenario = _build_scenario(
-        path,
-        rows,
-        case_id=case_id,
-        scenario_id=f"{location}_f{start}",
-        location=location,
-        split=split,
-        lanes={name: value.copy() for name, value in lanes.items()},
-        num_historical_steps=num_historical_steps,
-        num_future_steps=num_future_steps,
-        source_files=files,
-    )
-    raw_of_new = {str(i): r for (_, r), i in new_id.items()}
-    scenario.agent_track_ids = [raw_of_new[track] for track in scenario.agent_track_ids]
-    scenario.extras.update({"start_frame": start, "stride": stride, "recording": path.stem})
-    return scenario
 
 
 def split_windows_in_time(
