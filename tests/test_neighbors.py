@@ -139,3 +139,37 @@ def test_bad_inputs() -> None:
 
 def test_backend_detection_is_cached() -> None:
     assert pyg_radius_available() is pyg_radius_available()
+
+
+def _fake_pyg_radius(
+    x: Tensor,
+    y: Tensor,
+    r: float,
+    batch_x: Tensor,
+    batch_y: Tensor,
+    max_num_neighbors: int = 32,
+    batch_size: int | None = None,
+) -> Tensor:
+    """Stands in for pyg-lib's radius: ``[y_index, x_index]``, inclusive boundary, shuffled order."""
+    same = batch_y[:, None] == batch_x[None, :]
+    close = torch.cdist(y.double(), x.double()) <= r
+    assert max_num_neighbors >= int((same & close).sum(dim=1).max()), "the wrapper must not let PyG truncate"
+    y_index, x_index = torch.nonzero(same & close, as_tuple=True)
+    perm = torch.randperm(y_index.numel())
+    return torch.stack([y_index[perm], x_index[perm]])
+
+
+@pytest.mark.parametrize("max_num_neighbors", [None, 2])
+def test_pyg_backend_gives_the_same_edges(monkeypatch: pytest.MonkeyPatch, max_num_neighbors: int | None) -> None:
+    import torch_geometric.nn
+
+    from gamdtp.layers import neighbors
+
+    x, batch_x = _random_batch([6, 0, 9, 4], lattice=True)
+    y, batch_y = _random_batch([5, 7, 0, 3], lattice=True)
+    expected = radius(x, y, 1.0, batch_x, batch_y, max_num_neighbors)
+    expected_graph = radius_graph(x, 1.0, batch_x, max_num_neighbors=max_num_neighbors)
+    monkeypatch.setattr(neighbors, "pyg_radius_available", lambda: True)
+    monkeypatch.setattr(torch_geometric.nn, "radius", _fake_pyg_radius)
+    assert torch.equal(radius(x, y, 1.0, batch_x, batch_y, max_num_neighbors), expected)
+    assert torch.equal(radius_graph(x, 1.0, batch_x, max_num_neighbors=max_num_neighbors), expected_graph)
