@@ -199,7 +199,9 @@ def _check_inputs(
     pair_block_size: int,
 ) -> tuple[Tensor, Tensor]:
     if x.dim() != 2 or y.dim() != 2 or x.size(1) != y.size(1):
-        raise ValueError(f"x and y must be [N, F] and [M, F] with the same F, got {list(x.shape)} and {list(y.shape)}")
+        raise ValueError(
+            f"x and y must be [N, F] and [M, F] with the same F, got {list(x.shape)} and {list(y.shape)}"
+        )
     if max_num_neighbors is not None and max_num_neighbors < 0:
         raise ValueError(f"max_num_neighbors / k must be non-negative, got {max_num_neighbors}")
     if pair_block_size < 1:
@@ -216,7 +218,9 @@ def _check_inputs(
     return batches[0], batches[1]
 
 
-def _block_candidates(candidates_per_target: Tensor, first_source: Tensor, pair_block_size: int) -> list[tuple[Tensor, Tensor]]:
+def _block_candidates(
+    candidates_per_target: Tensor, first_source: Tensor, pair_block_size: int
+) -> list[tuple[Tensor, Tensor]]:
     """All (source, target) pairs of the same graph, in sorted positions, in blocks of whole targets.
 
     ``candidates_per_target`` ``[M]`` is the number of sources in each target's graph and
