@@ -1,7 +1,11 @@
 """A pure-Python reader of lanelet2 ``.osm`` maps (the INTERACTION maps), with no lanelet2 dependency.
 
 What it reproduces of lanelet2 (checked against the official ``lanelet2`` package on all 18
-INTERACTION maps by ``tests/test_lanelet2_osm.py`` when that package is installed):
+INTERACTION maps by ``tests/test_lanelet2_osm.py`` when that package is installed). Measured with
+lanelet2 1.2.3: node coordinates agree to 1.2e-10 m; successors, predecessors, left and right
+neighbours agree for all 1034 lanelets; centerlines as described in :func:`lanelet2_centerline`.
+The csv positions of the INTERACTION samples are in the same frame: 98.8-100 % of the car positions
+of each training case lie inside a lanelet.
 
 Coordinates
     Nodes carry ``lat``/``lon`` only (the INTERACTION maps have no ``local_x``/``local_y`` tags).
@@ -21,7 +25,7 @@ Lanelets
     the signed distance to the closest segment). An inverted bound is stored reversed, with its
     ``*_inverted`` flag set. A ``centerline`` member is used as a custom centerline; otherwise the
     centerline is computed with the algorithm of lanelet2's ``LaneletData::centerline``
-    (:func:`lanelet2_centerline`).
+    (:func:`lanelet2_centerline`, which also says where it can differ).
 
 Routing relations, as lanelet2's ``RoutingGraph(map, traffic_rules.create(Germany, Vehicle))``
     * A lanelet is *passable* in its own direction when (in this order) a ``participant...`` tag
@@ -45,7 +49,8 @@ Routing relations, as lanelet2's ``RoutingGraph(map, traffic_rules.create(German
     * Relations are reported for each lanelet in its own direction, as HPNet queries them
       (``following``/``previous``/``left``/``right`` of the lanelet as stored in the map); targets
       that are inverted lanelets map onto their own row. Non-passable lanelets (walkways,
-      crosswalks, ...) stay in the map with no relations.
+      crosswalks, ...) stay in the map with no relations. Where a lanelet has several lane-change
+      neighbours on one side (lanelet2's ``left()`` returns one of them), all are kept.
 
 Bad input raises :class:`~datamodules.errors.ScenarioReadError` naming the file: a missing file,
 malformed xml, a node without a numeric ``lat``/``lon``, a way or lanelet that refers to a missing
@@ -225,6 +230,14 @@ def lanelet2_centerline(
     the midpoint of the two last points closes the line if it was not reached. Candidates of equal
     distance are tried in point order. ``*_ids`` are node ids (to detect a closed start); by default
     points are compared by coordinates.
+
+    One deliberate difference: when a candidate's midpoint lies exactly on the entry/exit line
+    (always so for the last rung), lanelet2's side test sees only float rounding noise, so its
+    choice there depends on the last bits of its own projection. Here such a point counts as *not*
+    beyond the line (the exact-arithmetic answer, to a relative tolerance of 1e-9). Given lanelet2's
+    own coordinates this function reproduces all 1034 centerlines of the 18 INTERACTION maps; from
+    this module's projection (which differs by ~1e-10 m) 1008 are identical and the other 26 differ
+    by at most 0.31 m (Hausdorff), by one point more or fewer near an end.
     """
     if len(left) == 0 or len(right) == 0:
         return np.zeros((0, 2))
