@@ -1,0 +1,77 @@
+"""The GAMDTP backbone: N_rep x [Agent GAM -> Historical Prediction GAM -> Mode GAM] + Mamba block.
+
+Each GAM layer (eq. 5-8) fuses graph attention over one edge family with a Mamba2 branch that runs
+along that family's axis:
+
+============================  ===========================================  ==========================================
+module                        attention edges (same stage's query poses)    Mamba order
+============================  ===========================================  ==========================================
+Agent GAM                     (n', t, k) -> (n, t, k), n' != n, within      agents of one (scene, t, k), nearest to the
+                              ``agent_radius``                              focal agent (or the scene centre) first
+Historical Prediction GAM     (n, t', k) -> (n, t, k), 0 < t - t' <= W      steps of one (n, k), ascending (causal)
+Mode GAM                      (n, t, k') -> (n, t, k), k' != k              modes 0..K-1 of one (n, t)
+============================  ===========================================  ==========================================
+
+After the ``N_rep`` repetitions the :class:`~gamdtp.modules.mamba_block.MambaBlock` runs along the
+time axis (causal), so every query depends only on states at or before its own step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from torch import Tensor, nn
+
+from gamdtp.layers.gam import GAMLayer
+from gamdtp.modules.mamba_block import MambaBlock
+
+
+@dataclass
+class Relation:
+    """One edge family of the backbone: edges ``[2, E]``, their embeddings ``[E, D]``, a Mamba order."""
+
+    edge_index: Tensor
+    edge_attr: Tensor
+    sequences: Tensor
+
+
+@dataclass
+class BackboneGraphs:
+    agent: Relation
+    historical: Relation
+    mode: Relation
+
+
+class GAMBackbone(nn.Module):
+    """Factorised GAM attention over the prediction queries ``[Q, D] -> [Q, D]``."""
+
+    def __init__(
+        self,
+        hidden_dim: int,
+        num_heads: int,
+        num_rep: int,
+        fusion: str,
+        dropout: float,
+        num_mamba_layers: int,
+        mamba_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+
+        def layers() -> nn.ModuleList:
+            return nn.ModuleList(
+                GAMLayer(hidden_dim, num_heads, edge_dim=hidden_dim, dropout=dropout, fusion=fusion, mamba_kwargs=mamba_kwargs)
+                for _ in range(num_rep)
+            )
+
+        self.agent_layers = layers()
+        self.historical_layers = layers()
+        self.mode_layers = layers()
+        self.mamba_block = MambaBlock(hidden_dim, num_mamba_layers, mamba_kwargs)
+
+    def forward(self, x: Tensor, graphs: BackboneGraphs) -> Tensor:
+        """``x [Q, D]`` query embeddings -> ``[Q, D]``."""
+        for agent, historical, mode in zip(self.agent_layers, self.historical_layers, self.mode_layers):
+            for layer, rel in ((agent, graphs.agent), (historical, graphs.historical), (mode, graphs.mode)):
+                x = layer(x, rel.edge_index, sequences=rel.sequences, edge_attr=rel.edge_attr)  # [Q, D]
+        return self.mamba_block(x, graphs.historical.sequences)  # [Q, D]

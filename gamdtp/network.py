@@ -1,0 +1,315 @@
+"""The GAMDTP network (an ``nn.Module``): encoders, proposal stage, refinement stage, heads.
+
+Pipeline for one batch of :class:`datamodules.graph.ScenarioData` (layout in ``LAYOUT.md``):
+
+1. one prediction query per (agent ``n``, historical step ``t`` where it is visible, mode ``k``):
+   predictions are made at every historical step, as in HPNet (only ``t = H - 1`` is submitted);
+2. agent-state embeddings (eq. 3) and lane embeddings (eq. 4, :class:`MapEncoder`);
+3. proposal stage (:class:`PredictionStage`) from learned mode tokens at the agents' poses;
+4. refinement stage (same class, own weights) from the detached proposals in their anchor frame;
+   it predicts offsets in that anchor frame;
+5. mode logits from the refinement embeddings and, with ``use_score``, the quality score
+   (:class:`QualityScore`) from the proposal embeddings.
+
+Query-centric: the network never sees an absolute coordinate or heading (only speeds, sizes, types
+and relative poses), so translating and rotating a scene moves and turns its predictions with it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch_geometric.data import Batch, HeteroData
+
+from datamodules.scenario import AGENT_TYPES
+from gamdtp.modules.edges import (
+    QueryLayout,
+    agent_sequences,
+    distance_rank,
+    mode_sequences,
+    temporal_pair_edges,
+    temporal_sequences,
+)
+from gamdtp.modules.embeddings import AgentEncoder, agent_motion_features, frame_heading
+from gamdtp.modules.geometry import rotate, to_global, to_local, wrap_angle
+from gamdtp.modules.heads import ProbabilityHead, ProposalEmbedding, anchor_frame
+from gamdtp.modules.map_encoder import MapEncoder
+from gamdtp.modules.quality import QualityScore
+from gamdtp.modules.stage import PredictionStage, QueryPoses, StageContext
+from gamdtp.prediction import Predictions
+
+FUSIONS = ("gate", "attention", "mamba", "sum")
+
+
+@dataclass
+class GAMDTPConfig:
+    """Hyper-parameters of :class:`GAMDTP` (defaults: the paper's / HPNet's Argoverse 1 values).
+
+    Attributes:
+        num_historical_steps: ``H`` observed steps; num_future_steps: ``F`` predicted steps.
+        hidden_dim: ``D``; num_heads: attention heads; num_modes: ``K``.
+        num_rep: ``N_rep`` repetitions of Agent -> Historical Prediction -> Mode GAM per stage.
+        fusion: GAM fusion, ``"gate"`` (eq. 7-8), ``"attention"`` (GAT only), ``"mamba"``, ``"sum"``.
+        use_score: build the quality-score head (Table 3's "Score").
+        num_mamba_layers: depth of the Mamba block after the GAM modules (Table 3: 1, 3 or 5; 0 = none).
+        dropout: dropout of the attention coefficients.
+        lane_radius: lanes within this distance (m) of a query are its map context.
+        agent_radius: agents within this distance (m) at the same step and mode interact.
+        history_window: a query reads its agent's states ``t - history_window .. t``.
+        prediction_window: the Historical Prediction GAM reads the queries of ``t - window .. t - 1``.
+        lane_hops: predecessor/successor hops of the lane-lane graph.
+        max_num_neighbors: optional cap of neighbours per query in the radius searches.
+        mamba_kwargs: forwarded to every Mamba2 layer (``d_state``, ``head_dim``, ``expand``, ...).
+    """
+
+    num_historical_steps: int = 20
+    num_future_steps: int = 30
+    hidden_dim: int = 128
+    num_heads: int = 8
+    num_modes: int = 6
+    num_rep: int = 2
+    fusion: str = "gate"
+    use_score: bool = True
+    num_mamba_layers: int = 1
+    dropout: float = 0.1
+    lane_radius: float = 50.0
+    agent_radius: float = 50.0
+    history_window: int = 20
+    prediction_window: int = 20
+    lane_hops: int = 4
+    max_num_neighbors: int | None = None
+    mamba_kwargs: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.fusion not in FUSIONS:
+            raise ValueError(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
+        if self.hidden_dim % self.num_heads:
+            raise ValueError(f"hidden_dim={self.hidden_dim} is not divisible by num_heads={self.num_heads}")
+        for name in ("num_historical_steps", "num_future_steps", "num_modes", "num_rep"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.num_mamba_layers < 0:
+            raise ValueError(f"num_mamba_layers must be >= 0, got {self.num_mamba_layers}")
+
+
+@dataclass
+class GAMDTPOutput:
+    """What :meth:`GAMDTP.forward` returns. ``N`` agents, ``H`` steps, ``K`` modes, ``F`` future steps.
+
+    Trajectories are in the **origin frame**, the frame of ``agent.position`` and ``agent.target``
+    (world coordinates minus the scene origin, not rotated). Entries of pairs without a query
+    (``valid_mask`` false) are zeros.
+    """
+
+    proposal: Tensor  # [N, H, K, F, 2]
+    refinement: Tensor  # [N, H, K, F, 2]
+    logits: Tensor  # [N, H, K] mode logits (use softmax over K)
+    score: Tensor | None  # [N, H, K] predicted quality score, None without the score head
+    valid_mask: Tensor  # [N, H] bool: the agent is visible at t, so (n, t) has queries
+    frame_position: Tensor  # [N, H, 2] the agent's position at t (frame of the predictions at t)
+    frame_heading: Tensor  # [N, H] the agent's heading at t
+
+    def trajectories(self, keep_proposal_below: float | None = None) -> Tensor:
+        """The output trajectories ``[N, H, K, F, 2]``: the refinement, or, given a threshold, the
+        proposal wherever the predicted quality score is below it (see :mod:`gamdtp.modules.quality`)."""
+        if keep_proposal_below is None or self.score is None:
+            return self.refinement
+        keep = (self.score < keep_proposal_below)[..., None, None]  # [N, H, K, 1, 1]
+        return torch.where(keep, self.proposal, self.refinement)
+
+    def to_predictions(
+        self,
+        data: HeteroData,
+        agent_mask: Tensor | None = None,
+        keep_proposal_below: float | None = None,
+        with_yaw: bool = False,
+    ) -> Predictions:
+        """The last-step predictions in **world coordinates** (relative + ``data.origin``).
+
+        ``agent_mask [N]`` selects the agents (default: scored agents visible at the current step).
+        Probabilities are the softmax of the logits, in float64. ``with_yaw`` adds the heading of
+        each predicted displacement (the first from the last observed position).
+        """
+        agent = data["agent"]
+        last = self.valid_mask.size(1) - 1
+        if agent_mask is None:
+            agent_mask = agent.scored_mask & self.valid_mask[:, last]
+        rows = agent_mask.nonzero().flatten()  # [A]
+        batch = _agent_batch(data)[rows]  # [A]
+        origin = data.origin.view(-1, 2).to(torch.float64)  # [B, 2]
+        local = self.trajectories(keep_proposal_below)[rows, last].detach().to(torch.float64)  # [A, K, F, 2]
+        world = local + origin[batch].view(-1, 1, 1, 2)  # [A, K, F, 2]
+        yaw = _yaw(local, agent.position[rows, last].to(torch.float64)) if with_yaw else None
+        return Predictions(
+            dataset=_first(data.dataset),
+            scenario_ids=_as_list(data.scenario_id),
+            case_ids=[int(c) for c in _as_list(data.case_id)],
+            track_ids=[_flat(agent.track_id)[i] for i in rows.tolist()],
+            batch=batch,
+            trajectories=world,
+            probabilities=torch.softmax(self.logits[rows, last].detach().to(torch.float64), dim=-1),
+            focal_mask=agent.focal_mask[rows],
+            ego_mask=agent.av_mask[rows],
+            yaw=yaw,
+        )
+
+
+class GAMDTP(nn.Module):
+    """The GAMDTP network; see the module docstring. Build with a config or its fields as kwargs."""
+
+    def __init__(self, config: GAMDTPConfig | None = None, **kwargs: Any) -> None:
+        super().__init__()
+        if config is not None and kwargs:
+            raise TypeError("pass either a GAMDTPConfig or keyword arguments, not both")
+        self.config = config if config is not None else GAMDTPConfig(**kwargs)
+        c = self.config
+        self.agent_encoder = AgentEncoder(c.hidden_dim, len(AGENT_TYPES))
+        self.map_encoder = MapEncoder(c.hidden_dim, c.num_heads, c.dropout, c.lane_hops)
+        self.mode_tokens = nn.Embedding(c.num_modes, c.hidden_dim)
+        nn.init.normal_(self.mode_tokens.weight, std=0.02)
+        stage = dict(
+            hidden_dim=c.hidden_dim, num_heads=c.num_heads, num_future_steps=c.num_future_steps, num_rep=c.num_rep,
+            fusion=c.fusion, dropout=c.dropout, num_mamba_layers=c.num_mamba_layers, lane_radius=c.lane_radius,
+            agent_radius=c.agent_radius, max_num_neighbors=c.max_num_neighbors, mamba_kwargs=c.mamba_kwargs,
+        )
+        self.proposal = PredictionStage(**stage)
+        self.refinement = PredictionStage(**stage)
+        self.proposal_embedding = ProposalEmbedding(c.num_future_steps, c.hidden_dim)
+        self.probability_head = ProbabilityHead(c.hidden_dim)
+        self.quality_score = QualityScore(c.hidden_dim, c.mamba_kwargs) if c.use_score else None
+
+    def hparams_dict(self) -> dict[str, Any]:
+        """The config as a plain dict (for logging and checkpoints)."""
+        return asdict(self.config)
+
+    def forward(self, data: HeteroData) -> GAMDTPOutput:
+        ctx = self.encode(data)
+        layout = ctx.layout
+        frame_position = layout.expand(ctx.state_position)  # [Q, 2]
+        frame_heading = layout.expand(ctx.state_heading)  # [Q]
+        queries = self.mode_tokens.weight.repeat(layout.num_pairs, 1)  # [Q, D]
+        proposal_embedding, proposal = self.proposal(
+            queries, QueryPoses(frame_position, frame_heading, shared_over_modes=True), ctx
+        )  # [Q, D], [Q, F, 2]
+        refinement_embedding, refinement = self._refine(proposal.detach(), frame_position, frame_heading, ctx)
+        score = None
+        if self.quality_score is not None:
+            score = self.quality_score(proposal_embedding.detach(), ctx.temporal_sequences)  # [Q]
+        dense = partial(_to_dense, layout=layout)
+        return GAMDTPOutput(
+            proposal=dense(to_global(proposal, frame_position, frame_heading)),
+            refinement=dense(to_global(refinement, frame_position, frame_heading)),
+            logits=dense(self.probability_head(refinement_embedding)),
+            score=None if score is None else dense(score),
+            valid_mask=layout.pair_index >= 0,
+            frame_position=_pairs_to_dense(ctx.state_position, layout),
+            frame_heading=_pairs_to_dense(ctx.state_heading, layout),
+        )
+
+    def _refine(self, proposal: Tensor, frame_position: Tensor, frame_heading: Tensor, ctx: StageContext) -> tuple[Tensor, Tensor]:
+        """Refinement in the anchor frame; returns embeddings ``[Q, D]`` and trajectories ``[Q, F, 2]``
+        in the query (agent) frame, = proposal + offset."""
+        anchor_position, anchor_heading = anchor_frame(proposal)  # [Q, 2], [Q] in the agent frame
+        in_anchor = to_local(proposal, anchor_position, anchor_heading)  # [Q, F, 2]
+        poses = QueryPoses(
+            frame_position + rotate(anchor_position, frame_heading),
+            wrap_angle(frame_heading + anchor_heading),
+            shared_over_modes=False,
+        )
+        embedding, offset = self.refinement(self.proposal_embedding(in_anchor), poses, ctx)  # [Q, D], [Q, F, 2]
+        return embedding, to_global(in_anchor + offset, anchor_position, anchor_heading)
+
+    def encode(self, data: HeteroData) -> StageContext:
+        """Queries, agent-state and lane embeddings, and the stage-independent graphs and orders."""
+        c, agent = self.config, data["agent"]
+        h = c.num_historical_steps
+        if agent.position.size(1) < h:
+            raise ValueError(f"the model expects {h} historical steps, the data has only {agent.position.size(1)} steps")
+        scene = _agent_batch(data)
+        layout = QueryLayout.from_visibility(agent.visible_mask[:, :h], scene, c.num_modes, _num_scenes(data))
+        n, t = layout.agent, layout.step
+        position, velocity = agent.position[n, t], agent.velocity[n, t]  # [P, 2], [P, 2]
+        velocity_known = _mask(agent, "velocity_mask")[n, t]  # [P]
+        heading = frame_heading(agent.heading[n, t], _mask(agent, "heading_mask")[n, t], velocity, velocity_known)  # [P]
+        motion = agent_motion_features(
+            velocity, heading, velocity_known, agent.length[n], agent.width[n], agent.size_mask[n]
+        )  # [P, 6]
+        lane = data["lane"]
+        lane_keep = lane.visible_mask if "visible_mask" in lane else torch.ones(lane.num_nodes, dtype=torch.bool)
+        lane_scene = lane.batch if "batch" in lane else torch.zeros(lane.num_nodes, dtype=torch.long)
+        return StageContext(
+            layout=layout,
+            state_embedding=self.agent_encoder(motion, agent.type[n]),
+            state_position=position,
+            state_heading=heading,
+            state_time=data.timestamps.view(layout.num_scenes, -1)[layout.scene, t],
+            lane_embedding=self.map_encoder(data)[lane_keep],
+            lane_position=lane.position[lane_keep],
+            lane_heading=lane.heading[lane_keep],
+            lane_scene=lane_scene[lane_keep],
+            history_edges=temporal_pair_edges(layout, 0, c.history_window),
+            historical_edges=temporal_pair_edges(layout, 1, c.prediction_window),
+            temporal_sequences=temporal_sequences(layout),
+            agent_sequences=agent_sequences(layout, distance_rank(layout, position, agent.focal_mask[n])),
+            mode_sequences=mode_sequences(layout),
+        )
+
+
+def _num_scenes(data: HeteroData) -> int:
+    return int(data.num_graphs) if isinstance(data, Batch) else 1
+
+
+def _mask(agent: Any, name: str) -> Tensor:
+    """An optional ``[N, T]`` mask of the agent store (``visible_mask`` where it is absent)."""
+    return agent[name] if name in agent else agent.visible_mask
+
+
+def _agent_batch(data: HeteroData) -> Tensor:
+    agent = data["agent"]
+    if "batch" in agent:
+        return agent.batch
+    return torch.zeros(agent.num_nodes, dtype=torch.long, device=agent.position.device)
+
+
+def _to_dense(values: Tensor, layout: QueryLayout) -> Tensor:
+    """Query values ``[Q, ...]`` -> ``[N, H, K, ...]`` (zeros where there is no query)."""
+    per_pair = values.view(layout.num_pairs, layout.num_modes, *values.shape[1:])  # [P, K, ...]
+    out = values.new_zeros(layout.pair_index.size(0), layout.num_steps, *per_pair.shape[1:])  # [N, H, K, ...]
+    out[layout.agent, layout.step] = per_pair
+    return out
+
+
+def _pairs_to_dense(values: Tensor, layout: QueryLayout) -> Tensor:
+    """Pair values ``[P, ...]`` -> ``[N, H, ...]`` (zeros where there is no pair)."""
+    out = values.new_zeros(layout.pair_index.size(0), layout.num_steps, *values.shape[1:])  # [N, H, ...]
+    out[layout.agent, layout.step] = values
+    return out
+
+
+def _yaw(trajectories: Tensor, last_position: Tensor) -> Tensor:
+    """Heading of each displacement of ``trajectories [A, K, F, 2]``, the first from ``last_position [A, 2]``."""
+    start = last_position.view(-1, 1, 1, 2).expand(-1, trajectories.size(1), 1, 2)  # [A, K, 1, 2]
+    step = torch.diff(torch.cat([start, trajectories], dim=2), dim=2)  # [A, K, F, 2]
+    return torch.atan2(step[..., 1], step[..., 0])  # [A, K, F]
+
+
+def _as_list(value: Any) -> list[Any]:
+    if isinstance(value, Tensor):
+        return value.flatten().tolist()
+    return list(value) if isinstance(value, (list, tuple)) else [value]
+
+
+def _first(value: Any) -> Any:
+    return _as_list(value)[0]
+
+
+def _flat(values: Any) -> list[Any]:
+    """A batched list attribute is a list of per-scenario lists; flatten it."""
+    values = list(values)
+    if values and isinstance(values[0], (list, tuple)):
+        return [v for sub in values for v in sub]
+    return values

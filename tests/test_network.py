@@ -1,0 +1,218 @@
+"""Tests of the assembled GAMDTP network (gamdtp/network.py) on small generated scenes.
+
+Scenes are generated as :class:`RawScenario` records in world coordinates and go through the real
+``build_graph`` and ``TargetBuilder``, so the network is exercised on the exact data layout.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch_geometric.data import Batch
+
+from datamodules.graph import build_graph
+from datamodules.scenario import RawScenario
+from datamodules.transforms import TargetBuilder
+from gamdtp.losses import GAMDTPLoss
+from gamdtp.network import GAMDTP, GAMDTPConfig, GAMDTPOutput
+
+H, F, K = 6, 4, 3
+TINY = dict(
+    num_historical_steps=H, num_future_steps=F, hidden_dim=16, num_heads=2, num_modes=K, num_rep=1,
+    history_window=3, prediction_window=3, dropout=0.0, lane_radius=30.0, agent_radius=30.0,
+    mamba_kwargs=dict(d_state=8, head_dim=8, chunk_size=8),
+)
+
+
+def make_raw(seed: int, num_agents: int = 5, num_lanes: int = 4, focal: bool = True) -> RawScenario:
+    """A random scene: agents on smooth arcs with visibility gaps, straight lanes with boundaries."""
+    rng = np.random.default_rng(seed)
+    t = H + F
+    start = rng.normal(0, 8, (num_agents, 2)) + np.array([2500.0, -700.0])
+    speed = rng.uniform(1, 6, num_agents)
+    yaw = rng.uniform(-math.pi, math.pi, num_agents)[:, None] + rng.normal(0, 0.08, num_agents)[:, None] * np.arange(t)
+    velocity = np.stack([np.cos(yaw), np.sin(yaw)], -1) * speed[:, None, None]  # [N, T, 2]
+    position = start[:, None] + np.cumsum(velocity * 0.1, axis=1)
+    visible = rng.random((num_agents, t)) > 0.15
+    visible[:, H - 1] = True
+    visible[-1, : H - 2] = False  # an agent that appears late
+    nan2 = np.where(visible[..., None], 0.0, np.nan)
+    lane_start = rng.normal(0, 10, (num_lanes, 2)) + np.array([2500.0, -700.0])
+    lane_dir = rng.uniform(-math.pi, math.pi, num_lanes)
+    unit = np.stack([np.cos(lane_dir), np.sin(lane_dir)], -1)
+    normal = np.stack([-unit[:, 1], unit[:, 0]], -1)
+    steps = np.linspace(0, 20, 5)
+    center = lane_start[:, None] + steps[None, :, None] * unit[:, None]  # [M, 5, 2]
+    polylines = [c + side * 1.8 * n for c, n in zip(center, normal) for side in (1, -1)]
+    ring = np.arange(num_lanes)
+    relation = np.stack([ring, (ring + 1) % num_lanes])
+    return RawScenario(
+        dataset="av2", split="train", scenario_id=f"scene{seed}", city="synthetic",
+        num_historical_steps=H, num_future_steps=F, timestamps=np.arange(t) * 0.1 + 3.0,
+        agent_track_ids=[f"track{i}" for i in range(num_agents)], agent_ids=np.arange(num_agents, dtype=np.int64),
+        agent_position=position + nan2, agent_heading=np.where(visible, yaw, np.nan), agent_velocity=velocity + nan2,
+        agent_visible=visible, agent_type=rng.integers(0, 4, num_agents), agent_category=np.full(num_agents, 2),
+        agent_length=np.full(num_agents, 4.5), agent_width=np.full(num_agents, 2.0),
+        focal_index=0 if focal else -1, av_index=1, agent_scored=np.ones(num_agents, dtype=bool),
+        lane_ids=np.arange(num_lanes, dtype=np.int64) + 100,
+        lane_centerline_offsets=np.arange(num_lanes + 1, dtype=np.int64) * 5, lane_centerline_points=center.reshape(-1, 2),
+        lane_type=rng.integers(-1, 3, num_lanes), lane_is_intersection=rng.integers(-1, 2, num_lanes),
+        lane_turn_direction=rng.integers(-1, 3, num_lanes), lane_traffic_control=rng.integers(-1, 2, num_lanes),
+        polyline_offsets=np.arange(2 * num_lanes + 1, dtype=np.int64) * 5, polyline_points=np.concatenate(polylines),
+        polyline_lane=np.repeat(ring, 2), polyline_side=np.tile([0, 2], num_lanes),
+        lane_left=relation[:, :1], lane_right=relation[::-1, :1], lane_predecessor=relation, lane_successor=relation[::-1],
+    )
+
+
+def transform_raw(raw: RawScenario, angle: float, shift: np.ndarray) -> RawScenario:
+    """The same scene rotated by ``angle`` about the world origin and shifted by ``shift``."""
+    c, s = math.cos(angle), math.sin(angle)
+    rot = np.array([[c, -s], [s, c]])
+
+    def move(points: np.ndarray) -> np.ndarray:
+        return points @ rot.T + shift
+
+    moved = RawScenario(**{**raw.__dict__})
+    moved.agent_position = move(raw.agent_position)
+    moved.agent_velocity = raw.agent_velocity @ rot.T
+    moved.agent_heading = raw.agent_heading + angle
+    moved.lane_centerline_points = move(raw.lane_centerline_points)
+    moved.polyline_points = move(raw.polyline_points)
+    return moved
+
+
+def graph(raw: RawScenario):
+    return TargetBuilder(2)(build_graph(raw))
+
+
+def tiny_model(**overrides) -> GAMDTP:
+    torch.manual_seed(0)
+    return GAMDTP(GAMDTPConfig(**{**TINY, **overrides})).eval()
+
+
+def test_output_shapes_and_masks() -> None:
+    raws = [make_raw(0), make_raw(1, num_agents=3, focal=False)]
+    batch = Batch.from_data_list([graph(r) for r in raws])
+    out = tiny_model()(batch)
+    n = batch["agent"].num_nodes
+    assert isinstance(out, GAMDTPOutput)
+    assert out.proposal.shape == out.refinement.shape == (n, H, K, F, 2)
+    assert out.logits.shape == out.score.shape == (n, H, K)
+    assert torch.equal(out.valid_mask, batch["agent"].visible_mask[:, :H])
+    invalid = ~out.valid_mask
+    assert invalid.any()
+    for tensor in (out.proposal, out.refinement, out.logits, out.score):
+        assert torch.all(tensor[invalid] == 0) and torch.isfinite(tensor).all()
+    assert torch.allclose(out.frame_position[out.valid_mask], batch["agent"].position[:, :H][out.valid_mask])
+
+
+def test_rotating_and_translating_the_scene_moves_the_predictions() -> None:
+    model = tiny_model()
+    raw = make_raw(3)
+    angle, shift = 2.1, np.array([-321.5, 77.25])
+    pred = model(graph(raw)).to_predictions(graph(raw))
+    moved = transform_raw(raw, angle, shift)
+    out_moved = model(graph(moved))
+    pred_moved = out_moved.to_predictions(graph(moved))
+    c, s = math.cos(angle), math.sin(angle)
+    rot = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    expected = pred.trajectories @ rot.T + torch.from_numpy(shift)
+    assert torch.allclose(pred_moved.trajectories, expected, atol=2e-4), (pred_moved.trajectories - expected).abs().max()
+    assert torch.allclose(pred_moved.probabilities, pred.probabilities, atol=1e-5)
+    # the proposal too, and the (scene-frame) outputs rotate about the new origin
+    out = model(graph(raw))
+    rot32 = rot.float()
+    assert torch.allclose(out_moved.proposal, out.proposal @ rot32.T, atol=2e-4)
+    assert torch.allclose(out_moved.score, out.score, atol=1e-4)
+
+
+def test_batched_equals_per_scene() -> None:
+    model = tiny_model()
+    graphs = [graph(make_raw(4)), graph(make_raw(5, num_agents=4, focal=False))]
+    together = model(Batch.from_data_list(graphs))
+    start = 0
+    for g in graphs:
+        alone = model(Batch.from_data_list([g]))
+        rows = slice(start, start + g["agent"].num_nodes)
+        assert torch.allclose(together.refinement[rows], alone.refinement, atol=1e-5)
+        assert torch.allclose(together.score[rows], alone.score, atol=1e-5)
+        start += g["agent"].num_nodes
+
+
+def test_predictions_at_a_step_ignore_later_steps() -> None:
+    """Causality along time (what streaming inference needs): changing every state after step t0
+    leaves all predictions made at steps <= t0 unchanged."""
+    model = tiny_model()
+    raw = make_raw(6)
+    changed = RawScenario(**{**raw.__dict__})
+    t0 = 2
+    changed.agent_position = raw.agent_position.copy()
+    changed.agent_position[:, t0 + 1 : H - 1] += np.random.default_rng(0).normal(0, 2, (raw.num_agents, H - t0 - 2, 2))
+    changed.agent_velocity = raw.agent_velocity * 1.5
+    changed.agent_velocity[:, : t0 + 1] = raw.agent_velocity[:, : t0 + 1]
+    out, out_changed = model(graph(raw)), model(graph(changed))
+    # both graphs share the origin (the focal agent at the current step is untouched)
+    assert torch.allclose(out_changed.refinement[:, : t0 + 1], out.refinement[:, : t0 + 1], atol=1e-5)
+    assert torch.allclose(out_changed.score[:, : t0 + 1], out.score[:, : t0 + 1], atol=1e-5)
+    assert not torch.allclose(out_changed.refinement[:, t0 + 1 :], out.refinement[:, t0 + 1 :], atol=1e-3)
+
+
+def test_to_predictions_world_coordinates_and_selection() -> None:
+    raws = [make_raw(7), make_raw(8, num_agents=3)]
+    batch = Batch.from_data_list([graph(r) for r in raws])
+    out = tiny_model()(batch)
+    pred = out.to_predictions(batch, with_yaw=True)
+    agent = batch["agent"]
+    rows = (agent.scored_mask & agent.visible_mask[:, H - 1]).nonzero().flatten()
+    assert pred.track_ids == [sum(agent.track_id, [])[i] for i in rows.tolist()]
+    assert pred.scenario_ids == ["scene7", "scene8"]
+    origin = batch.origin[agent.batch[rows]].view(-1, 1, 1, 2)
+    assert torch.allclose(pred.trajectories, out.refinement[rows, H - 1].double() + origin)
+    assert pred.trajectories.dtype == torch.float64 and not pred.trajectories.requires_grad
+    assert torch.allclose(pred.probabilities.sum(-1), torch.ones(len(rows), dtype=torch.float64))
+    assert pred.yaw.shape == (len(rows), K, F)
+    keep_all = out.to_predictions(batch, keep_proposal_below=float("inf"))
+    assert torch.allclose(keep_all.trajectories, out.proposal[rows, H - 1].double() + origin)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [dict(fusion="attention", num_mamba_layers=0), dict(fusion="sum", num_mamba_layers=3), dict(use_score=False)],
+)
+def test_ablation_switches(overrides: dict) -> None:
+    model = tiny_model(**overrides)
+    out = model(graph(make_raw(9)))
+    assert torch.isfinite(out.refinement).all()
+    assert (out.score is None) == (not model.config.use_score)
+    assert len(model.proposal.backbone.mamba_block.layers) == model.config.num_mamba_layers
+
+
+def test_config_errors() -> None:
+    with pytest.raises(ValueError, match="fusion"):
+        GAMDTPConfig(fusion="gated")
+    with pytest.raises(ValueError, match="divisible"):
+        GAMDTPConfig(hidden_dim=10, num_heads=4)
+    with pytest.raises(ValueError, match="historical steps"):
+        GAMDTP(GAMDTPConfig(**{**TINY, "num_historical_steps": 20}))(graph(make_raw(0)))
+
+
+def test_overfitting_a_tiny_scene_drives_the_loss_down() -> None:
+    torch.manual_seed(0)
+    model = GAMDTP(GAMDTPConfig(**TINY)).train()
+    batch = Batch.from_data_list([graph(make_raw(10)), graph(make_raw(11, num_agents=3))])
+    agent = batch["agent"]
+    loss_fn = GAMDTPLoss(score_target_max=10.0)
+    optimizer = torch.optim.Adam(model.parameters(), lr=5e-3)
+    losses = []
+    for _ in range(40):
+        loss = loss_fn(model(batch), agent.target, agent.target_mask, agent.predict_mask, agent.batch)
+        optimizer.zero_grad()
+        loss.total.backward()
+        optimizer.step()
+        losses.append((loss.total.item(), loss.proposal.item() + loss.refinement.item()))
+    assert all(math.isfinite(total) for total, _ in losses)
+    assert losses[-1][1] < 0.3 * losses[0][1], losses
+    assert losses[-1][0] < 0.5 * losses[0][0], losses
