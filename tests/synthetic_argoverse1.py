@@ -60,12 +60,16 @@ def demo_lanes() -> list[SyntheticLane]:
     )
     lanes.append(SyntheticLane(400, _line((90.0, 8.0), (0.0, 8.0)), turn_direction="NONE"))
     lanes.append(
-        SyntheticLane(500, _line((1000.0, 1000.0), (1030.0, 1000.0)), turn_direction="RIGHT", bbox=(998.0, 998.0, 1032.0, 1002.0))
+        SyntheticLane(
+            500, _line((1000.0, 1000.0), (1030.0, 1000.0)), turn_direction="RIGHT", bbox=(998.0, 998.0, 1032.0, 1002.0)
+        )
     )
     return lanes
 
 
-def write_official_map(map_dir: Path, city: str, lanes: list[SyntheticLane], with_height: bool = False) -> tuple[Path, Path, Path]:
+def write_official_map(
+    map_dir: Path, city: str, lanes: list[SyntheticLane], with_height: bool = False
+) -> tuple[Path, Path, Path]:
     """Write the three official files of ``city``; returns (xml, bbox npy, table json)."""
     map_dir.mkdir(parents=True, exist_ok=True)
     city_id = CITY_IDS[city]
@@ -95,9 +99,7 @@ def write_official_map(map_dir: Path, city: str, lanes: list[SyntheticLane], wit
     xml_path = map_dir / f"pruned_argoverse_{city}_{city_id}_vector_map.xml"
     xml_path.write_text("\n".join(lines) + "\n")
     boxes = [
-        lane.bbox
-        if lane.bbox is not None
-        else (*(lane.points.min(axis=0) - 1.9), *(lane.points.max(axis=0) + 1.9))
+        lane.bbox if lane.bbox is not None else (*(lane.points.min(axis=0) - 1.9), *(lane.points.max(axis=0) + 1.9))
         for lane in lanes
     ]
     bbox_path = map_dir / f"{city}_{city_id}_halluc_bbox_table.npy"
@@ -152,10 +154,19 @@ def sequence_rows(num_steps: int = 50, seed: int = 0) -> list[TrackRows]:
         TrackRows(track_id(70303), "OTHERS", steps, parked),
     ]
     late_steps = list(range(19, num_steps))
-    tracks.append(TrackRows(track_id(70377), "OTHERS", late_steps, np.stack([80.0 - 5.0 * t[late_steps], np.full(len(late_steps), 8.0)], axis=1)))
+    tracks.append(
+        TrackRows(
+            track_id(70377),
+            "OTHERS",
+            late_steps,
+            np.stack([80.0 - 5.0 * t[late_steps], np.full(len(late_steps), 8.0)], axis=1),
+        )
+    )
     if num_steps > 20:
         future_steps = list(range(25, num_steps))
-        tracks.append(TrackRows(track_id(70400), "OTHERS", future_steps, np.array([[20.0 + s, 0.0] for s in future_steps])))
+        tracks.append(
+            TrackRows(track_id(70400), "OTHERS", future_steps, np.array([[20.0 + s, 0.0] for s in future_steps]))
+        )
     return tracks
 
 
@@ -172,7 +183,8 @@ def write_sequence_csv(
     rows: list[tuple[int, str]] = []
     for track in tracks:
         for step, (x, y) in zip(track.steps, track.positions):
-            rows.append((step, f"{float(timestamps[step])!r},{track.track_id},{track.object_type},{float(x)!r},{float(y)!r},{city}"))
+            fields = (float(timestamps[step]), track.track_id, track.object_type, float(x), float(y), city)
+            rows.append((step, ",".join(repr(f) if isinstance(f, float) else f for f in fields)))
     rows.sort(key=lambda row: row[0])
     path.write_text(header + "\n" + "\n".join(line for _, line in rows) + "\n")
     return path

@@ -35,7 +35,9 @@ def reference_halluc_bbox(centerline: np.ndarray, width: float = HALLUC_LANE_WID
     return np.concatenate([polygon.min(axis=0), polygon.max(axis=0)])
 
 
-def naive_successors(lane_ids: np.ndarray, offsets: np.ndarray, points: np.ndarray, tolerance: float) -> dict[int, set[int]]:
+def naive_successors(
+    lane_ids: np.ndarray, offsets: np.ndarray, points: np.ndarray, tolerance: float
+) -> dict[int, set[int]]:
     """Successors by a hash grid of cell size ``tolerance`` (a different algorithm from the reader's):
     every start point in the 3 x 3 cells around an end point, kept if within ``tolerance``."""
     starts, ends = points[offsets[:-1]], points[offsets[1:] - 1]
@@ -101,9 +103,19 @@ def test_official_map_with_height_attribute(tmp_path: Path) -> None:
 def test_bbox_query_touching_counts_and_matches_naive_overlap(official_dir: Path) -> None:
     argoverse_map = load_argoverse_map(official_dir, "PIT")
     xmin, ymin, xmax, ymax = 998.0, 998.0, 1032.0, 1002.0  # lane 500's box (exact binary numbers)
-    for box in ((xmax, ymin, xmax + 5, ymax), (xmin - 5, ymin, xmin, ymax), (xmin, ymax, xmax, ymax + 5), (xmin, ymin - 5, xmax, ymin)):
+    for box in (
+        (xmax, ymin, xmax + 5, ymax),
+        (xmin - 5, ymin, xmin, ymax),
+        (xmin, ymax, xmax, ymax + 5),
+        (xmin, ymin - 5, xmax, ymin),
+    ):
         assert argoverse_map.lane_ids_in_box(*box).tolist() == [500]  # touching one side counts
-    for box in ((xmax + 0.25, ymin, xmax + 5, ymax), (xmin - 5, ymin, xmin - 0.25, ymax), (xmin, ymax + 0.25, xmax, ymax + 5), (xmin, ymin - 5, xmax, ymin - 0.25)):
+    for box in (
+        (xmax + 0.25, ymin, xmax + 5, ymax),
+        (xmin - 5, ymin, xmin - 0.25, ymax),
+        (xmin, ymax + 0.25, xmax, ymax + 5),
+        (xmin, ymin - 5, xmax, ymin - 0.25),
+    ):
         assert argoverse_map.lane_ids_in_box(*box).tolist() == []
     assert argoverse_map.lane_ids_in_xy_bbox(xmax + 4.0, 1000.0, 4.0).tolist() == [500]
     assert argoverse_map.lane_ids_in_xy_bbox(xmax + 4.25, 1000.0, 4.0).tolist() == []
@@ -119,10 +131,20 @@ def test_relation_edges_restricted_to_the_given_lanes(official_dir: Path) -> Non
     subset = [300, 201, 100, 101, 200, 102]
     edges = argoverse_map.relation_edges(subset)
     by_id = {lane.lane_id: lane for lane in demo_lanes()}
-    expected: dict[str, set[tuple[int, int]]] = {"left": set(), "right": set(), "predecessor": set(), "successor": set()}
+    expected: dict[str, set[tuple[int, int]]] = {
+        "left": set(),
+        "right": set(),
+        "predecessor": set(),
+        "successor": set(),
+    }
     for j, target in enumerate(subset):
         lane = by_id[target]
-        sources = {"left": [lane.left], "right": [lane.right], "predecessor": lane.predecessors, "successor": lane.successors}
+        sources = {
+            "left": [lane.left],
+            "right": [lane.right],
+            "predecessor": lane.predecessors,
+            "successor": lane.successors,
+        }
         for name, ids in sources.items():
             expected[name] |= {(subset.index(i), j) for i in ids if i in subset}
     for name, edge_index in edges.items():
@@ -208,7 +230,11 @@ def test_derived_map_rebuilds_connectivity_and_marks_attributes_unknown(tmp_path
         assert argoverse_map.turn_direction(lane.lane_id) == UNKNOWN
         assert argoverse_map.traffic_control(lane.lane_id) == UNKNOWN
         assert argoverse_map.adjacent_ids(lane.lane_id) == (UNKNOWN, UNKNOWN)
-        np.testing.assert_allclose(argoverse_map.halluc_bboxes[argoverse_map.rows([lane.lane_id])[0]], reference_halluc_bbox(lane.points), atol=1e-12)
+        np.testing.assert_allclose(
+            argoverse_map.halluc_bboxes[argoverse_map.rows([lane.lane_id])[0]],
+            reference_halluc_bbox(lane.points),
+            atol=1e-12,
+        )
     edges = argoverse_map.relation_edges([100, 101, 200, 201])
     assert edges["left"].shape == (2, 0) and edges["right"].shape == (2, 0)
     assert {tuple(e) for e in edges["successor"].T.tolist()} == {(1, 0), (3, 2)}
@@ -274,7 +300,11 @@ def test_real_derived_map(sample_data: Path, city: str) -> None:
     assert len(expected) > 0.9 * len(lane_ids)  # most lanes continue somewhere
     sample = np.random.default_rng(2).choice(len(lane_ids), size=300, replace=False)
     for row in sample:
-        np.testing.assert_allclose(argoverse_map.halluc_bboxes[row], reference_halluc_bbox(points[offsets[row] : offsets[row + 1]]), atol=1e-9)
+        np.testing.assert_allclose(
+            argoverse_map.halluc_bboxes[row], reference_halluc_bbox(points[offsets[row] : offsets[row + 1]]), atol=1e-9
+        )
     for x, y in points[sample[:20]]:
         box = (x - 40.0, y - 40.0, x + 40.0, y + 40.0)
-        assert argoverse_map.lane_ids_in_xy_bbox(x, y, 40.0).tolist() == naive_box_query(argoverse_map.halluc_bboxes, lane_ids, box)
+        assert argoverse_map.lane_ids_in_xy_bbox(x, y, 40.0).tolist() == naive_box_query(
+            argoverse_map.halluc_bboxes, lane_ids, box
+        )

@@ -73,7 +73,9 @@ def map_dir(tmp_path: Path) -> Path:
     return tmp_path / "map_files"
 
 
-def write_demo(tmp_path: Path, name: str = "7.csv", num_steps: int = H + F, timestamps: np.ndarray | None = None, **kwargs: object) -> Path:
+def write_demo(
+    tmp_path: Path, name: str = "7.csv", num_steps: int = H + F, timestamps: np.ndarray | None = None, **kwargs: object
+) -> Path:
     timestamps = regular_timestamps(num_steps) if timestamps is None else timestamps
     return write_sequence_csv(tmp_path / "train" / "data" / name, sequence_rows(num_steps), timestamps, **kwargs)
 
@@ -172,7 +174,10 @@ def test_lanes_cropped_around_observed_agents(tmp_path: Path, map_dir: Path) -> 
         expected = sorted(
             lane.lane_id
             for lane, box in zip(demo_lanes(), argoverse_map.halluc_bboxes)
-            if box[0] <= centre[0] + half and box[2] >= centre[0] - half and box[1] <= centre[1] + half and box[3] >= centre[1] - half
+            if box[0] <= centre[0] + half
+            and box[2] >= centre[0] - half
+            and box[1] <= centre[1] + half
+            and box[3] >= centre[1] - half
         )
         assert scenario.lane_ids.tolist() == expected
         crops[margin] = expected
@@ -180,7 +185,9 @@ def test_lanes_cropped_around_observed_agents(tmp_path: Path, map_dir: Path) -> 
         lane_ids = scenario.lane_ids.tolist()
         for m, lane_id in enumerate(lane_ids):
             lane = by_id[lane_id]
-            centerline = scenario.lane_centerline_points[scenario.lane_centerline_offsets[m] : scenario.lane_centerline_offsets[m + 1]]
+            centerline = scenario.lane_centerline_points[
+                scenario.lane_centerline_offsets[m] : scenario.lane_centerline_offsets[m + 1]
+            ]
             np.testing.assert_array_equal(centerline, lane.points)
             assert scenario.lane_is_intersection[m] == int(lane.is_intersection)
             assert scenario.lane_traffic_control[m] == int(lane.traffic_control)
@@ -190,10 +197,18 @@ def test_lanes_cropped_around_observed_agents(tmp_path: Path, map_dir: Path) -> 
         np.testing.assert_array_equal(scenario.polyline_lane, np.arange(len(lane_ids)))
         assert (scenario.polyline_side == POLYLINE_SIDES.index("center")).all()
         expected_edges = {
-            "lane_successor": {(lane_ids.index(s), j) for j, i in enumerate(lane_ids) for s in by_id[i].successors if s in lane_ids},
-            "lane_predecessor": {(lane_ids.index(p), j) for j, i in enumerate(lane_ids) for p in by_id[i].predecessors if p in lane_ids},
-            "lane_left": {(lane_ids.index(by_id[i].left), j) for j, i in enumerate(lane_ids) if by_id[i].left in lane_ids},
-            "lane_right": {(lane_ids.index(by_id[i].right), j) for j, i in enumerate(lane_ids) if by_id[i].right in lane_ids},
+            "lane_successor": {
+                (lane_ids.index(s), j) for j, i in enumerate(lane_ids) for s in by_id[i].successors if s in lane_ids
+            },
+            "lane_predecessor": {
+                (lane_ids.index(p), j) for j, i in enumerate(lane_ids) for p in by_id[i].predecessors if p in lane_ids
+            },
+            "lane_left": {
+                (lane_ids.index(by_id[i].left), j) for j, i in enumerate(lane_ids) if by_id[i].left in lane_ids
+            },
+            "lane_right": {
+                (lane_ids.index(by_id[i].right), j) for j, i in enumerate(lane_ids) if by_id[i].right in lane_ids
+            },
         }
         for name, edges in expected_edges.items():
             assert {tuple(edge) for edge in getattr(scenario, name).T.tolist()} == edges, name
@@ -234,7 +249,9 @@ def test_numeric_ids_for_ids_that_are_not_small_uuids(tmp_path: Path, map_dir: P
     tracks = sequence_rows(H + F)
     tracks[2].track_id = "ffffffff-ffff-ffff-ffff-ffffffffffff"
     tracks[3].track_id = "car-17"
-    scenario = read_argoverse1_scenario(write_sequence_csv(tmp_path / "x.csv", tracks, regular_timestamps(H + F)), map_dir)
+    scenario = read_argoverse1_scenario(
+        write_sequence_csv(tmp_path / "x.csv", tracks, regular_timestamps(H + F)), map_dir
+    )
     assert scenario.agent_ids[0] == 0 and scenario.agent_ids[1] == 0x70324
     assert scenario.agent_ids[2] < 0 and scenario.agent_ids[3] < 0 and scenario.agent_ids[2] != scenario.agent_ids[3]
     assert scenario.agent_track_ids[3] == "car-17"
@@ -267,18 +284,25 @@ def _edit_rows(tracks: list[TrackRows], case: str) -> list[TrackRows]:
         ("no_agent", "0 tracks have OBJECT_TYPE AGENT"),
         ("two_avs", "2 tracks have OBJECT_TYPE AV"),
         ("agent_only_in_future", "the AGENT track has no row at the observed steps"),
-        ("duplicate_row", r"2 rows repeat a \(TRACK_ID, TIMESTAMP\) pair, e.g. track 00000000-0000-0000-0000-000000070303"),
+        (
+            "duplicate_row",
+            r"2 rows repeat a \(TRACK_ID, TIMESTAMP\) pair, e.g. track 00000000-0000-0000-0000-000000070303",
+        ),
     ],
 )
 def test_bad_tracks(tmp_path: Path, map_dir: Path, case: str, match: str) -> None:
-    csv_path = write_sequence_csv(tmp_path / "bad.csv", _edit_rows(sequence_rows(H + F), case), regular_timestamps(H + F))
+    csv_path = write_sequence_csv(
+        tmp_path / "bad.csv", _edit_rows(sequence_rows(H + F), case), regular_timestamps(H + F)
+    )
     with pytest.raises(ScenarioReadError, match=match) as error:
         read_argoverse1_scenario(csv_path, map_dir)
     assert error.value.path == str(csv_path) and str(csv_path) in str(error.value)
 
 
 def test_no_lanes_around_the_agents_is_a_counted_skip(tmp_path: Path, map_dir: Path) -> None:
-    csv_path = write_sequence_csv(tmp_path / "far.csv", _edit_rows(sequence_rows(H + F), "far_from_lanes"), regular_timestamps(H + F))
+    csv_path = write_sequence_csv(
+        tmp_path / "far.csv", _edit_rows(sequence_rows(H + F), "far_from_lanes"), regular_timestamps(H + F)
+    )
     with pytest.raises(ScenarioSkipped, match="no map lanes around the agents") as error:
         read_argoverse1_scenario(csv_path, map_dir)
     assert error.value.path == str(csv_path)
@@ -287,11 +311,20 @@ def test_no_lanes_around_the_agents_is_a_counted_skip(tmp_path: Path, map_dir: P
 @pytest.mark.parametrize(
     ("edit", "match"),
     [
-        (lambda text: text.replace(",PIT\n", ",NYC\n"), r"CITY_NAME must be one of \['MIA', 'PIT'\] for all rows, found \['NYC'\]"),
+        (
+            lambda text: text.replace(",PIT\n", ",NYC\n"),
+            r"CITY_NAME must be one of \['MIA', 'PIT'\] for all rows, found \['NYC'\]",
+        ),
         (lambda text: text.replace(",PIT\n", ",MIA\n", 3), r"found \['MIA', 'PIT'\]"),
         (lambda text: text.replace(CSV_HEADER, "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,CITY_NAME"), "missing column"),
-        (lambda text: text.replace(CSV_HEADER, "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y_,CITY_NAME"), r"missing column\(s\) Y "),
-        (lambda text: _replace_field(text, line=5, column=3, value=""), "column X has 1 missing, non-numeric or non-finite value.*line 5"),
+        (
+            lambda text: text.replace(CSV_HEADER, "TIMESTAMP,TRACK_ID,OBJECT_TYPE,X,Y_,CITY_NAME"),
+            r"missing column\(s\) Y ",
+        ),
+        (
+            lambda text: _replace_field(text, line=5, column=3, value=""),
+            "column X has 1 missing, non-numeric or non-finite value.*line 5",
+        ),
         (lambda text: _replace_field(text, line=9, column=4, value="nan"), "column Y has 1 missing.*line 9"),
         (lambda text: _replace_field(text, line=7, column=4, value="inf"), "column Y has 1 missing.*line 7"),
         (lambda text: _replace_field(text, line=3, column=0, value="abc"), "column TIMESTAMP has 1 missing"),
@@ -299,6 +332,8 @@ def test_no_lanes_around_the_agents_is_a_counted_skip(tmp_path: Path, map_dir: P
         (lambda text: _replace_field(text, line=6, column=1, value=""), "column TRACK_ID has 1 empty value.*line 6"),
         (lambda text: CSV_HEADER + "\n", "has a header but no rows"),
         (lambda text: "", "not a readable csv"),
+        (lambda text: text + "1,2,3,4,5,6,7,8\n", "not a readable csv"),
+        (lambda text: "\x00\xff garbage", "not a readable csv|missing column"),
         (lambda text: "\n".join(text.splitlines()[:120]) + "\n", "distinct timestamps, but split 'train' needs 50"),
     ],
 )
@@ -343,7 +378,9 @@ def test_missing_files_and_wrong_map(tmp_path: Path, map_dir: Path) -> None:
     csv_path = write_demo(tmp_path)
     with pytest.raises(ScenarioReadError, match="no PIT map"):
         read_argoverse1_scenario(csv_path, tmp_path / "empty")
-    elsewhere = write_sequence_csv(tmp_path / "elsewhere" / "val" / "data" / "1.csv", sequence_rows(H + F), regular_timestamps(H + F))
+    elsewhere = write_sequence_csv(
+        tmp_path / "elsewhere" / "val" / "data" / "1.csv", sequence_rows(H + F), regular_timestamps(H + F)
+    )
     with pytest.raises(ScenarioReadError, match=r"no PIT map in .*map_files or .*map_derived; pass the map folder"):
         read_argoverse1_scenario(elsewhere)
     write_official_map(tmp_path / "mia", "MIA", demo_lanes())
@@ -356,7 +393,11 @@ def test_missing_files_and_wrong_map(tmp_path: Path, map_dir: Path) -> None:
 
 def _real_csvs(sample_data: Path) -> list[tuple[str, Path]]:
     root = sample_data / "argoverse1"
-    return [(split, path) for split in ("train", "val", "test_obs") for path in sorted((root / split / "data").glob("*.csv"))]
+    return [
+        (split, path)
+        for split in ("train", "val", "test_obs")
+        for path in sorted((root / split / "data").glob("*.csv"))
+    ]
 
 
 def test_every_real_sample_converts_and_matches_the_raw_rows(sample_data: Path) -> None:
@@ -383,7 +424,10 @@ def test_every_real_sample_converts_and_matches_the_raw_rows(sample_data: Path) 
             assert scenario.agent_visible[n].sum() == len(rows)
         assert scenario.num_lanes > 0
         np.testing.assert_allclose(
-            scenario.agent_velocity, naive_velocity(scenario.agent_position, scenario.agent_visible, scenario.timestamps), rtol=1e-9, atol=1e-9
+            scenario.agent_velocity,
+            naive_velocity(scenario.agent_position, scenario.agent_visible, scenario.timestamps),
+            rtol=1e-9,
+            atol=1e-9,
         )
 
 
@@ -412,5 +456,7 @@ def test_real_lane_crop_and_relations(sample_data: Path) -> None:
         inside &= (boxes[:, 1] <= centre[1] + half) & (boxes[:, 3] >= centre[1] - half)
         assert scenario.lane_ids.tolist() == sorted(argoverse_map.lane_ids[inside].tolist())
         lane_ids = scenario.lane_ids.tolist()
-        expected = {(lane_ids.index(s), j) for j, i in enumerate(lane_ids) for s in argoverse_map.successors(i) if s in lane_ids}
+        expected = {
+            (lane_ids.index(s), j) for j, i in enumerate(lane_ids) for s in argoverse_map.successors(i) if s in lane_ids
+        }
         assert {tuple(edge) for edge in scenario.lane_successor.T.tolist()} == expected

@@ -17,21 +17,19 @@ Agents
     ``focal_index`` is the ``AGENT`` track (exactly one is required, and it must be observed),
     ``av_index`` the ``AV`` track (-1 if absent); only the ``AGENT`` is scored.
 
-    ========== ===================== ==========================================================
-    OBJECT_TYPE agent_type           agent_category
-    ========== ===================== ==========================================================
-    AGENT      vehicle               focal
-    AV         vehicle               unscored
-    OTHERS     unknown (the csv does unscored if visible at the current step, else track_fragment
-               not say)
-    ========== ===================== ==========================================================
+    ``OBJECT_TYPE`` -> (``agent_type``, ``agent_category``):
+
+    * ``AGENT`` -> (vehicle, focal): the forecasting target of a sequence is a vehicle;
+    * ``AV`` -> (vehicle, unscored);
+    * ``OTHERS`` -> (unknown, unscored) if visible at the current step, else
+      (unknown, track_fragment): the csv does not say what the object is.
 
     Length and width are unknown (``nan``): the csv has none.
 
-    ``agent_ids`` (int64): a ``TRACK_ID`` that is a UUID whose 128-bit value is below 2**63 (every
-    Argoverse 1 forecasting id, ``00000000-0000-0000-0000-0000000xxxxx``, and the AV's all-zero id)
-    maps to that value, so the id is the track id read as a number. Any other track id maps to a
-    negative number, ``-1 - h`` with ``h`` the first 63 bits of the BLAKE2b-64 digest of the id's
+    ``agent_ids`` (int64): a ``TRACK_ID`` that is a UUID whose 128-bit value is below 2**63 (the
+    forecasting ids look like ``00000000-0000-0000-0000-000000070303``, the AV's is all zeros) maps
+    to that value, its hex digits read as one number (``0x70303`` = 459523). Any other track id maps
+    to a negative number, ``-1 - h`` with ``h`` the first 63 bits of the BLAKE2b-64 digest of its
     UTF-8 text; the two ranges cannot collide, and ids are checked to be unique per scenario.
 
 Velocity and heading (from positions only; the csv has neither)
@@ -41,11 +39,17 @@ Velocity and heading (from positions only; the csv has neither)
       Only earlier steps are used, so no feature leaks information from later steps.
     * ``heading[t]`` is the direction of ``p[t] - p[a]`` with ``a`` the latest earlier visible step at
       least ``min_heading_displacement`` metres away from ``p[t]`` (default 1 m, above the tracker's
-      jitter: on the real samples the step-to-step noise of stationary tracks is ~0.05 m at 10 Hz,
-      with spikes of ~0.2-0.8 m). A stationary or barely moving agent has no such step: it keeps the
-      last heading it had at an earlier step, or is ``nan`` (unknown) if it never had one. So an
-      agent seen at a single step, or one that never moves, has ``nan`` velocity there (heading:
-      ``nan`` throughout), never a heading made from zero or noise displacement.
+      jitter: on the real samples a stationary track moves a median 0.05 m per step at 10 Hz, with
+      a 99th percentile of ~0.75 m). A step with no such earlier step keeps the agent's last
+      heading from an earlier step, or is ``nan`` (unknown) if it never had one.
+
+    So an agent seen at a single step has unknown velocity and heading there; an agent that never
+    moves 1 m has no heading at any step (its velocity is the honest, noisy difference); no heading
+    is made from a zero displacement, nor from jitter below the threshold (on the real samples,
+    31 of 156 stationary tracks jitter past 1 m at some step and get a heading). On the samples
+    the HPNet rule (heading of each one-step displacement) turns by more than 90 degrees between
+    consecutive steps in 34% of the pairs, this rule in 2.3%, and leaves 56% of the visible steps
+    with a known heading.
 
 Lanes
     As HPNet: the square centred on the bounding box of all visible observed agent positions, of
@@ -73,6 +77,7 @@ from __future__ import annotations
 import hashlib
 import uuid
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -123,38 +128,13 @@ def read_argoverse1_scenario(
         raise TypeError("give the map as map_source or map_dir, not both")
     frame = _read_csv(csv_path)
     city = _city(csv_path, frame)
-    observed_only = split.startswith("test")
-    num_steps = num_historical_steps + num_future_steps
-    timestamps = np.sort(frame["TIMESTAMP"].unique())  # [T_file]
-    needed = num_historical_steps if observed_only else num_steps
-    if len(timestamps) != needed:
-        raise ScenarioReadError(
-            csv_path,
-            f"{len(timestamps)} distinct timestamps, but split {split!r} needs {needed} "
-            f"({num_historical_steps} observed" + ("" if observed_only else f" + {num_future_steps} future") + ")",
-        )
-    track_code, track_ids = pd.factorize(frame["TRACK_ID"], sort=False)
-    step = np.searchsorted(timestamps, frame["TIMESTAMP"].to_numpy())  # [R]
-    _check_unique_rows(csv_path, frame, track_code * needed + step, len(track_ids) * needed)
-    position = np.full((len(track_ids), num_steps, 2), np.nan)  # [K, T, 2]
-    position[track_code, step] = frame[["X", "Y"]].to_numpy(dtype=np.float64)
-    visible = np.zeros((len(track_ids), num_steps), dtype=bool)  # [K, T]
-    visible[track_code, step] = True
-    object_type = _track_object_types(csv_path, frame, track_code, len(track_ids))  # [K]
-
-    kept = visible[:, :num_historical_steps].any(axis=1)  # [K]
-    if not kept[np.flatnonzero(object_type == "AGENT")[0]]:
-        raise ScenarioReadError(csv_path, "the AGENT track has no row at the observed steps")
-    position, visible, object_type = position[kept], visible[kept], object_type[kept]
-    agent_track_ids = [str(track_id) for track_id in np.asarray(track_ids)[kept]]
-    step_times = np.full(num_steps, np.nan)
-    step_times[: len(timestamps)] = timestamps
-    velocity = derive_velocity(position, visible, step_times)  # [N, T, 2]
-    heading = derive_heading(position, visible, min_heading_displacement)  # [N, T]
-    av = np.flatnonzero(object_type == "AV")
-
+    timestamps = _step_timestamps(csv_path, frame, split, num_historical_steps, num_future_steps)  # [T]
+    tracks = _observed_tracks(csv_path, frame, timestamps, num_historical_steps)
+    position, visible = tracks.position, tracks.visible  # [N, T, 2], [N, T]
     argoverse_map = _resolve_map(csv_path, map_source if map_source is not None else map_dir, city)
-    lanes = _crop_lanes(csv_path, argoverse_map, position[:, :num_historical_steps][visible[:, :num_historical_steps]], map_radius)
+    observed = position[:, :num_historical_steps][visible[:, :num_historical_steps]]  # [V, 2]
+    num_agents = len(tracks.track_ids)
+    av = np.flatnonzero(tracks.object_type == "AV")
     scenario = RawScenario(
         dataset="argoverse1",
         split=split,
@@ -162,25 +142,69 @@ def read_argoverse1_scenario(
         city=city,
         num_historical_steps=num_historical_steps,
         num_future_steps=num_future_steps,
-        timestamps=step_times,
-        agent_track_ids=agent_track_ids,
-        agent_ids=numeric_track_ids(csv_path, agent_track_ids),
+        timestamps=timestamps,
+        agent_track_ids=tracks.track_ids,
+        agent_ids=numeric_track_ids(csv_path, tracks.track_ids),
         agent_position=position,
-        agent_heading=heading,
-        agent_velocity=velocity,
+        agent_heading=derive_heading(position, visible, min_heading_displacement),
+        agent_velocity=derive_velocity(position, visible, timestamps),
         agent_visible=visible,
-        agent_type=np.array([AGENT_TYPES.index(_TYPE_OF[kind]) for kind in object_type], dtype=np.int64),
-        agent_category=_categories(object_type, visible[:, num_historical_steps - 1]),
-        agent_length=np.full(len(agent_track_ids), np.nan),
-        agent_width=np.full(len(agent_track_ids), np.nan),
-        focal_index=int(np.flatnonzero(object_type == "AGENT")[0]),
+        agent_type=np.array([AGENT_TYPES.index(_TYPE_OF[kind]) for kind in tracks.object_type], dtype=np.int64),
+        agent_category=_categories(tracks.object_type, visible[:, num_historical_steps - 1]),
+        agent_length=np.full(num_agents, np.nan),
+        agent_width=np.full(num_agents, np.nan),
+        focal_index=int(np.flatnonzero(tracks.object_type == "AGENT")[0]),
         av_index=int(av[0]) if len(av) else -1,
-        agent_scored=object_type == "AGENT",
+        agent_scored=tracks.object_type == "AGENT",
         source_files=(str(csv_path), *argoverse_map.files),
-        **lanes,
+        **_crop_lanes(csv_path, argoverse_map, observed, map_radius),
     )
     scenario.validate()
     return scenario
+
+
+class _Tracks(NamedTuple):
+    track_ids: list[str]  # [N]
+    object_type: np.ndarray  # [N] str
+    position: np.ndarray  # [N, T, 2] float64, nan where invisible
+    visible: np.ndarray  # [N, T] bool
+
+
+def _step_timestamps(
+    csv_path: Path, frame: pd.DataFrame, split: str, num_historical: int, num_future: int
+) -> np.ndarray:
+    """``[T]`` sorted unique timestamps, ``nan`` for the future of an observed-only split."""
+    observed_only = split.startswith("test")
+    needed = num_historical if observed_only else num_historical + num_future
+    unique = np.sort(frame["TIMESTAMP"].unique())  # [T_file]
+    if len(unique) != needed:
+        raise ScenarioReadError(
+            csv_path,
+            f"{len(unique)} distinct timestamps, but split {split!r} needs {needed} "
+            f"({num_historical} observed" + ("" if observed_only else f" + {num_future} future") + ")",
+        )
+    timestamps = np.full(num_historical + num_future, np.nan)
+    timestamps[:needed] = unique
+    return timestamps
+
+
+def _observed_tracks(csv_path: Path, frame: pd.DataFrame, timestamps: np.ndarray, num_historical: int) -> _Tracks:
+    """The tracks with a row at an observed step, in order of first appearance."""
+    num_file_steps = int(np.isfinite(timestamps).sum())
+    track_code, track_ids = pd.factorize(frame["TRACK_ID"], sort=False)  # [R], [K]
+    step = np.searchsorted(timestamps[:num_file_steps], frame["TIMESTAMP"].to_numpy())  # [R]
+    _check_unique_rows(csv_path, frame, track_code * num_file_steps + step, len(track_ids) * num_file_steps)
+    position = np.full((len(track_ids), len(timestamps), 2), np.nan)  # [K, T, 2]
+    position[track_code, step] = frame[["X", "Y"]].to_numpy(dtype=np.float64)
+    visible = np.zeros((len(track_ids), len(timestamps)), dtype=bool)  # [K, T]
+    visible[track_code, step] = True
+    object_type = _track_object_types(csv_path, frame, track_code, len(track_ids))  # [K]
+    kept = visible[:, :num_historical].any(axis=1)  # [K]
+    if not kept[np.flatnonzero(object_type == "AGENT")[0]]:
+        raise ScenarioReadError(csv_path, "the AGENT track has no row at the observed steps")
+    return _Tracks(
+        [str(track_id) for track_id in np.asarray(track_ids)[kept]], object_type[kept], position[kept], visible[kept]
+    )
 
 
 # --- agents ----------------------------------------------------------------------------------------
@@ -262,7 +286,6 @@ def _read_csv(csv_path: Path) -> pd.DataFrame:
     try:
         frame = pd.read_csv(
             csv_path,
-            usecols=lambda column: column in COLUMNS,
             dtype={"TRACK_ID": str, "OBJECT_TYPE": str, "CITY_NAME": str},
         )
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError, ValueError) as error:
@@ -276,21 +299,20 @@ def _read_csv(csv_path: Path) -> pd.DataFrame:
         values = frame[column].to_numpy()
         if values.dtype != np.float64:
             values = pd.to_numeric(frame[column], errors="coerce").to_numpy(dtype=np.float64)
-        bad = ~np.isfinite(values)
-        if bad.any():
-            raise ScenarioReadError(
-                csv_path,
-                f"column {column} has {int(bad.sum())} missing, non-numeric or non-finite value(s) "
-                f"(first at line {int(np.flatnonzero(bad)[0]) + 2})",
-            )
+        _reject_rows(csv_path, column, ~np.isfinite(values), "missing, non-numeric or non-finite")
         frame[column] = values
     for column in ("TRACK_ID", "OBJECT_TYPE", "CITY_NAME"):
-        empty = frame[column].isna().to_numpy()
-        if empty.any():
-            raise ScenarioReadError(
-                csv_path, f"column {column} has {int(empty.sum())} empty value(s) (first at line {int(np.flatnonzero(empty)[0]) + 2})"
-            )
+        _reject_rows(csv_path, column, frame[column].isna().to_numpy(), "empty")
     return frame
+
+
+def _reject_rows(csv_path: Path, column: str, bad: np.ndarray, what: str) -> None:
+    """Raise naming the column, the count and the first csv line (header = line 1) of the bad rows."""
+    if bad.any():
+        first_line = int(np.flatnonzero(bad)[0]) + 2
+        raise ScenarioReadError(
+            csv_path, f"column {column} has {int(bad.sum())} {what} value(s) (first at line {first_line})"
+        )
 
 
 def _check_unique_rows(csv_path: Path, frame: pd.DataFrame, row_key: np.ndarray, num_keys: int) -> None:
@@ -389,6 +411,11 @@ def _crop_lanes(csv_path: Path, argoverse_map: ArgoverseMap, observed: np.ndarra
         "extras": {
             "map_source": argoverse_map.source,
             "lane_neighbors_known": argoverse_map.neighbors_known,
-            "map_crop": [float(centre[0] - half_size), float(centre[1] - half_size), float(centre[0] + half_size), float(centre[1] + half_size)],
+            "map_crop": [
+                float(centre[0] - half_size),
+                float(centre[1] - half_size),
+                float(centre[0] + half_size),
+                float(centre[1] + half_size),
+            ],
         },
     }

@@ -37,9 +37,9 @@ from __future__ import annotations
 
 import functools
 import json
-import xml.etree.ElementTree as ElementTree
 from dataclasses import dataclass
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 
@@ -111,7 +111,9 @@ class ArgoverseMap:
         bboxes = _read_bboxes(bbox_path, len(table_ids))
         missing = [lane_id for lane_id in table_ids if lane_id not in ways]
         if missing:
-            raise ScenarioReadError(table_path, f"{len(missing)} lane ids (first {missing[0]}) are not in {xml_path.name}")
+            raise ScenarioReadError(
+                table_path, f"{len(missing)} lane ids (first {missing[0]}) are not in {xml_path.name}"
+            )
         if len(ways) != len(table_ids):
             extra = sorted(set(ways) - set(table_ids))
             raise ScenarioReadError(xml_path, f"{len(extra)} lanes (first {extra[0]}) are not in {table_path.name}")
@@ -193,7 +195,7 @@ class ArgoverseMap:
 
     @property
     def num_lanes(self) -> int:
-        return int(len(self.lane_ids))
+        return len(self.lane_ids)
 
     def rows(self, lane_ids: np.ndarray | list[int]) -> np.ndarray:
         """Table rows of the given lane ids ``[K]`` int64; ``KeyError`` for an id not in the map."""
@@ -465,7 +467,9 @@ def _parse_vector_map(xml_path: Path) -> dict[int, _Way]:
     return ways
 
 
-def _parse_way(xml_path: Path, lane_id: int, element: ElementTree.Element, nodes: dict[str, tuple[float, float]]) -> _Way:
+def _parse_way(
+    xml_path: Path, lane_id: int, element: ElementTree.Element, nodes: dict[str, tuple[float, float]]
+) -> _Way:
     tags: dict[str, str] = {}
     predecessors: list[int] = []
     successors: list[int] = []
@@ -513,7 +517,9 @@ def _read_table(table_path: Path) -> list[int]:
         table = json.loads(table_path.read_text())
         lane_ids = [int(table[str(index)]) for index in range(len(table))]
     except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as error:
-        raise ScenarioReadError(table_path, f"not a table-index -> lane-id JSON object with keys 0..n-1 ({error!r})") from error
+        raise ScenarioReadError(
+            table_path, f"not a table-index -> lane-id JSON object with keys 0..n-1 ({error!r})"
+        ) from error
     return lane_ids
 
 
