@@ -12,34 +12,41 @@ groups merge metrics whose states happen to be equal after the first update and 
 values for all but one of them.
 """
 
-from gamdtp.metrics.base import AverageMetric
-from gamdtp.metrics.joint import (
-    ConsistentMinJointMR,
-    CrossCollisionRate,
-    JointMetric,
-    MinJointADE,
-    MinJointFDE,
-    MinJointMR,
-    interaction_miss,
-    longitudinal_threshold,
-)
-from gamdtp.metrics.single_agent import BrierMinFDE, MinADE, MinFDE, MissRate, SelectedModeMetric
-from gamdtp.metrics.yaw import trajectory_yaw
+from __future__ import annotations
 
-__all__ = [
-    "AverageMetric",
-    "BrierMinFDE",
-    "ConsistentMinJointMR",
-    "CrossCollisionRate",
-    "JointMetric",
-    "MinADE",
-    "MinFDE",
-    "MinJointADE",
-    "MinJointFDE",
-    "MinJointMR",
-    "MissRate",
-    "SelectedModeMetric",
-    "interaction_miss",
-    "longitudinal_threshold",
-    "trajectory_yaw",
-]
+import importlib
+from typing import Any
+
+# public name -> module; imported on first use, so that e.g. `gamdtp validate-submission` does not
+# pay for Lightning and torchmetrics
+_EXPORTS: dict[str, str] = {
+    "AverageMetric": "gamdtp.metrics.base",
+    "BrierMinFDE": "gamdtp.metrics.single_agent",
+    "ConsistentMinJointMR": "gamdtp.metrics.joint",
+    "CrossCollisionRate": "gamdtp.metrics.joint",
+    "JointMetric": "gamdtp.metrics.joint",
+    "MinADE": "gamdtp.metrics.single_agent",
+    "MinFDE": "gamdtp.metrics.single_agent",
+    "MinJointADE": "gamdtp.metrics.joint",
+    "MinJointFDE": "gamdtp.metrics.joint",
+    "MinJointMR": "gamdtp.metrics.joint",
+    "MissRate": "gamdtp.metrics.single_agent",
+    "SelectedModeMetric": "gamdtp.metrics.single_agent",
+    "interaction_miss": "gamdtp.metrics.joint",
+    "longitudinal_threshold": "gamdtp.metrics.joint",
+    "trajectory_yaw": "gamdtp.metrics.yaw",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

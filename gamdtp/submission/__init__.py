@@ -8,44 +8,46 @@ All consume the :class:`~gamdtp.prediction.Predictions` returned by ``predict_st
 per-rank parts without duplicates (:func:`merge_parts`).
 """
 
-from gamdtp.submission.argoverse1 import read_argoverse1_h5, write_argoverse1_h5
-from gamdtp.submission.argoverse2 import challenge_predictions, read_argoverse2_parquet, write_argoverse2_parquet
-from gamdtp.submission.interaction import (
-    interaction_location,
-    interaction_tables,
-    prediction_yaw,
-    read_interaction_submission,
-    write_interaction_zip,
-)
-from gamdtp.submission.parts import concatenate, drop_duplicate_scenarios, load_part, save_part
-from gamdtp.submission.writer import (
-    Argoverse1SubmissionWriter,
-    Argoverse2SubmissionWriter,
-    InteractionSubmissionWriter,
-    MergeResult,
-    SubmissionWriter,
-    merge_parts,
-)
+from __future__ import annotations
 
-__all__ = [
-    "Argoverse1SubmissionWriter",
-    "Argoverse2SubmissionWriter",
-    "InteractionSubmissionWriter",
-    "MergeResult",
-    "SubmissionWriter",
-    "challenge_predictions",
-    "concatenate",
-    "drop_duplicate_scenarios",
-    "interaction_location",
-    "interaction_tables",
-    "load_part",
-    "merge_parts",
-    "prediction_yaw",
-    "read_argoverse1_h5",
-    "read_argoverse2_parquet",
-    "read_interaction_submission",
-    "save_part",
-    "write_argoverse1_h5",
-    "write_argoverse2_parquet",
-    "write_interaction_zip",
-]
+import importlib
+from typing import Any
+
+# public name -> module; imported on first use, so that e.g. `gamdtp validate-submission` does not
+# pay for Lightning and torchmetrics
+_EXPORTS: dict[str, str] = {
+    "Argoverse1SubmissionWriter": "gamdtp.submission.writer",
+    "Argoverse2SubmissionWriter": "gamdtp.submission.writer",
+    "InteractionSubmissionWriter": "gamdtp.submission.writer",
+    "MergeResult": "gamdtp.submission.writer",
+    "SubmissionWriter": "gamdtp.submission.writer",
+    "challenge_predictions": "gamdtp.submission.argoverse2",
+    "concatenate": "gamdtp.submission.parts",
+    "drop_duplicate_scenarios": "gamdtp.submission.parts",
+    "interaction_location": "gamdtp.submission.interaction",
+    "interaction_tables": "gamdtp.submission.interaction",
+    "load_part": "gamdtp.submission.parts",
+    "merge_parts": "gamdtp.submission.writer",
+    "prediction_yaw": "gamdtp.submission.interaction",
+    "read_argoverse1_h5": "gamdtp.submission.argoverse1",
+    "read_argoverse2_parquet": "gamdtp.submission.argoverse2",
+    "read_interaction_submission": "gamdtp.submission.interaction",
+    "save_part": "gamdtp.submission.parts",
+    "write_argoverse1_h5": "gamdtp.submission.argoverse1",
+    "write_argoverse2_parquet": "gamdtp.submission.argoverse2",
+    "write_interaction_zip": "gamdtp.submission.interaction",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(_EXPORTS[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -282,7 +282,12 @@ CHECKS = {"argoverse1": check_argoverse1, "av2": check_av2, "interaction": check
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="gamdtp validate-submission", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="gamdtp validate-submission",
+        description="Check a leaderboard file before uploading it: one line per problem, exit code 1 if any.",
+        epilog=__doc__.split("\n", 3)[3],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("file", type=Path, help="the submission file (.h5, .parquet, .zip or .csv)")
     parser.add_argument("--dataset", choices=DATASETS, help="the format (default: from the file extension)")
     parser.add_argument(
@@ -290,7 +295,7 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         help="modes every prediction must have (default: 6 for Argoverse; INTERACTION: any 1-6)",
     )
-    parser.add_argument("--expected", type=Path, help="the test inputs to compare the ids with (see the help text)")
+    parser.add_argument("--expected", type=Path, help="folder of the test inputs to compare the ids with (see below)")
     parser.add_argument("--max-problems", type=int, default=50, help="print at most this many problem lines")
     return parser
 
