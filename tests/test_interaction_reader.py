@@ -159,6 +159,8 @@ def _edit_csv(path: Path, edit) -> Path:  # noqa: ANN001
         (lambda f: f.loc.__setitem__((0, "track_id"), "A7"), "column track_id has a non-integer"),
         (lambda f: f.loc.__setitem__((0, "agent_type"), "truck"), "unknown agent_type 'truck'"),
         (lambda f: f.loc.__setitem__((1, "agent_type"), PED), "agent_type changes within a track"),
+        (lambda f: f.loc.__setitem__((1, "timestamp_ms"), "soon"), "non-numeric timestamp_ms for track 1 at frame 2"),
+        (lambda f: f.loc.__setitem__((1, "timestamp_ms"), "250"), "frame 2 has several timestamp_ms values"),
     ],
 )
 def test_bad_case_file_names_the_file(root: Path, edit, message: str) -> None:  # noqa: ANN001
@@ -193,6 +195,11 @@ def test_missing_files_and_cases(root: Path, tmp_path: Path) -> None:
     with pytest.raises(ScenarioReadError, match="lanelet2 map file not found") as info:
         read_interaction_cases(path, map_path=tmp_path / "maps" / "Other.osm")
     assert "Other.osm" in str(info.value)
+    empty = root / "maps" / "Empty.osm"
+    empty.write_text('<?xml version="1.0"?>\n<osm version="0.6"><node id="1" lat="0" lon="0" /></osm>\n')
+    with pytest.raises(ScenarioReadError, match="has no lanelet") as info:
+        read_interaction_cases(path, map_path=empty)
+    assert info.value.path == str(empty)
     broken = root / "maps" / "Broken.osm"
     broken.write_text("<osm><node id='1' lat='0' lon='0'></osm>")
     with pytest.raises(ScenarioReadError, match="malformed lanelet2 osm"):

@@ -70,7 +70,8 @@ Bad input raises :class:`~datamodules.errors.ScenarioReadError` naming the file:
 unreadable csv, missing column, non-integer ``case_id``/``track_id``/``frame_id``, a frame outside
 ``1..T``, non-finite ``x``/``y``, duplicate ``(case_id, track_id, frame_id)`` rows, an unknown
 ``agent_type`` or one that changes within a track, test columns that change within a track, several
-``interesting_agent`` tracks in a case, and every map error of :func:`load_lanelet2_map`. A case or
+``interesting_agent`` tracks in a case, a non-numeric ``timestamp_ms`` or a frame with several,
+a map without lanelets, and every map error of :func:`load_lanelet2_map`. A case or
 window with no agent at an observed step is a skip (reason ``"no agent observed"``):
 :func:`read_interaction_cases` raises :class:`~datamodules.errors.ScenarioSkipped` or, given a
 ``skipped`` list, reports it there; :func:`cut_recording` leaves such windows out and reports them
@@ -180,8 +181,17 @@ def default_map_path(csv_path: str | os.PathLike[str], location: str) -> Path:
 # --- lanes ---------------------------------------------------------------------------------------
 
 
+def _map_lanes(osm: Path) -> dict[str, np.ndarray]:
+    """The lane fields of the map at ``osm``; a map without lanelets is an error."""
+    lanelet_map = load_lanelet2_map(osm)
+    if lanelet_map.num_lanelets == 0:
+        raise ScenarioReadError(osm, "the lanelet2 map has no lanelet (no lanes for any scenario)")
+    return _lane_fields_cached(lanelet_map)
+
+
 @functools.lru_cache(maxsize=64)
 def _lane_fields_cached(lanelet_map: LaneletMap) -> dict[str, np.ndarray]:
+    """The RawScenario lane fields of a whole map (shared: callers copy them)."""
     m = lanelet_map.num_lanelets
     lane_type = np.full(m, UNKNOWN, dtype=np.int64)
     turn = np.full(m, UNKNOWN, dtype=np.int64)
@@ -224,11 +234,6 @@ def _lane_fields_cached(lanelet_map: LaneletMap) -> dict[str, np.ndarray]:
         "lane_predecessor": np.asarray(lanelet_map.predecessor, dtype=np.int64),
         "lane_successor": np.asarray(lanelet_map.successor, dtype=np.int64),
     }
-
-
-def lane_fields(lanelet_map: LaneletMap) -> dict[str, np.ndarray]:
-    """The RawScenario lane fields of a whole lanelet map (fresh, writable copies)."""
-    return {name: value.copy() for name, value in _lane_fields_cached(lanelet_map).items()}
 
 
 # --- one case ------------------------------------------------------------------------------------
@@ -281,6 +286,10 @@ def _rows_from_frame(path: Path, frame: pd.DataFrame, integer_ids: bool = True) 
     if np.any(bad):
         row = int(np.flatnonzero(bad)[0])
         raise ScenarioReadError(path, f"non-finite x/y for track {track_ids[row]} at frame {frames[row]}{where(row)}")
+    timestamp = _floats(frame["timestamp_ms"]) / 1000.0
+    if not np.all(np.isfinite(timestamp)):
+        row = int(np.flatnonzero(~np.isfinite(timestamp))[0])
+        raise ScenarioReadError(path, f"non-numeric timestamp_ms for track {track_ids[row]} at frame {frames[row]}{where(row)}")
     keys = [frame["case_id"].to_numpy()] if "case_id" in frame.columns else []
     row = _first_duplicate([*keys, track_ids, frames])
     if row >= 0:
@@ -289,7 +298,7 @@ def _rows_from_frame(path: Path, frame: pd.DataFrame, integer_ids: bool = True) 
         track_ids=track_ids,
         agent_ids=_integers(path, frame["track_id"], "track_id") if integer_ids else np.zeros(len(frame), np.int64),
         step=frames - 1,
-        timestamp=_floats(frame["timestamp_ms"]) / 1000.0,
+        timestamp=timestamp,
         agent_type=_agent_types(path, frame["agent_type"]),
         xy=xy,
         velocity=np.stack([_floats(frame["vx"]), _floats(frame["vy"])], axis=-1),
@@ -362,6 +371,9 @@ def _build_scenario(
     heading[a, s] = np.where(is_car, rows.psi[use], from_velocity)
     timestamps = np.full(t, np.nan)
     timestamps[rows.step] = rows.timestamp
+    if np.any(timestamps[rows.step] != rows.timestamp):
+        step = int(rows.step[np.flatnonzero(timestamps[rows.step] != rows.timestamp)[0]])
+        raise ScenarioReadError(path, f"frame {step + 1} has several timestamp_ms values (case {case_id})")
     first = first_row[keep]
     length = np.where(types == _CAR, rows.length[first], np.nan)
     width = np.where(types == _CAR, rows.width[first], np.nan)
@@ -427,7 +439,7 @@ def read_interaction_cases(
     location = location_of(path)
     osm = Path(map_path) if map_path is not None else default_map_path(path, location)
     frame = _read_csv(path, CASE_COLUMNS, "case")
-    lanes = _lane_fields_cached(load_lanelet2_map(osm))
+    lanes = _map_lanes(osm)
     cases = _integers(path, frame["case_id"], "case_id")
     all_rows = _rows_from_frame(path, frame)
     num_steps = num_historical_steps + num_future_steps
@@ -552,7 +564,7 @@ def cut_recording(
     vehicle_path = Path(vehicle_csv)
     location = vehicle_path.parent.name
     osm = Path(map_path) if map_path is not None else default_map_path(vehicle_path, location)
-    lanes = _lane_fields_cached(load_lanelet2_map(osm))
+    lanes = _map_lanes(osm)
     recording = read_recording(vehicle_path, pedestrian_csv)
     window = num_historical_steps + num_future_steps
     frames = recording["frame_id"].to_numpy()
