@@ -308,3 +308,31 @@ def test_real_derived_map(sample_data: Path, city: str) -> None:
         assert argoverse_map.lane_ids_in_xy_bbox(x, y, 40.0).tolist() == naive_box_query(
             argoverse_map.halluc_bboxes, lane_ids, box
         )
+
+
+def test_real_size_official_file_agrees_with_the_derived_source(sample_data: Path, tmp_path: Path) -> None:
+    """The real PIT centerlines and rebuilt connectivity, written in the official format, read back
+    by the XML reader: the same lanes, centerlines, relations and query answers."""
+    derived = load_argoverse_map(sample_data / "argoverse1" / "map_derived", "PIT")
+    lanes = [
+        SyntheticLane(
+            lane_id,
+            derived.centerline(lane_id),
+            predecessors=derived.predecessors(lane_id),
+            successors=derived.successors(lane_id),
+            bbox=tuple(derived.halluc_bboxes[row]),
+        )
+        for row, lane_id in enumerate(derived.lane_ids.tolist())
+    ]
+    official = ArgoverseMap.from_official(*write_official_map(tmp_path, "PIT", lanes))
+    np.testing.assert_array_equal(official.lane_ids, derived.lane_ids)
+    np.testing.assert_array_equal(official.centerline_offsets, derived.centerline_offsets)
+    np.testing.assert_array_equal(official.centerline_points, derived.centerline_points)
+    np.testing.assert_array_equal(official.halluc_bboxes, derived.halluc_bboxes)
+    for name in ("predecessor_offsets", "predecessor_ids", "successor_offsets", "successor_ids"):
+        np.testing.assert_array_equal(getattr(official, name), getattr(derived, name), err_msg=name)
+    x, y = derived.centerline_points[len(derived.centerline_points) // 2]
+    crop = official.lane_ids_in_xy_bbox(x, y, 80.0)
+    np.testing.assert_array_equal(crop, derived.lane_ids_in_xy_bbox(x, y, 80.0))
+    for name in ("predecessor", "successor"):
+        np.testing.assert_array_equal(official.relation_edges(crop)[name], derived.relation_edges(crop)[name])
