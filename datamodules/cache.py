@@ -1,0 +1,184 @@
+"""The on-disk scenario cache: file format, atomic writes, versioning and the manifest.
+
+A cache folder holds one split of one dataset::
+
+    <cache_dir>/<dataset>_<split>/
+        cache.json        header, written first: format version and the options fingerprint
+        <key>.pt          one scenario each (see below)
+        manifest.json     written last, atomically: the keys in order, file sizes, counted skips
+
+Every file is written to a hidden temporary file in the same folder, flushed to disk with
+``fsync`` and moved into place with ``os.replace``, so a reader never sees a half-written file:
+after a crash a scenario file is either complete or absent (a leftover ``.*.tmp`` is removed on the
+next run). ``manifest.json`` exists only once every key has been converted or counted as a skip,
+so a split's length is known without looking at the raw files again.
+
+A scenario file is ``torch.save`` of a plain dictionary (strings, ints and tensors only)::
+
+    {"format": "gamdtp-scenario", "version": CACHE_VERSION, "fingerprint": <hex>,
+     "key": <key>, "data": graph_to_dict(ScenarioData)}
+
+and is loaded with ``torch.load(weights_only=True)``: nothing in a cache is unpickled, so a
+crafted file is refused (:class:`CacheFileError`) instead of running code.
+
+The *fingerprint* hashes :data:`CACHE_VERSION`, the graph layout version (when
+:mod:`datamodules.graph` defines ``LAYOUT_VERSION``), the dataset, the split and the source's
+options. Bump :data:`CACHE_VERSION` whenever the cached layout changes: an existing cache with
+another fingerprint is then rebuilt, with a message that says why.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pickle
+import uuid
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+
+CACHE_VERSION = 1
+"""Version of the cached scenario layout; bump it when graph.py's output or this format changes."""
+
+FILE_FORMAT = "gamdtp-scenario"
+MANIFEST_FORMAT = "gamdtp-cache-manifest"
+HEADER_NAME = "cache.json"
+MANIFEST_NAME = "manifest.json"
+SUFFIX = ".pt"
+TMP_SUFFIX = ".tmp"
+
+
+class CacheFileError(ValueError):
+    """A cache file cannot be used: refused by the safe loader, corrupt, or from another build.
+
+    Attributes:
+        path: the file.
+        reason: what is wrong with it, in words.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], reason: str) -> None:
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:
+        return (type(self), (self.path, self.reason))
+
+
+def graph_layout_version() -> object:
+    """``datamodules.graph.LAYOUT_VERSION`` if the graph builder defines one, else ``None``."""
+    from datamodules import graph
+
+    return getattr(graph, "LAYOUT_VERSION", None)
+
+
+def fingerprint(dataset: str, split: str, options: Mapping[str, Any]) -> str:
+    """A hex digest of everything that decides the content of a cache folder."""
+    identity = {
+        "cache_version": CACHE_VERSION,
+        "graph_layout": graph_layout_version(),
+        "dataset": dataset,
+        "split": split,
+        "options": dict(options),
+    }
+    text = json.dumps(identity, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def _fsync_dir(directory: Path) -> None:
+    descriptor = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+def atomic_write(path: Path, write: Any) -> int:
+    """Write ``path`` atomically: ``write(file)`` fills a temporary file that then replaces it.
+
+    Returns the number of bytes written. The temporary file lives in the same folder (so
+    ``os.replace`` is atomic), starts with ``.`` and ends with ``.tmp``; it is removed on failure.
+    """
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}{TMP_SUFFIX}")
+    try:
+        with open(tmp, "wb") as handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+            size = handle.tell()
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return size
+
+
+def write_json(path: Path, content: Mapping[str, Any]) -> None:
+    """Write a JSON file atomically (and make the rename durable)."""
+    text = json.dumps(content, indent=1, sort_keys=True).encode()
+    atomic_write(path, lambda handle: handle.write(text))
+    _fsync_dir(path.parent)
+
+
+def read_json(path: Path) -> dict[str, Any] | None:
+    """The JSON object in ``path``, ``None`` if it does not exist; ``CacheFileError`` if corrupt."""
+    try:
+        content = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as error:
+        raise CacheFileError(path, f"unreadable cache metadata ({error}); delete the folder to rebuild") from error
+    if not isinstance(content, dict):
+        raise CacheFileError(path, "cache metadata is not a JSON object; delete the folder to rebuild")
+    return content
+
+
+def save_scenario(path: Path, key: str, fingerprint_: str, data: Mapping[str, Any]) -> int:
+    """Save one scenario dictionary atomically; returns the file size in bytes."""
+    payload = {"format": FILE_FORMAT, "version": CACHE_VERSION, "fingerprint": fingerprint_, "key": key, "data": dict(data)}
+    return atomic_write(path, lambda handle: torch.save(payload, handle))
+
+
+def load_scenario(path: str | os.PathLike[str], expected_fingerprint: str | None = None) -> dict[str, Any]:
+    """Load a scenario file with ``torch.load(weights_only=True)`` and return its ``data`` dict.
+
+    Raises:
+        CacheFileError: naming the file, when the safe loader refuses it (a pickle of arbitrary
+            objects, for example a crafted file), when it is truncated or corrupt, when it is not a
+            gamdtp scenario file, or when it belongs to another cache build.
+    """
+    path = Path(path)
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as error:
+        first_line = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise CacheFileError(
+            path,
+            "refused to load: torch.load(weights_only=True) rejects its content, so it is not a gamdtp "
+            f"cache file (it may be a crafted pickle; nothing in it was run): {first_line}",
+        ) from error
+    except FileNotFoundError as error:
+        raise CacheFileError(path, "cache file is missing; rebuild the cache (gamdtp preprocess --force)") from error
+    except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError) as error:
+        raise CacheFileError(path, f"corrupt cache file ({type(error).__name__}: {error})") from error
+    if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT or not isinstance(payload.get("data"), dict):
+        raise CacheFileError(path, f"not a gamdtp scenario file (expected a dict with format={FILE_FORMAT!r})")
+    if payload.get("version") != CACHE_VERSION:
+        raise CacheFileError(
+            path, f"cache version {payload.get('version')!r}, this gamdtp reads {CACHE_VERSION}; rebuild the cache"
+        )
+    if expected_fingerprint is not None and payload.get("fingerprint") != expected_fingerprint:
+        raise CacheFileError(path, "file belongs to another cache build (fingerprint differs); rebuild the cache")
+    return payload["data"]
+
+
+def is_temporary(name: str) -> bool:
+    return name.startswith(".") and name.endswith(TMP_SUFFIX)
+
+
+def file_name(key: str) -> str:
+    return f"{key}{SUFFIX}"

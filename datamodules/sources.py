@@ -1,0 +1,449 @@
+"""Scenario sources: where the raw scenarios of one dataset split are, and how to read one.
+
+The cache (:mod:`datamodules.dataset`) is the same for every dataset. What differs is only
+
+* how to list the scenarios of a raw split *cheaply* (:meth:`ScenarioSource.keys`: directory names,
+  file names, or the ``case_id`` column of a csv; never a full parse), and
+* how to turn one listed scenario (a *key*) into a :class:`~datamodules.scenario.RawScenario`
+  (:meth:`ScenarioSource.read`, delegating to the dataset's reader in :mod:`datamodules.readers`).
+
+A source is a small, picklable object: the preprocessing workers receive a copy of it. Keys are
+short strings that are also safe as file names (the cache stores ``<key>.pt``). Keys that come
+from the same raw file share a *group* (:meth:`ScenarioSource.group`); a worker reads a whole group
+with one :meth:`ScenarioSource.read_many` call, so a csv that holds many cases is parsed once.
+
+:meth:`ScenarioSource.options` lists every option that changes what is read; the cache
+fingerprints it, so changing an option (for example the INTERACTION window stride) invalidates the
+cache instead of silently reusing scenarios read the old way.
+
+Raw layouts (``root`` is the dataset folder):
+
+========== ====================================================================================
+dataset    layout
+========== ====================================================================================
+av2        ``root/<split>/<scenario_id>/scenario_<id>.parquet`` + ``log_map_archive_<id>.json``
+argoverse1 ``root/<split>/data/<sequence>.csv`` (or ``root/<split>/<sequence>.csv``); the map
+           folder is ``map_dir`` (see :class:`Argoverse1Source`)
+interaction ``root/<split>/*.csv`` case files (v1.2), maps in ``root/maps/<location>.osm``; or
+           raw recordings ``root/<split>/<location>/vehicle_tracks_<n>.csv`` cut into windows
+           (see :class:`InteractionSource`)
+========== ====================================================================================
+"""
+
+from __future__ import annotations
+
+import abc
+import re
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any, ClassVar
+
+from datamodules.errors import ScenarioReadError, ScenarioSkipped
+from datamodules.scenario import RawScenario
+
+JSONValue = Any  # str | int | float | bool | None | list | dict of those
+_SAFE_KEY = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+
+class ScenarioSource(abc.ABC):
+    """The raw scenarios of one split of one dataset.
+
+    Args:
+        root: the dataset folder (the layout is in the module docstring).
+        split: the split folder name (``train``, ``val``, ``test``, or any folder under ``root``).
+        num_historical_steps: observed steps, the last one being the current step.
+        num_future_steps: steps to predict.
+    """
+
+    dataset: ClassVar[str]
+    default_num_historical_steps: ClassVar[int]
+    default_num_future_steps: ClassVar[int]
+    task_size: ClassVar[int] = 64
+    """At most this many keys of one group go to a worker at a time."""
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str,
+        *,
+        num_historical_steps: int | None = None,
+        num_future_steps: int | None = None,
+    ) -> None:
+        self.root = Path(root).expanduser()
+        self.split = split
+        self.num_historical_steps = (
+            self.default_num_historical_steps if num_historical_steps is None else int(num_historical_steps)
+        )
+        self.num_future_steps = self.default_num_future_steps if num_future_steps is None else int(num_future_steps)
+
+    @property
+    def split_dir(self) -> Path:
+        return self.root / self.split
+
+    @property
+    def cache_name(self) -> str:
+        """The name of this source's folder in the cache (one per dataset and split)."""
+        return f"{self.dataset}_{self.split.replace('/', '_')}"
+
+    def check_split_dir(self) -> Path:
+        """Return the split folder, or raise ``FileNotFoundError`` saying what is expected there."""
+        if not self.split_dir.is_dir():
+            raise FileNotFoundError(
+                f"{self.dataset} split {self.split!r}: folder {self.split_dir} does not exist; "
+                f"expected {self.layout_hint()} (check --root and --split)"
+            )
+        return self.split_dir
+
+    @abc.abstractmethod
+    def layout_hint(self) -> str:
+        """Words describing what the split folder should hold (for error messages)."""
+
+    @abc.abstractmethod
+    def keys(self) -> list[str]:
+        """The split's scenario keys, sorted, found without parsing any scenario."""
+
+    @abc.abstractmethod
+    def read(self, key: str) -> RawScenario:
+        """Read one scenario; raises :class:`ScenarioReadError` or :class:`ScenarioSkipped`."""
+
+    @abc.abstractmethod
+    def path(self, key: str) -> Path:
+        """The raw file or folder a key is read from (for messages)."""
+
+    def group(self, key: str) -> str:
+        """Keys with the same group are read together by one :meth:`read_many` call."""
+        return key
+
+    def read_many(self, keys: Sequence[str]) -> Iterator[tuple[str, RawScenario | ScenarioReadError | ScenarioSkipped]]:
+        """Read several keys of one group, yielding each scenario or the data error it raised.
+
+        Errors that are not data errors (programming errors) propagate.
+        """
+        for key in keys:
+            try:
+                yield key, self.read(key)
+            except (ScenarioReadError, ScenarioSkipped) as error:
+                yield key, error
+
+    def options(self) -> dict[str, JSONValue]:
+        """Every option that changes what is read (fingerprinted by the cache)."""
+        return {
+            "num_historical_steps": self.num_historical_steps,
+            "num_future_steps": self.num_future_steps,
+        }
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(root={str(self.root)!r}, split={self.split!r}, options={self.options()})"
+
+
+class AV2Source(ScenarioSource):
+    """Argoverse 2 motion forecasting: one folder per scenario (the key is the scenario id)."""
+
+    dataset = "av2"
+    default_num_historical_steps = 50
+    default_num_future_steps = 60
+
+    def layout_hint(self) -> str:
+        return "one folder per scenario holding scenario_<id>.parquet and log_map_archive_<id>.json"
+
+    def keys(self) -> list[str]:
+        split_dir = self.check_split_dir()
+        return sorted(entry.name for entry in split_dir.iterdir() if entry.is_dir() and not entry.name.startswith("."))
+
+    def path(self, key: str) -> Path:
+        return self.split_dir / key
+
+    def read(self, key: str) -> RawScenario:
+        from datamodules.readers.av2 import read_av2_scenario
+
+        return read_av2_scenario(
+            self.path(key),
+            split=self.split,
+            num_historical_steps=self.num_historical_steps,
+            num_future_steps=self.num_future_steps,
+        )
+
+
+class Argoverse1Source(ScenarioSource):
+    """Argoverse 1.1 motion forecasting: one csv per sequence (the key is the file stem).
+
+    Args:
+        map_dir: the map folder given to the reader (default: the reader's default, derived from
+            ``root``).
+    """
+
+    dataset = "argoverse1"
+    default_num_historical_steps = 20
+    default_num_future_steps = 30
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str,
+        *,
+        map_dir: str | Path | None = None,
+        map_radius: float = 50.0,
+        min_heading_displacement: float = 1.0,
+        **steps: Any,
+    ) -> None:
+        super().__init__(root, split, **steps)
+        self.map_dir = None if map_dir is None else Path(map_dir).expanduser()
+        self.map_radius = float(map_radius)
+        self.min_heading_displacement = float(min_heading_displacement)
+
+    def layout_hint(self) -> str:
+        return "the sequence csv files, in a data/ sub-folder or directly"
+
+    def _csv_dir(self) -> Path:
+        data_dir = self.split_dir / "data"
+        return data_dir if data_dir.is_dir() else self.split_dir
+
+    def keys(self) -> list[str]:
+        self.check_split_dir()
+        return sorted((entry.stem for entry in self._csv_dir().glob("*.csv")), key=_natural)
+
+    def path(self, key: str) -> Path:
+        return self._csv_dir() / f"{key}.csv"
+
+    def read(self, key: str) -> RawScenario:
+        from datamodules.readers.argoverse1 import read_argoverse1_scenario
+
+        return read_argoverse1_scenario(
+            self.path(key),
+            split=self.split,
+            map_dir=self.map_dir,
+            num_historical_steps=self.num_historical_steps,
+            num_future_steps=self.num_future_steps,
+            map_radius=self.map_radius,
+            min_heading_displacement=self.min_heading_displacement,
+        )
+
+    def options(self) -> dict[str, JSONValue]:
+        from datamodules.readers.argoverse1 import DEFAULT_MAP_DIRS
+
+        map_dirs = [self.map_dir] if self.map_dir is not None else [self.root / name for name in DEFAULT_MAP_DIRS]
+        return {
+            **super().options(),
+            "map_dir": None if self.map_dir is None else str(self.map_dir),
+            "map_radius": self.map_radius,
+            "min_heading_displacement": self.min_heading_displacement,
+            "map_files": _file_signature(map_dirs, "*"),
+        }
+
+
+class InteractionSource(ScenarioSource):
+    """INTERACTION: v1.2 case files, or raw recordings cut into windows.
+
+    The split folder holds either case csv files (``<location>_<split>.csv``; the key of a case
+    is ``<file stem>-<case_id>``, all cases of a file are one group) or one folder per location
+    with raw recordings ``vehicle_tracks_<n>.csv`` (+ ``pedestrian_tracks_<n>.csv``), cut into
+    windows of ``num_historical_steps + num_future_steps`` frames every ``window_stride`` frames
+    (the key is ``<location>-<recording>-f<start frame>``, a recording is one group).
+
+    Args:
+        map_dir: the folder of the ``<location>.osm`` maps (default ``root/maps``).
+        window_stride: frames between the starts of consecutive recording windows.
+        windows: which recording windows this source holds: ``"all"``, or the ``"train"`` /
+            ``"val"`` part of a time-based split of each recording
+            (:func:`~datamodules.readers.interaction.split_windows_in_time`, with
+            ``val_fraction`` and ``gap_frames``); each part has its own cache folder.
+    """
+
+    dataset = "interaction"
+    default_num_historical_steps = 10
+    default_num_future_steps = 30
+    task_size = 256
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str,
+        *,
+        map_dir: str | Path | None = None,
+        window_stride: int = 10,
+        windows: str = "all",
+        val_fraction: float = 0.2,
+        gap_frames: int | None = None,
+        **steps: Any,
+    ) -> None:
+        super().__init__(root, split, **steps)
+        if windows not in ("all", "train", "val"):
+            raise ValueError(f"windows must be 'all', 'train' or 'val', not {windows!r}")
+        if int(window_stride) < 1:
+            raise ValueError(f"window_stride must be >= 1, got {window_stride}")
+        self.map_dir = Path(map_dir).expanduser() if map_dir is not None else self.root / "maps"
+        self.window_stride = int(window_stride)
+        self.windows = windows
+        self.val_fraction = float(val_fraction)
+        self.gap_frames = self.window_frames if gap_frames is None else int(gap_frames)
+        self._is_recording_split: bool | None = None
+
+    @property
+    def window_frames(self) -> int:
+        return self.num_historical_steps + self.num_future_steps
+
+    @property
+    def cache_name(self) -> str:
+        return super().cache_name + ("" if self.windows == "all" else f"_{self.windows}")
+
+    def layout_hint(self) -> str:
+        return "INTERACTION case csv files, or one folder per location with vehicle_tracks_<n>.csv recordings"
+
+    def _recordings(self) -> list[Path]:
+        return sorted(self.split_dir.glob("*/vehicle_tracks_*.csv"))
+
+    def is_recording_split(self) -> bool:
+        """Whether the split folder holds raw recordings (else case files)."""
+        if self._is_recording_split is None:
+            self._is_recording_split = not any(self.split_dir.glob("*.csv")) and bool(self._recordings())
+        return self._is_recording_split
+
+    def keys(self) -> list[str]:
+        from datamodules.readers.interaction import list_interaction_cases
+
+        self.check_split_dir()
+        if not self.is_recording_split():
+            if self.windows != "all":
+                raise ValueError(f"{self.split_dir} holds case files: windows={self.windows!r} applies to recordings only")
+            return [f"{csv.stem}-{case}" for csv in sorted(self.split_dir.glob("*.csv")) for case in list_interaction_cases(csv)]
+        return [
+            f"{vehicle_csv.parent.name}-{vehicle_csv.stem}-f{start}"
+            for vehicle_csv in self._recordings()
+            for start in self._window_starts(vehicle_csv)
+        ]
+
+    def _window_starts(self, vehicle_csv: Path) -> list[int]:
+        """The start frames of this source's windows of one recording (frame columns only)."""
+        from datamodules.readers.interaction import pedestrian_file_of, recording_window_starts, split_windows_in_time
+
+        first, last = None, None
+        for path in (vehicle_csv, pedestrian_file_of(vehicle_csv)):
+            if path.is_file():
+                frames = _frame_column(path)
+                if len(frames):
+                    first = min(int(frames.min()), first if first is not None else int(frames.min()))
+                    last = max(int(frames.max()), last if last is not None else int(frames.max()))
+        if first is None or last is None:
+            return []
+        starts = recording_window_starts(first, last, self.window_frames, self.window_stride)
+        if self.windows == "all":
+            return starts
+        train, val = split_windows_in_time(starts, self.window_frames, self.val_fraction, self.gap_frames)
+        return train if self.windows == "train" else val
+
+    def _parse(self, key: str) -> tuple[Path, int]:
+        """The file and the case id / start frame of a key."""
+        stem, _, number = key.rpartition("-")
+        if self.is_recording_split():
+            location, _, recording = stem.partition("-")
+            return self.split_dir / location / f"{recording}.csv", int(number.removeprefix("f"))
+        return self.split_dir / f"{stem}.csv", int(number)
+
+    def path(self, key: str) -> Path:
+        return self._parse(key)[0]
+
+    def group(self, key: str) -> str:
+        return key.rpartition("-")[0]
+
+    def _map_path(self, location: str) -> Path:
+        return self.map_dir / f"{location}.osm"
+
+    def read(self, key: str) -> RawScenario:
+        ((_, result),) = self.read_many([key])
+        if isinstance(result, Exception):
+            raise result
+        return result
+
+    def read_many(self, keys: Sequence[str]) -> Iterator[tuple[str, RawScenario | ScenarioReadError | ScenarioSkipped]]:
+        from datamodules.readers.interaction import cut_recording, location_of, read_interaction_cases
+
+        parsed = [self._parse(key) for key in keys]
+        path = parsed[0][0]
+        if any(other != path for other, _ in parsed):
+            raise ValueError(f"read_many got keys of several files: {sorted({str(p) for p, _ in parsed})}")
+        numbers = [number for _, number in parsed]
+        skipped: list[tuple[int, str]] = []
+        options = {"num_historical_steps": self.num_historical_steps, "num_future_steps": self.num_future_steps}
+        try:
+            if self.is_recording_split():
+                result = cut_recording(
+                    path, self._map_path(path.parent.name), stride=self.window_stride,
+                    split=self.split if self.windows == "all" else self.windows, start_frames=numbers, **options,
+                )  # fmt: skip
+                scenarios = {int(raw.extras["start_frame"]): raw for raw in result.scenarios}
+                skipped = result.skipped
+            else:
+                cases = read_interaction_cases(
+                    path, self._map_path(location_of(path)), split=self.split, case_ids=numbers, skipped=skipped, **options
+                )
+                scenarios = {raw.case_id: raw for raw in cases}
+        except ScenarioReadError as error:
+            for key in keys:
+                yield key, error
+            return
+        reasons = dict(skipped)
+        for key, number in zip(keys, numbers):
+            if number in scenarios:
+                yield key, scenarios[number]
+            elif number in reasons:
+                yield key, ScenarioSkipped(path, reasons[number])
+            else:
+                raise RuntimeError(f"{path}: the reader returned nothing for {key!r}")
+
+    def options(self) -> dict[str, JSONValue]:
+        return {
+            **super().options(),
+            "map_dir": str(self.map_dir),
+            "window_stride": self.window_stride,
+            "windows": self.windows,
+            "val_fraction": self.val_fraction,
+            "gap_frames": self.gap_frames,
+            "map_files": _file_signature([self.map_dir], "*.osm"),
+        }
+
+
+def _frame_column(path: Path) -> Any:
+    """The ``frame_id`` column of a track file (nothing else is parsed)."""
+    import pandas as pd
+
+    try:
+        return pd.read_csv(path, usecols=["frame_id"])["frame_id"].to_numpy()
+    except (OSError, ValueError) as error:
+        raise ScenarioReadError(path, f"cannot read the frame_id column ({error})") from error
+
+
+def _file_signature(folders: Sequence[Path], pattern: str) -> list[list[JSONValue]]:
+    """``[folder/name, size]`` of the files matching ``pattern`` in ``folders`` (map changes invalidate)."""
+    return [
+        [f"{folder.name}/{path.name}", path.stat().st_size]
+        for folder in folders
+        if folder.is_dir()
+        for path in sorted(folder.glob(pattern))
+        if path.is_file()
+    ]
+
+
+def _natural(name: str) -> tuple[int, int | str]:
+    """Sort numeric file stems by number (``2`` before ``10``), others by name after them."""
+    return (0, int(name)) if name.isdigit() else (1, name)
+
+
+SOURCES: dict[str, type[ScenarioSource]] = {
+    AV2Source.dataset: AV2Source,
+    Argoverse1Source.dataset: Argoverse1Source,
+    InteractionSource.dataset: InteractionSource,
+}
+
+
+def make_source(dataset: str, root: str | Path, split: str, **options: Any) -> ScenarioSource:
+    """The source of ``dataset`` (``av2``, ``argoverse1``, ``interaction``) for one split."""
+    if dataset not in SOURCES:
+        raise ValueError(f"unknown dataset {dataset!r}: choose one of {sorted(SOURCES)}")
+    return SOURCES[dataset](root, split, **options)
+
+
+def check_key(key: str) -> str:
+    """Return ``key`` if it is usable as a cache file name, else raise ``ValueError``."""
+    if not _SAFE_KEY.match(key) or len(key) > 200:
+        raise ValueError(f"scenario key {key!r} is not a safe file name (letters, digits, '.', '_', '-')")
+    return key
