@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import functools
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree
 
@@ -89,15 +89,20 @@ class ArgoverseMap:
     predecessor_ids: np.ndarray  # [E_p] int64
     successor_offsets: np.ndarray  # [L + 1] int64
     successor_ids: np.ndarray  # [E_s] int64
+    _order: np.ndarray = field(init=False, repr=False)  # [L] rows sorted by lane id
+    _sorted_ids: np.ndarray = field(init=False, repr=False)  # [L] lane ids, ascending
 
     def __post_init__(self) -> None:
         order = np.argsort(self.lane_ids, kind="stable")
         sorted_ids = self.lane_ids[order]
         if np.any(sorted_ids[1:] == sorted_ids[:-1]):
             duplicate = int(sorted_ids[1:][sorted_ids[1:] == sorted_ids[:-1]][0])
-            raise ScenarioReadError(self.files[0], f"lane id {duplicate} appears more than once")
+            raise ScenarioReadError(self.files[-1], f"lane id {duplicate} appears more than once")
         object.__setattr__(self, "_order", order)
         object.__setattr__(self, "_sorted_ids", sorted_ids)
+
+    def __repr__(self) -> str:
+        return f"ArgoverseMap(city={self.city!r}, source={self.source!r}, lanes={self.num_lanes}, files={self.files})"
 
     # --- construction -------------------------------------------------------------------------
 
@@ -200,12 +205,12 @@ class ArgoverseMap:
     def rows(self, lane_ids: np.ndarray | list[int]) -> np.ndarray:
         """Table rows of the given lane ids ``[K]`` int64; ``KeyError`` for an id not in the map."""
         lane_ids = np.asarray(lane_ids, dtype=np.int64).reshape(-1)
-        position = np.searchsorted(self._sorted_ids, lane_ids)  # type: ignore[attr-defined]
+        position = np.searchsorted(self._sorted_ids, lane_ids)
         position = np.minimum(position, self.num_lanes - 1)
-        found = self._sorted_ids[position] == lane_ids  # type: ignore[attr-defined]
+        found = self._sorted_ids[position] == lane_ids
         if not np.all(found):
             raise KeyError(f"lane {int(lane_ids[~found][0])} is not in the {self.city} map ({self.files[0]})")
-        return self._order[position]  # type: ignore[attr-defined]
+        return self._order[position]
 
     def lane_ids_in_box(self, xmin: float, ymin: float, xmax: float, ymax: float) -> np.ndarray:
         """Ids of the lanes whose halluc bbox overlaps the box (touching counts), in table order."""
