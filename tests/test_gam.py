@@ -301,3 +301,16 @@ def test_two_layer_model_trains_on_a_toy_target() -> None:
         optimiser.step()
         losses.append(loss.item())
     assert losses[-1] < 0.3 * losses[0], losses[::10]
+
+
+def test_bf16_autocast_stays_close_and_trains() -> None:
+    layer = GAMLayer(D, num_heads=4, mamba_kwargs=MAMBA).eval()
+    x = torch.randn(30, D)
+    edge_index, edge_attr = _graph(30, 90)
+    sequences = sequences_from_ids(torch.arange(30) % 4)
+    reference = layer(x, edge_index, sequences, edge_attr.float())
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = layer(x, edge_index, sequences, edge_attr.float())
+    assert (out.float() - reference).abs().max() < 2e-2 * reference.abs().max()
+    out.float().square().mean().backward()
+    assert all(torch.isfinite(p.grad).all() for p in layer.parameters() if p.grad is not None)
