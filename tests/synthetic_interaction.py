@@ -68,7 +68,9 @@ def write_lanelet2_osm(path: Path) -> Path:
             if point not in node_ids:
                 node_ids[point] = 1000 + len(node_ids)
                 lat, lon = _lat_lon(*point)
-                lines.append(f'  <node id="{node_ids[point]}" visible="true" version="1" lat="{lat:.11f}" lon="{lon:.11f}" />')
+                lines.append(
+                    f'  <node id="{node_ids[point]}" visible="true" version="1" lat="{lat:.11f}" lon="{lon:.11f}" />'
+                )
     for way_id, (points, tags) in ways.items():
         lines.append(f'  <way id="{way_id}" visible="true" version="1">')
         lines += [f'    <nd ref="{node_ids[point]}" />' for point in points]
@@ -127,7 +129,20 @@ class SyntheticTrack:
         return out
 
 
-CASE_HEADER = ["case_id", "track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad", "length", "width"]
+CASE_HEADER = [
+    "case_id",
+    "track_id",
+    "frame_id",
+    "timestamp_ms",
+    "agent_type",
+    "x",
+    "y",
+    "vx",
+    "vy",
+    "psi_rad",
+    "length",
+    "width",
+]
 
 
 def write_case_csv(path: Path, cases: dict[int, list[SyntheticTrack]], test_columns: bool = False) -> Path:

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
-import xml.etree.ElementTree as ElementTree
+from collections.abc import Callable
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 import pandas as pd
@@ -22,7 +23,7 @@ from datamodules.readers.interaction import (
     split_windows_in_time,
 )
 from datamodules.readers.lanelet2_osm import load_lanelet2_map
-from datamodules.scenario import AGENT_CATEGORIES, AGENT_TYPES, POLYLINE_SIDES
+from datamodules.scenario import AGENT_CATEGORIES, AGENT_TYPES, POLYLINE_SIDES, RawScenario
 from tests.synthetic_interaction import SyntheticTrack, write_case_csv, write_lanelet2_osm, write_recording
 
 CAR, PED = "car", "pedestrian/bicycle"
@@ -45,7 +46,10 @@ def root(tmp_path: Path) -> Path:
 
 
 def _case_file(root: Path, tracks: list[SyntheticTrack] | None = None, **kwargs: object) -> Path:
-    cases = {1: tracks if tracks is not None else _tracks(), 2: [SyntheticTrack("1", CAR, 1, 40, (0.0, 1.0), (5.0, 0.0))]}
+    cases = {
+        1: tracks if tracks is not None else _tracks(),
+        2: [SyntheticTrack("1", CAR, 1, 40, (0.0, 1.0), (5.0, 0.0))],
+    }
     return write_case_csv(root / "train" / "SYN_Road_train.csv", cases, **kwargs)
 
 
@@ -93,7 +97,9 @@ def test_lanes_are_the_whole_map(root: Path) -> None:
     assert s.polyline_lane.tolist() == np.repeat(np.arange(6), 3).tolist()
     assert [POLYLINE_SIDES[i] for i in s.polyline_side[:3]] == ["left", "center", "right"]
     for row in range(6):
-        pieces = [s.polyline_points[s.polyline_offsets[3 * row + k] : s.polyline_offsets[3 * row + k + 1]] for k in range(3)]
+        pieces = [
+            s.polyline_points[s.polyline_offsets[3 * row + k] : s.polyline_offsets[3 * row + k + 1]] for k in range(3)
+        ]
         assert np.array_equal(pieces[0], m.left_bound(row)) and np.array_equal(pieces[2], m.right_bound(row))
         assert np.array_equal(pieces[1], m.centerline(row))
         centerline = s.lane_centerline_points[s.lane_centerline_offsets[row] : s.lane_centerline_offsets[row + 1]]
@@ -139,7 +145,7 @@ def test_case_without_observed_agent_is_a_counted_skip(root: Path) -> None:
     assert [s.case_id for s in scenarios] == [2] and skipped == [(1, "no agent observed")]
 
 
-def _edit_csv(path: Path, edit) -> Path:  # noqa: ANN001
+def _edit_csv(path: Path, edit: Callable[[pd.DataFrame], object]) -> Path:
     frame = pd.read_csv(path, dtype=str, keep_default_na=False)
     edit(frame)
     frame.to_csv(path, index=False)
@@ -153,7 +159,10 @@ def _edit_csv(path: Path, edit) -> Path:  # noqa: ANN001
         (lambda f: f.loc.__setitem__((3, "x"), ""), "non-finite x/y for track 1 at frame 4"),
         (lambda f: f.loc.__setitem__((3, "y"), "nan"), "non-finite x/y"),
         (lambda f: f.loc.__setitem__((4, "frame_id"), "4"), "duplicate rows for track 1 at frame 4"),
-        (lambda f: f.loc.__setitem__((4, ["frame_id", "track_id"]), ["4", "1.0"]), "duplicate rows for track 1.0 at frame 4"),
+        (
+            lambda f: f.loc.__setitem__((4, ["frame_id", "track_id"]), ["4", "1.0"]),
+            "duplicate rows for track 1.0 at frame 4",
+        ),
         (lambda f: f.loc.__setitem__((0, "frame_id"), "41"), "frame_id 41 outside 1..40"),
         (lambda f: f.loc.__setitem__((0, "case_id"), "1.5"), "non-integer value '1.5'"),
         (lambda f: f.loc.__setitem__((0, "track_id"), "A7"), "column track_id has a non-integer"),
@@ -163,7 +172,7 @@ def _edit_csv(path: Path, edit) -> Path:  # noqa: ANN001
         (lambda f: f.loc.__setitem__((1, "timestamp_ms"), "250"), "frame 2 has several timestamp_ms values"),
     ],
 )
-def test_bad_case_file_names_the_file(root: Path, edit, message: str) -> None:  # noqa: ANN001
+def test_bad_case_file_names_the_file(root: Path, edit: Callable[[pd.DataFrame], object], message: str) -> None:
     path = _edit_csv(_case_file(root), edit)
     with pytest.raises(ScenarioReadError, match=message) as info:
         read_interaction_cases(path)
@@ -214,7 +223,10 @@ def _recording(root: Path) -> Path:
         SyntheticTrack("3", CAR, 1, 60, (0.0, 1.7), (6.0, 0.0)),
         SyntheticTrack("300", CAR, 25, 100, (0.0, 5.2), (5.0, 0.0)),
     ]
-    pedestrians = [SyntheticTrack("P1", PED, 5, 30, (11.0, -0.5), (0.0, 0.5)), SyntheticTrack("P2", PED, 30, 45, (12.0, 9.0), (0.0, -0.5))]
+    pedestrians = [
+        SyntheticTrack("P1", PED, 5, 30, (11.0, -0.5), (0.0, 0.5)),
+        SyntheticTrack("P2", PED, 30, 45, (12.0, 9.0), (0.0, -0.5)),
+    ]
     return write_recording(root / "recorded_trackfiles" / "SYN_Road", vehicles, pedestrians)
 
 
@@ -244,14 +256,19 @@ def test_recording_is_cut_into_renumbered_cases(root: Path) -> None:
 
 
 def test_recording_window_without_agents_is_skipped(root: Path) -> None:
-    vehicles = [SyntheticTrack("1", CAR, 1, 20, (0.0, 1.7), (6.0, 0.0)), SyntheticTrack("2", CAR, 70, 100, (0.0, 5.2), (5.0, 0.0))]
+    vehicles = [
+        SyntheticTrack("1", CAR, 1, 20, (0.0, 1.7), (6.0, 0.0)),
+        SyntheticTrack("2", CAR, 70, 100, (0.0, 5.2), (5.0, 0.0)),
+    ]
     path = write_recording(root / "recorded_trackfiles" / "SYN_Road", vehicles, [])
     result = cut_recording(path, stride=10)
     # a window is kept when a track has a row in its first 10 frames: track 1 (frames 1-20) or 2 (70-100)
     observed_starts = [start for start in result.start_frames if start <= 20 or 70 - 9 <= start <= 100]
     assert observed_starts == [1, 11, 61]
     assert [s.extras["start_frame"] for s in result.scenarios] == observed_starts
-    assert [start for start, _ in result.skipped] == [start for start in result.start_frames if start not in observed_starts]
+    assert [start for start, _ in result.skipped] == [
+        start for start in result.start_frames if start not in observed_starts
+    ]
     assert {reason for _, reason in result.skipped} == {"no agent observed"}
 
 
@@ -333,7 +350,7 @@ def _inside_any(points: np.ndarray, polygons: list[np.ndarray]) -> np.ndarray:
     return inside_any
 
 
-def _check_against_raw(scenario, table: pd.DataFrame, map_path: Path, num_historical: int = 10) -> None:  # noqa: ANN001
+def _check_against_raw(scenario: RawScenario, table: pd.DataFrame, map_path: Path, num_historical: int = 10) -> None:
     observed = table[table.frame_id <= num_historical]
     assert scenario.num_agents == observed.track_id.nunique()
     assert sorted(scenario.agent_ids.tolist()) == sorted(observed.track_id.astype(int).unique().tolist())
@@ -360,7 +377,10 @@ def test_every_real_train_case_converts(sample_data: Path) -> None:
         scenarios = read_interaction_cases(path, map_path)
         assert [s.case_id for s in scenarios] == sorted(table.case_id.astype(int).unique().tolist())
         lanelet_map = load_lanelet2_map(map_path)
-        polygons = [np.concatenate([lanelet_map.left_bound(r), lanelet_map.right_bound(r)[::-1]]) for r in range(lanelet_map.num_lanelets)]
+        polygons = [
+            np.concatenate([lanelet_map.left_bound(r), lanelet_map.right_bound(r)[::-1]])
+            for r in range(lanelet_map.num_lanelets)
+        ]
         for scenario in scenarios:
             _check_against_raw(scenario, table[table.case_id == scenario.case_id], map_path)
             # the csv coordinates are the map's: cars drive on lanelets

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import math
 import os
-import xml.etree.ElementTree as ElementTree
+from collections.abc import Callable
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 import pytest
@@ -199,7 +200,7 @@ def test_cache_returns_one_read_only_map_and_reloads_a_changed_file(tmp_path: Pa
         (lambda text: text.replace('lat="', 'lat="x', 1), "no numeric lat/lon"),
     ],
 )
-def test_bad_osm_names_the_file(tmp_path: Path, edit, message: str) -> None:  # noqa: ANN001
+def test_bad_osm_names_the_file(tmp_path: Path, edit: Callable[[str], str], message: str) -> None:
     path = write_lanelet2_osm(tmp_path / "Bad.osm")
     path.write_text(edit(path.read_text()))
     with pytest.raises(ScenarioReadError, match=message) as info:
@@ -291,7 +292,7 @@ def _compare_with_lanelet2(path: Path) -> dict[str, list[int]]:
         counts["centerline"][1] += 1
         if not same:
             worst = max(worst, _hausdorff(center, mine))
-    counts["centerline_worst_cm"] = [int(math.ceil(worst * 100))]
+    counts["centerline_worst_cm"] = [math.ceil(worst * 100)]
     return counts
 
 
@@ -306,9 +307,9 @@ def test_real_maps_match_lanelet2(sample_data: Path) -> None:
     worst_cm = 0
     for path in _real_maps(sample_data):
         counts = _compare_with_lanelet2(path)
-        for name in totals:
-            totals[name][0] += counts[name][0]
-            totals[name][1] += counts[name][1]
+        for name, total in totals.items():
+            total[0] += counts[name][0]
+            total[1] += counts[name][1]
         worst_cm = max(worst_cm, counts["centerline_worst_cm"][0])
     for name in RELATIONS:
         assert totals[name][0] == totals[name][1], (name, totals)

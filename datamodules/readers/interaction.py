@@ -201,7 +201,9 @@ def _lane_fields_cached(lanelet_map: LaneletMap) -> dict[str, np.ndarray]:
             lane_type[row] = LANE_TYPES.index(_LANE_TYPE[tags["subtype"]])
         if tags.get("turn_direction") in _TURN:
             turn[row] = TURN_DIRECTIONS.index(_TURN[tags["turn_direction"]])
-        controlled = lanelet_map.yield_lanelet[row] or bool(_CONTROL_ELEMENTS & set(lanelet_map.regulatory_subtypes[row]))
+        controlled = lanelet_map.yield_lanelet[row] or bool(
+            _CONTROL_ELEMENTS & set(lanelet_map.regulatory_subtypes[row])
+        )
         control[row] = int(controlled)
     pieces: list[np.ndarray] = []
     piece_lane: list[int] = []
@@ -289,7 +291,9 @@ def _rows_from_frame(path: Path, frame: pd.DataFrame, integer_ids: bool = True) 
     timestamp = _floats(frame["timestamp_ms"]) / 1000.0
     if not np.all(np.isfinite(timestamp)):
         row = int(np.flatnonzero(~np.isfinite(timestamp))[0])
-        raise ScenarioReadError(path, f"non-numeric timestamp_ms for track {track_ids[row]} at frame {frames[row]}{where(row)}")
+        raise ScenarioReadError(
+            path, f"non-numeric timestamp_ms for track {track_ids[row]} at frame {frames[row]}{where(row)}"
+        )
     keys = [frame["case_id"].to_numpy()] if "case_id" in frame.columns else []
     row = _first_duplicate([*keys, track_ids, frames])
     if row >= 0:
@@ -385,7 +389,9 @@ def _build_scenario(
         scored = to_predict[keep] == 1
         ego = np.flatnonzero(interesting[keep] == 1)
         if np.count_nonzero(interesting == 1) > 1:
-            raise ScenarioReadError(path, f"case {case_id} has {np.count_nonzero(interesting == 1)} interesting_agent tracks")
+            raise ScenarioReadError(
+                path, f"case {case_id} has {np.count_nonzero(interesting == 1)} interesting_agent tracks"
+            )
         av_index = int(ego[0]) if len(ego) else -1
     else:
         scored = types == _CAR
@@ -487,7 +493,9 @@ def pedestrian_file_of(vehicle_csv: str | os.PathLike[str]) -> Path:
     return path.with_name(path.name.replace("vehicle_tracks", "pedestrian_tracks"))
 
 
-def read_recording(vehicle_csv: str | os.PathLike[str], pedestrian_csv: str | os.PathLike[str] | None = None) -> pd.DataFrame:
+def read_recording(
+    vehicle_csv: str | os.PathLike[str], pedestrian_csv: str | os.PathLike[str] | None = None
+) -> pd.DataFrame:
     """The rows of a raw recording (vehicles, and pedestrians when the file exists) in one table.
 
     ``pedestrian_csv`` defaults to the sibling ``pedestrian_tracks_<n>.csv``; a missing default
@@ -500,7 +508,9 @@ def read_recording(vehicle_csv: str | os.PathLike[str], pedestrian_csv: str | os
     pedestrian_path = Path(pedestrian_csv) if pedestrian_csv is not None else pedestrian_file_of(vehicle_path)
     if pedestrian_csv is not None or pedestrian_path.is_file():
         pedestrians = _read_csv(pedestrian_path, PEDESTRIAN_TRACK_COLUMNS, "pedestrian track")
-        tables.append(pedestrians.assign(psi_rad=np.nan, length=np.nan, width=np.nan, source=1, file=str(pedestrian_path)))
+        tables.append(
+            pedestrians.assign(psi_rad=np.nan, length=np.nan, width=np.nan, source=1, file=str(pedestrian_path))
+        )
     for table, path in zip(tables, (vehicle_path, pedestrian_path)):
         _rows_from_frame(path, table, integer_ids=False)
     recording = pd.concat(tables, ignore_index=True)
@@ -629,7 +639,7 @@ def split_windows_in_time(
     if not starts:
         return [], []
     first, last = starts[0], starts[-1] + window_frames - 1
-    boundary = first + int(math.floor((1.0 - val_fraction) * (last - first + 1) + 0.5))
+    boundary = first + math.floor((1.0 - val_fraction) * (last - first + 1) + 0.5)
     val = [start for start in starts if start >= boundary]
     train = [start for start in starts if start + window_frames - 1 < boundary - gap_frames]
     return train, val

@@ -65,9 +65,9 @@ from __future__ import annotations
 import functools
 import math
 import os
-import xml.etree.ElementTree as ElementTree
 from dataclasses import dataclass
 from pathlib import Path
+from xml.etree import ElementTree
 
 import numpy as np
 
@@ -105,10 +105,10 @@ def utm_zone(lat: float, lon: float) -> int:
     """The standard UTM zone of a point (with the Norway and Svalbard exceptions), as GeographicLib."""
     if not -80.0 <= lat < 84.0:
         raise ValueError(f"latitude {lat} is in the polar (UPS) area, which is not supported")
-    ilon = int(math.floor(lon))
+    ilon = math.floor(lon)
     ilon = (ilon + 180) % 360 - 180
     zone = (ilon + 186) // 6
-    band = max(-10, min(9, (int(math.floor(lat)) + 80) // 8 - 10))
+    band = max(-10, min(9, (math.floor(lat) + 80) // 8 - 10))
     if band == 7 and zone == 31 and ilon >= 3:
         zone = 32
     elif band == 9 and 0 <= ilon < 42:
@@ -354,9 +354,13 @@ def lane_change_type(tags: dict[str, str], inverted: bool) -> int:
         change = LANE_CHANGE_RIGHT if _as_bool(tags["lane_change:right"]) else LANE_CHANGE_NONE
     else:
         line = tags.get("type", "") in ("line_thin", "line_thick")
-        change = {"dashed": LANE_CHANGE_BOTH, "dashed_solid": LANE_CHANGE_RIGHT, "solid_dashed": LANE_CHANGE_LEFT}.get(
-            tags.get("subtype", ""), LANE_CHANGE_NONE
-        ) if line else LANE_CHANGE_NONE
+        change = (
+            {"dashed": LANE_CHANGE_BOTH, "dashed_solid": LANE_CHANGE_RIGHT, "solid_dashed": LANE_CHANGE_LEFT}.get(
+                tags.get("subtype", ""), LANE_CHANGE_NONE
+            )
+            if line
+            else LANE_CHANGE_NONE
+        )
     if inverted and change in (LANE_CHANGE_LEFT, LANE_CHANGE_RIGHT):
         change = LANE_CHANGE_LEFT + LANE_CHANGE_RIGHT - change
     return change
@@ -409,7 +413,7 @@ class LaneletMap:
 
     @property
     def num_lanelets(self) -> int:
-        return int(len(self.lanelet_ids))
+        return len(self.lanelet_ids)
 
     @property
     def location(self) -> str:
@@ -460,7 +464,9 @@ def _element_id(path: Path, element: ElementTree.Element) -> int:
     try:
         return int(element.get("id", ""))
     except ValueError as error:
-        raise ScenarioReadError(path, f"<{element.tag}> with a missing or non-integer id {element.get('id')!r}") from error
+        raise ScenarioReadError(
+            path, f"<{element.tag}> with a missing or non-integer id {element.get('id')!r}"
+        ) from error
 
 
 def _flat(pieces: list[np.ndarray], width: int | None) -> tuple[np.ndarray, np.ndarray]:
@@ -517,7 +523,11 @@ def _read_lanelet2_map(path: Path) -> LaneletMap:
     for relation in relations:
         tags = _tags(relation)
         if tags.get("type") == "regulatory_element":
-            members = {int(m.get("ref", "-1")): m.get("role", "") for m in relation.findall("member") if m.get("type") == "relation"}
+            members = {
+                int(m.get("ref", "-1")): m.get("role", "")
+                for m in relation.findall("member")
+                if m.get("type") == "relation"
+            }
             regulatory[_element_id(path, relation)] = (tags.get("subtype", ""), members)
 
     ids: list[int] = []
@@ -545,7 +555,9 @@ def _read_lanelet2_map(path: Path) -> LaneletMap:
         for role in ("left", "right"):
             refs = members.get(role, [])
             if len(refs) != 1:
-                raise ScenarioReadError(path, f"lanelet {lanelet_id} has {len(refs)} {role} bound ways, expected exactly 1")
+                raise ScenarioReadError(
+                    path, f"lanelet {lanelet_id} has {len(refs)} {role} bound ways, expected exactly 1"
+                )
             if refs[0] not in way_nodes:
                 raise ScenarioReadError(path, f"lanelet {lanelet_id} refers to missing {role} way {refs[0]}")
             if len(way_nodes[refs[0]]) == 0:
@@ -566,7 +578,10 @@ def _read_lanelet2_map(path: Path) -> LaneletMap:
         else:
             centerlines.append(
                 lanelet2_centerline(
-                    node_xy[left_nodes], node_xy[right_nodes], np.asarray(node_ids)[left_nodes], np.asarray(node_ids)[right_nodes]
+                    node_xy[left_nodes],
+                    node_xy[right_nodes],
+                    np.asarray(node_ids)[left_nodes],
+                    np.asarray(node_ids)[right_nodes],
                 )
             )
             custom.append(False)
@@ -586,7 +601,12 @@ def _read_lanelet2_map(path: Path) -> LaneletMap:
                 yield_rows[row_of[ref]] = True
     node_id_array = np.asarray(node_ids, dtype=np.int64)
     relations_out = _routing_relations(
-        tags_list, bound_way, bound_inverted, [n for n in bound_nodes["left"]], [n for n in bound_nodes["right"]], way_tags
+        tags_list,
+        bound_way,
+        bound_inverted,
+        [n for n in bound_nodes["left"]],
+        [n for n in bound_nodes["right"]],
+        way_tags,
     )
     left_offsets, left_idx = _flat(bound_nodes["left"], None)
     right_offsets, right_idx = _flat(bound_nodes["right"], None)
