@@ -126,7 +126,7 @@ def test_test_split_columns(root: Path) -> None:
     assert s.agent_scored.tolist() == [True, True, False, False]
     assert s.av_index == 0
     assert not s.agent_visible[:, 10:].any() and np.all(np.isnan(s.timestamps[10:]))
-    assert s.extras["frame_ids"].tolist() == list(range(1, 41))
+    assert s.extras["frame_ids"] == list(range(1, 41))
 
 
 def test_track_ids_above_255_are_exact(root: Path) -> None:

@@ -21,7 +21,7 @@ Inputs
 Steps
     Step ``frame_id - 1``; frames must lie in ``1..T`` (``T = 10 + 30`` by default). ``timestamps``
     are ``timestamp_ms / 1000`` where some row has the frame, ``nan`` elsewhere (the test future).
-    ``extras["frame_ids"]`` holds ``1..T`` (so a submission knows each step's frame).
+    ``extras["frame_ids"]`` is the list ``1..T`` (so a submission knows each step's frame).
 
 Agents
     Every track with a row at one or more observed steps (``frame_id <= num_historical_steps``),
@@ -419,7 +419,7 @@ def _build_scenario(
         agent_scored=scored,
         case_id=case_id,
         source_files=source_files,
-        extras={"frame_ids": np.arange(1, t + 1, dtype=np.int64)},
+        extras={"frame_ids": list(range(1, t + 1))},
         **{name: value.copy() for name, value in lanes.items()},
     )
     scenario.validate()
