@@ -12,6 +12,7 @@ from torchmetrics import MetricCollection
 from gamdtp.metrics import (
     ConsistentMinJointMR,
     CrossCollisionRate,
+    EgoCollisionRate,
     MinJointADE,
     MinJointFDE,
     MinJointMR,
@@ -55,9 +56,9 @@ def _lon_threshold(v: float) -> float:
     return 2.0
 
 
-def _oracle(pred, target, valid, batch, exclude, heading, velocity, yaw, length, width) -> dict[str, float]:
+def _oracle(pred, target, valid, batch, exclude, heading, velocity, yaw, length, width) -> dict[str, list[float]]:
     """Per-scene loops over agents, modes, steps and pairs, straight from the README definitions."""
-    out: dict[str, list[float]] = {"ade": [], "fde": [], "mr": [], "ccr": [], "cmr": []}
+    out: dict[str, list[float]] = {"ade": [], "fde": [], "mr": [], "ccr": [], "cmr": [], "ecr": []}
     k_modes, steps = pred.shape[1], pred.shape[2]
     for b in sorted(set(batch.tolist())):
         agents = [i for i in range(len(batch)) if batch[i] == b and not exclude[i] and valid[i].any()]
@@ -102,7 +103,27 @@ def _oracle(pred, target, valid, batch, exclude, heading, velocity, yaw, length,
         out["ccr"].append(sum(bad_k) / k_modes)
         free = [m for m, bad in zip(mr_k, bad_k) if not bad]
         out["cmr"].append(min(free) if free else 1.0)
-    return {name: float(np.mean(v)) for name, v in out.items()}
+        egos = [e for e in range(len(batch)) if batch[e] == b and exclude[e] and valid[e].any()]
+        for e in egos:  # ego ground truth against every counted agent's prediction, in every mode
+            hit = [
+                any(
+                    valid[e, t]
+                    and valid[j, t]
+                    and _official_collide(
+                        target[e, t],
+                        heading[e, t],
+                        (length[e], width[e]),
+                        pred[j, k, t],
+                        yaw[j, k, t],
+                        (length[j], width[j]),
+                    )
+                    for j in agents
+                    for t in range(steps)
+                )
+                for k in range(k_modes)
+            ]
+            out["ecr"].append(float(all(hit)))
+    return out
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -114,6 +135,7 @@ def _collection() -> MetricCollection:
             "mr": MinJointMR(),
             "ccr": CrossCollisionRate(),
             "cmr": ConsistentMinJointMR(),
+            "ecr": EgoCollisionRate(),
         },
         compute_groups=False,
     )
@@ -172,10 +194,10 @@ def test_joint_metrics_equal_per_scene_loops() -> None:
             scenes["length"].numpy(),
             scenes["width"].numpy(),
         ).items():
-            expected.setdefault(name, []).append(value)
+            expected.setdefault(name, []).extend(value)
     result = metrics.compute()
-    oracle = {name: float(np.mean(values)) for name, values in expected.items()}  # 5 scenes per part
-    assert 0.0 < oracle["ccr"] < 1.0 and 0.0 < oracle["mr"] < 1.0
+    oracle = {name: float(np.mean(values)) for name, values in expected.items()}
+    assert 0.0 < oracle["ccr"] < 1.0 and 0.0 < oracle["mr"] < 1.0 and len(expected["ecr"]) >= 2
     for name, value in oracle.items():
         assert result[name].item() == pytest.approx(value, rel=1e-12, abs=1e-12), name
 
@@ -347,7 +369,7 @@ def test_ddp_style_merge_and_reset() -> None:
     fresh = _collection()
     _update(fresh, parts[0])
     for name, value in fresh.compute().items():
-        assert whole[name].compute().item() == value.item()
+        assert whole[name].compute().item() == pytest.approx(value.item(), nan_ok=True)
 
 
 def test_bad_joint_inputs_are_named() -> None:
@@ -391,3 +413,23 @@ def test_complete_scenes_equal_av2_world_metrics() -> None:
     expected_fde = np.mean([av2_metrics.compute_world_fde(p, t).min() for p, t in worlds])
     assert ade.compute().item() == pytest.approx(expected_ade, rel=1e-12)
     assert fde.compute().item() == pytest.approx(expected_fde, rel=1e-12)
+
+
+def test_ego_collision_rate_needs_a_collision_in_every_mode() -> None:
+    s = _side_by_side(1.0)  # the ego (row 0) and a car 1 m beside it: every mode collides
+    ego = torch.tensor([True, False])
+    heading = torch.zeros(2, 4, dtype=torch.float64)
+    shape = {"batch": s["batch"], "yaw": s["yaw"], "length": s["length"], "width": s["width"]}
+    every = EgoCollisionRate()
+    every.update(s["pred"], s["target"], exclude_mask=ego, target_heading=heading, **shape)
+    assert every.compute().item() == 1.0
+    s["pred"][1, 3, :, 1] += 5.0  # mode 3 keeps clear of the ego
+    s["pred"][0] += 100.0  # the ego's own predictions are never used, only its ground truth
+    one_free = EgoCollisionRate()
+    one_free.update(s["pred"], s["target"], exclude_mask=ego, target_heading=heading, **shape)
+    assert one_free.compute().item() == 0.0
+    no_ego = EgoCollisionRate()
+    no_ego.update(
+        s["pred"], s["target"], exclude_mask=torch.zeros(2, dtype=torch.bool), target_heading=heading, **shape
+    )
+    assert int(no_ego.count) == 0  # a scene without an ego is not counted

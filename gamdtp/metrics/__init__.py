@@ -3,7 +3,7 @@
 Single-agent (Argoverse 1 / 2): :class:`MinADE`, :class:`MinFDE`, :class:`MissRate`,
 :class:`BrierMinFDE`. Joint, one value per scene (INTERACTION multi-agent): :class:`MinJointADE`,
 :class:`MinJointFDE`, :class:`MinJointMR`, :class:`CrossCollisionRate`,
-:class:`ConsistentMinJointMR`. Every metric's ``update`` takes
+:class:`ConsistentMinJointMR`, :class:`EgoCollisionRate`. Every metric's ``update`` takes
 ``(pred [N, K, F, 2], target [N, F, 2], prob [N, K] | None, valid_mask [N, F] | None)``; joint metrics
 add keyword arguments (``batch`` and what their rule needs).
 
@@ -23,6 +23,7 @@ _EXPORTS: dict[str, str] = {
     "AverageMetric": "gamdtp.metrics.base",
     "BrierMinFDE": "gamdtp.metrics.single_agent",
     "ConsistentMinJointMR": "gamdtp.metrics.joint",
+    "EgoCollisionRate": "gamdtp.metrics.joint",
     "CrossCollisionRate": "gamdtp.metrics.joint",
     "JointMetric": "gamdtp.metrics.joint",
     "MinADE": "gamdtp.metrics.single_agent",

@@ -19,7 +19,9 @@ Per scene with counted agents ``n = 1..N`` and modes ``k = 1..K``:
 * ``CCR = #{k : some pair of counted agents collides in mode k} / K`` (:mod:`gamdtp.metrics.collision`;
   the README divides by 6, which equals K on the leaderboard);
 * ``Consistent-minJointMR``: the minJointMR minimum over the modes without cross collision, 1 if
-  every mode collides.
+  every mode collides;
+* ``EgoCollisionRate``: 1 if in **every** mode some counted agent's prediction collides with the
+  ego's ground truth (its positions and yaw), else 0. Only scenes with a valid ego count.
 
 ADE and FDE are minimised over ``k`` independently, as in the official formulas.
 """
@@ -91,6 +93,7 @@ class _Scenes:
     scene: Tensor  # [N]
     num_scenes: int
     num_modes: int  # K of the input
+    scene_values: Tensor  # [S] the input ``batch`` value of each scene
 
     def select(self, values: Tensor) -> Tensor:
         """Per-agent input ``values`` [N_in, ...] restricted to the counted agents."""
@@ -127,7 +130,8 @@ class JointMetric(AverageMetric):
             if exclude_mask.shape != (n,):
                 raise ValueError(f"exclude_mask must be [{n}], got {tuple(exclude_mask.shape)}")
             keep = keep & ~exclude_mask.bool()
-        scene, num_scenes = scene_index(batch, keep)  # [N]
+        scene, scene_values = scene_index(batch, keep)  # [N], [S]
+        num_scenes = scene_values.numel()
         order, _ = joint_topk_order(
             self.max_guesses, pred.size(1), None if prob is None else prob[keep], scene, num_scenes
         )  # [N, K']
@@ -140,6 +144,7 @@ class JointMetric(AverageMetric):
             scene=scene,
             num_scenes=num_scenes,
             num_modes=pred.size(1),
+            scene_values=scene_values,
         )
 
 
@@ -200,8 +205,8 @@ def _scene_miss_fraction(
     return s.scene_mean(miss.double())  # [S, K']
 
 
-def _scene_mode_collisions(s: _Scenes, yaw: Tensor, length: Tensor, width: Tensor) -> Tensor:
-    """Per scene and mode, whether any pair of counted agents collides at a step both are valid: [S, K']."""
+def _vehicle_sizes(s: _Scenes, yaw: Tensor, length: Tensor, width: Tensor) -> None:
+    """Check the shapes of the predicted ``yaw`` and the sizes, and that counted agents have a size."""
     n = s.keep.numel()
     if yaw.shape != (n, s.num_modes, s.pred.size(2)):
         raise ValueError(
@@ -209,11 +214,17 @@ def _scene_mode_collisions(s: _Scenes, yaw: Tensor, length: Tensor, width: Tenso
         )
     if length.shape != (n,) or width.shape != (n,):
         raise ValueError(f"length and width must be [{n}], got {tuple(length.shape)} and {tuple(width.shape)}")
-    length, width = s.select(length).double(), s.select(width).double()  # [N] each
-    if not (torch.isfinite(length).all() and torch.isfinite(width).all()):
-        raise ValueError("CrossCollisionRate needs a finite length and width for every counted agent (vehicles only)")
+    if not (torch.isfinite(s.select(length)).all() and torch.isfinite(s.select(width)).all()):
+        raise ValueError("collision metrics need a finite length and width for every counted agent (vehicles only)")
+
+
+def _scene_mode_collisions(s: _Scenes, yaw: Tensor, length: Tensor, width: Tensor) -> Tensor:
+    """Per scene and mode, whether any pair of counted agents collides at a step both are valid: [S, K']."""
+    _vehicle_sizes(s, yaw, length, width)
     pairs = scene_pairs(s.scene)  # [2, P]
-    collide = pair_collisions(s.pred, s.select_modes(yaw).double(), length, width, pairs, s.valid_mask)  # [P, K']
+    collide = pair_collisions(
+        s.pred, s.select_modes(yaw).double(), s.select(length).double(), s.select(width).double(), pairs, s.valid_mask
+    )  # [P, K']
     counts = torch.zeros(s.num_scenes, collide.size(1), dtype=torch.long, device=collide.device)
     counts.index_add_(0, s.scene[pairs[0]], collide.long())
     return counts > 0  # [S, K']
@@ -298,3 +309,53 @@ class ConsistentMinJointMR(JointMetric):
         collide = _scene_mode_collisions(s, yaw, length, width)  # [S, K']
         consistent = torch.where(collide, torch.ones_like(miss), miss)  # [S, K'] a colliding mode counts as 1
         self._add(consistent.min(-1).values)
+
+
+class EgoCollisionRate(JointMetric):
+    """EgoCollisionRate: per scene 1 if every mode has a counted agent colliding with the ego's ground truth.
+
+    The ego is the agent in ``exclude_mask`` (one per scene; a scene without a valid ego is skipped).
+    Its ground-truth positions (``target``) and yaw (``target_heading``) are tested against the
+    predicted positions and yaw of the scene's counted agents, at the steps where both are valid.
+    """
+
+    def update(
+        self,
+        pred: Tensor,
+        target: Tensor,
+        prob: Tensor | None = None,
+        valid_mask: Tensor | None = None,
+        *,
+        batch: Tensor,
+        exclude_mask: Tensor,
+        target_heading: Tensor,
+        yaw: Tensor,
+        length: Tensor,
+        width: Tensor,
+    ) -> None:
+        """Shapes as :class:`CrossCollisionRate`, plus the ground-truth yaw ``target_heading`` [N, F]."""
+        s = self._scenes(pred, target, prob, valid_mask, batch, exclude_mask)
+        _vehicle_sizes(s, yaw, length, width)
+        n = s.keep.numel()
+        if target_heading.shape != (n, s.pred.size(2)):
+            raise ValueError(f"target_heading must be [{n}, {s.pred.size(2)}], got {tuple(target_heading.shape)}")
+        valid = s.keep.new_ones(n, s.pred.size(2)) if valid_mask is None else valid_mask.bool()  # [N_in, F]
+        ego = (exclude_mask.bool() & valid.any(-1)).nonzero().flatten()  # [E]
+        match = batch[ego][:, None] == s.scene_values[None]  # [E, S]
+        has_scene = match.any(-1)  # [E] the ego's scene has counted agents
+        ego, ego_scene = ego[has_scene], match[has_scene].long().argmax(-1)  # [E'], [E']
+        if torch.unique(ego_scene).numel() != ego_scene.numel():
+            raise ValueError("EgoCollisionRate needs at most one ego (exclude_mask) per scene")
+        ego_row = torch.full((s.num_scenes,), -1, dtype=torch.long, device=ego.device)
+        ego_row[ego_scene] = torch.arange(ego.numel(), device=ego.device)
+        agents = (ego_row[s.scene] >= 0).nonzero().flatten()  # [P] counted agents of scenes with an ego
+        k = s.pred.size(1)
+        position = torch.cat([s.pred, target[ego].double()[:, None].expand(-1, k, -1, -1)])  # [N + E, K', F, 2]
+        heading = torch.cat([s.select_modes(yaw).double(), target_heading[ego].double()[:, None].expand(-1, k, -1)])
+        sizes = [torch.cat([s.select(v), v[ego]]).double() for v in (length, width)]
+        steps = torch.cat([s.valid_mask, valid[ego]])  # [N + E, F]
+        pairs = torch.stack([agents, s.pred.size(0) + ego_row[s.scene[agents]]])  # [2, P]
+        collide = pair_collisions(position, heading, sizes[0], sizes[1], pairs, steps)  # [P, K']
+        counts = torch.zeros(s.num_scenes, k, dtype=torch.long, device=collide.device)
+        counts.index_add_(0, s.scene[agents], collide.long())
+        self._add((counts > 0).all(-1)[ego_scene].double())

@@ -93,10 +93,10 @@ def final_values(values: Tensor, valid_mask: Tensor) -> Tensor:
     return values.gather(1, index).squeeze(1)
 
 
-def scene_index(batch: Tensor, keep: Tensor) -> tuple[Tensor, int]:
-    """Dense scene index 0..S-1 of the kept agents and the number S of scenes with a kept agent."""
+def scene_index(batch: Tensor, keep: Tensor) -> tuple[Tensor, Tensor]:
+    """Dense scene index 0..S-1 of the kept agents, and the S ``batch`` values of scenes with a kept agent."""
     scenes, inverse = torch.unique(batch[keep], return_inverse=True)
-    return inverse, int(scenes.numel())
+    return inverse, scenes
 
 
 def scene_sum(values: Tensor, scene: Tensor, num_scenes: int) -> Tensor:
