@@ -61,7 +61,8 @@ Lanes
     else ``UNKNOWN``; ``lane_traffic_control`` is 1 for a lanelet that yields in a ``right_of_way``
     element or refers to a ``traffic_light`` / ``traffic_sign`` / ``all_way_stop`` element, else 0.
 
-``city`` is the location (the map's file stem), ``scenario_id`` is ``<location>_<case_id>`` for cases
+``city`` is the location (the case file's stem without its split suffix, or the recording's folder
+name; the default map is ``<root>/maps/<location>.osm``), ``scenario_id`` is ``<location>_<case_id>`` for cases
 and ``<location>_f<start frame>`` for recording windows, whose ``case_id`` is ``1 + `` the window's
 index among all windows of that stride. ``extras``: ``frame_ids``, and for windows ``start_frame``,
 ``stride`` and ``recording`` (the track file's stem).
