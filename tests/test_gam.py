@@ -119,7 +119,9 @@ def test_padding_and_other_sequences_do_not_matter() -> None:
     x = torch.randn(9, D, dtype=torch.float64)
     no_edges = torch.empty(2, 0, dtype=torch.long)
     compact = torch.tensor([[0, 3, 5], [1, 2, -1], [7, -1, -1]])
-    padded = torch.tensor([[-1, 1, -1, -1, 2, -1], [-1, -1, -1, -1, -1, -1], [7, -1, -1, -1, -1, -1], [0, -1, 3, 5, -1, -1]])
+    padded = torch.tensor(
+        [[-1, 1, -1, -1, 2, -1], [-1, -1, -1, -1, -1, -1], [7, -1, -1, -1, -1, -1], [0, -1, 3, 5, -1, -1]]
+    )
     reference = layer(x, no_edges, compact)
     torch.testing.assert_close(layer(x, no_edges, padded), reference, rtol=1e-12, atol=1e-12)
     # nodes 0, 3, 5 do not see the nodes of the other sequences or the loose nodes
@@ -173,7 +175,11 @@ def test_streaming_two_frames_equals_one_pass(fusion: str) -> None:
     into_new = ~in_old
     frame_edges = torch.stack([source_position[edge_index[0, into_new]], target_position[edge_index[1, into_new]]])
     second = layer(
-        x[new], frame_edges, torch.arange(num_agents).unsqueeze(-1), edge_attr[into_new], x_src=x[sources],
+        x[new],
+        frame_edges,
+        torch.arange(num_agents).unsqueeze(-1),
+        edge_attr[into_new],
+        x_src=x[sources],
         mamba_state=state,
     )
     torch.testing.assert_close(second, full[new], rtol=1e-10, atol=1e-10)

@@ -199,9 +199,7 @@ def _check_inputs(
     pair_block_size: int,
 ) -> tuple[Tensor, Tensor]:
     if x.dim() != 2 or y.dim() != 2 or x.size(1) != y.size(1):
-        raise ValueError(
-            f"x and y must be [N, F] and [M, F] with the same F, got {list(x.shape)} and {list(y.shape)}"
-        )
+        raise ValueError(f"x and y must be [N, F] and [M, F] with the same F, got {list(x.shape)} and {list(y.shape)}")
     if max_num_neighbors is not None and max_num_neighbors < 0:
         raise ValueError(f"max_num_neighbors / k must be non-negative, got {max_num_neighbors}")
     if pair_block_size < 1:
@@ -257,7 +255,12 @@ def _pyg_candidates(
 
     margin = r * (1 + 1e-5) + 1e-12
     tgt, src = pyg_radius(
-        x_sorted, y_sorted, margin, batch_x, batch_y, max_num_neighbors=max(int(count_x.max()), 1),
+        x_sorted,
+        y_sorted,
+        margin,
+        batch_x,
+        batch_y,
+        max_num_neighbors=max(int(count_x.max()), 1),
         batch_size=count_x.size(0),
     )
     return src, tgt
