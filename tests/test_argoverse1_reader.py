@@ -9,7 +9,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from datamodules.errors import ScenarioReadError, ScenarioSkipped
+from datamodules.errors import ScenarioReadError
+from datamodules.graph import build_graph
 from datamodules.readers.argoverse1 import derive_heading, read_argoverse1_scenario
 from datamodules.readers.argoverse1_map import load_argoverse_map
 from datamodules.scenario import AGENT_CATEGORIES, AGENT_TYPES, POLYLINE_SIDES, UNKNOWN
@@ -299,13 +300,14 @@ def test_bad_tracks(tmp_path: Path, map_dir: Path, case: str, match: str) -> Non
     assert error.value.path == str(csv_path) and str(csv_path) in str(error.value)
 
 
-def test_no_lanes_around_the_agents_is_a_counted_skip(tmp_path: Path, map_dir: Path) -> None:
+def test_no_lanes_around_the_agents_gives_a_scenario_without_lanes(tmp_path: Path, map_dir: Path) -> None:
     csv_path = write_sequence_csv(
         tmp_path / "far.csv", _edit_rows(sequence_rows(H + F), "far_from_lanes"), regular_timestamps(H + F)
     )
-    with pytest.raises(ScenarioSkipped, match="no map lanes around the agents") as error:
-        read_argoverse1_scenario(csv_path, map_dir)
-    assert error.value.path == str(csv_path)
+    raw = read_argoverse1_scenario(csv_path, map_dir)
+    raw.validate()
+    assert raw.num_lanes == 0 and len(raw.polyline_offsets) == 1 and raw.lane_successor.shape == (2, 0)
+    assert build_graph(raw)["lane"].num_nodes == 0
 
 
 @pytest.mark.parametrize(

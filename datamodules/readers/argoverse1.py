@@ -58,8 +58,9 @@ Lanes
     ``lane_centerline`` and its single ``center`` polyline. Left/right/predecessor/successor
     relations are kept where both lanes are inside the crop. ``lane_type`` is ``UNKNOWN``: the
     Argoverse 1 map has no lane types. Intersection / turn / traffic-control codes are the map's
-    (``UNKNOWN`` with the derived map). A crop with no lane raises
-    :class:`~datamodules.errors.ScenarioSkipped` (reason ``"no map lanes around the agents"``).
+    (``UNKNOWN`` with the derived map). A crop with no lane gives a scenario with zero lanes (as every
+    reader does: skipping it would leave a hole in a test-split submission; the model handles scenes
+    without lanes).
 
 ``extras``: ``map_source`` (``"official"`` | ``"derived"``), ``lane_neighbors_known`` (False with the
 derived map: there are no left/right relations to give, which is not the same as "none"), and
@@ -82,7 +83,7 @@ from typing import NamedTuple
 import numpy as np
 import pandas as pd
 
-from datamodules.errors import ScenarioReadError, ScenarioSkipped
+from datamodules.errors import ScenarioReadError
 from datamodules.readers.argoverse1_map import CITY_IDS, ArgoverseMap, load_argoverse_map
 from datamodules.scenario import AGENT_CATEGORIES, AGENT_TYPES, POLYLINE_SIDES, UNKNOWN, RawScenario
 
@@ -121,7 +122,6 @@ def read_argoverse1_scenario(
 
     Raises:
         ScenarioReadError: the csv or the map is missing or inconsistent (message names the file).
-        ScenarioSkipped: no map lane lies in the crop.
     """
     csv_path = Path(csv_path)
     if map_source is not None and map_dir is not None:
@@ -386,8 +386,6 @@ def _crop_lanes(csv_path: Path, argoverse_map: ArgoverseMap, observed: np.ndarra
     centre = (low + high) / 2.0
     half_size = float((high - low).max() / 2.0 + margin)
     lane_ids = np.sort(argoverse_map.lane_ids_in_xy_bbox(float(centre[0]), float(centre[1]), half_size))  # [M]
-    if len(lane_ids) == 0:
-        raise ScenarioSkipped(csv_path, "no map lanes around the agents")
     rows = argoverse_map.rows(lane_ids)
     offsets, points = argoverse_map.centerlines(lane_ids)
     edges = argoverse_map.relation_edges(lane_ids)
