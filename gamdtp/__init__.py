@@ -18,6 +18,8 @@ _EXPORTS: dict[str, str] = {
     "radius": "gamdtp.layers",
     "radius_graph": "gamdtp.layers",
     "knn": "gamdtp.layers",
+    "knn_graph": "gamdtp.layers",
+    "sequences_from_ids": "gamdtp.layers",
 }
 
 __all__ = ["__version__", *_EXPORTS]

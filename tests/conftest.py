@@ -15,6 +15,10 @@ import torch
 
 SAMPLE_DATA_VARIABLE = "GAMDTP_SAMPLE_DATA"
 
+# The tests use small tensors, for which intra-op threads cost more than they give (and on a busy
+# 2-core machine oversubscription makes them many times slower).
+torch.set_num_threads(1)
+
 
 @pytest.fixture(autouse=True)
 def _seed_and_threads() -> None:
