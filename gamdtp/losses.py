@@ -48,8 +48,11 @@ class LossOutput:
 
     def as_dict(self) -> dict[str, Tensor]:
         return {
-            "loss": self.total, "reg_loss_propose": self.proposal, "reg_loss_refine": self.refinement,
-            "cls_loss": self.classification, "score_loss": self.score,
+            "loss": self.total,
+            "reg_loss_propose": self.proposal,
+            "reg_loss_refine": self.refinement,
+            "cls_loss": self.classification,
+            "score_loss": self.score,
         }
 
 
@@ -144,7 +147,12 @@ class GAMDTPLoss(nn.Module):
         self.score_target_max = score_target_max
 
     def forward(
-        self, output: GAMDTPOutput, target: Tensor, target_mask: Tensor, predict_mask: Tensor, batch: Tensor | None = None
+        self,
+        output: GAMDTPOutput,
+        target: Tensor,
+        target_mask: Tensor,
+        predict_mask: Tensor,
+        batch: Tensor | None = None,
     ) -> LossOutput:
         """``target [N, H, F, 2]`` (origin frame), ``target_mask [N, H, F]``, ``predict_mask [N, H]``,
         ``batch [N]`` scenario of each agent (default: one scenario)."""
@@ -164,13 +172,22 @@ class GAMDTPLoss(nn.Module):
         k = output.logits.size(-1)
         ce = F.cross_entropy(output.logits.reshape(-1, k), mode.reshape(-1), reduction="none").view_as(mask)  # [N, H]
         cls = _masked_mean(ce, mask)
-        score = self._score_loss(output, best_proposal.detach(), best_refinement.detach(), target, target_mask, mask, mode, batch)
+        score = self._score_loss(
+            output, best_proposal.detach(), best_refinement.detach(), target, target_mask, mask, mode, batch
+        )
         total = reg_p + reg_r + cls + self.score_weight * score
         return LossOutput(total, reg_p, reg_r, cls, score, int(mask.sum()))
 
     def _score_loss(
-        self, output: GAMDTPOutput, proposal: Tensor, refinement: Tensor, target: Tensor, target_mask: Tensor,
-        mask: Tensor, mode: Tensor, batch: Tensor,
+        self,
+        output: GAMDTPOutput,
+        proposal: Tensor,
+        refinement: Tensor,
+        target: Tensor,
+        target_mask: Tensor,
+        mask: Tensor,
+        mode: Tensor,
+        batch: Tensor,
     ) -> Tensor:
         if output.score is None:
             return output.logits.new_zeros(())

@@ -171,11 +171,19 @@ class GAMDTP(nn.Module):
         self.map_encoder = MapEncoder(c.hidden_dim, c.num_heads, c.dropout, c.lane_hops)
         self.mode_tokens = nn.Embedding(c.num_modes, c.hidden_dim)
         nn.init.normal_(self.mode_tokens.weight, std=0.02)
-        stage = dict(
-            hidden_dim=c.hidden_dim, num_heads=c.num_heads, num_future_steps=c.num_future_steps, num_rep=c.num_rep,
-            fusion=c.fusion, dropout=c.dropout, num_mamba_layers=c.num_mamba_layers, lane_radius=c.lane_radius,
-            agent_radius=c.agent_radius, max_num_neighbors=c.max_num_neighbors, mamba_kwargs=c.mamba_kwargs,
-        )
+        stage = {
+            "hidden_dim": c.hidden_dim,
+            "num_heads": c.num_heads,
+            "num_future_steps": c.num_future_steps,
+            "num_rep": c.num_rep,
+            "fusion": c.fusion,
+            "dropout": c.dropout,
+            "num_mamba_layers": c.num_mamba_layers,
+            "lane_radius": c.lane_radius,
+            "agent_radius": c.agent_radius,
+            "max_num_neighbors": c.max_num_neighbors,
+            "mamba_kwargs": c.mamba_kwargs,
+        }
         self.proposal = PredictionStage(**stage)
         self.refinement = PredictionStage(**stage)
         self.proposal_embedding = ProposalEmbedding(c.num_future_steps, c.hidden_dim)
@@ -193,7 +201,7 @@ class GAMDTP(nn.Module):
         frame_heading = layout.expand(ctx.state_heading)  # [Q]
         queries = self.mode_tokens.weight.repeat(layout.num_pairs, 1)  # [Q, D]
         proposal_embedding, proposal = self.proposal(
-            queries, QueryPoses(frame_position, frame_heading, shared_over_modes=True), ctx
+            queries, QueryPoses(ctx.state_position, ctx.state_heading, shared_over_modes=True), ctx
         )  # [Q, D], [Q, F, 2]
         refinement_embedding, refinement = self._refine(proposal.detach(), frame_position, frame_heading, ctx)
         score = None
@@ -210,7 +218,9 @@ class GAMDTP(nn.Module):
             frame_heading=_pairs_to_dense(ctx.state_heading, layout),
         )
 
-    def _refine(self, proposal: Tensor, frame_position: Tensor, frame_heading: Tensor, ctx: StageContext) -> tuple[Tensor, Tensor]:
+    def _refine(
+        self, proposal: Tensor, frame_position: Tensor, frame_heading: Tensor, ctx: StageContext
+    ) -> tuple[Tensor, Tensor]:
         """Refinement in the anchor frame; returns embeddings ``[Q, D]`` and trajectories ``[Q, F, 2]``
         in the query (agent) frame, = proposal + offset."""
         anchor_position, anchor_heading = anchor_frame(proposal)  # [Q, 2], [Q] in the agent frame
@@ -228,13 +238,17 @@ class GAMDTP(nn.Module):
         c, agent = self.config, data["agent"]
         h = c.num_historical_steps
         if agent.position.size(1) < h:
-            raise ValueError(f"the model expects {h} historical steps, the data has only {agent.position.size(1)} steps")
+            raise ValueError(
+                f"the model expects {h} historical steps, the data has only {agent.position.size(1)} steps"
+            )
         scene = _agent_batch(data)
         layout = QueryLayout.from_visibility(agent.visible_mask[:, :h], scene, c.num_modes, _num_scenes(data))
         n, t = layout.agent, layout.step
         position, velocity = agent.position[n, t], agent.velocity[n, t]  # [P, 2], [P, 2]
         velocity_known = _mask(agent, "velocity_mask")[n, t]  # [P]
-        heading = frame_heading(agent.heading[n, t], _mask(agent, "heading_mask")[n, t], velocity, velocity_known)  # [P]
+        heading = frame_heading(
+            agent.heading[n, t], _mask(agent, "heading_mask")[n, t], velocity, velocity_known
+        )  # [P]
         motion = agent_motion_features(
             velocity, heading, velocity_known, agent.length[n], agent.width[n], agent.size_mask[n]
         )  # [P, 6]
@@ -265,7 +279,7 @@ def _num_scenes(data: HeteroData) -> int:
 
 def _mask(agent: Any, name: str) -> Tensor:
     """An optional ``[N, T]`` mask of the agent store (``visible_mask`` where it is absent)."""
-    return agent[name] if name in agent else agent.visible_mask
+    return agent.get(name, agent.visible_mask)
 
 
 def _agent_batch(data: HeteroData) -> Tensor:

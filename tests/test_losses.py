@@ -27,17 +27,17 @@ def random_case(seed: int = 0) -> dict[str, torch.Tensor]:
     target_mask = torch.rand(N, H, F, generator=g) > 0.25
     target_mask[0, 0] = False  # a pair with no valid future step
     target_mask[1, 1, -2:] = False  # a pair whose final step is missing
-    return dict(
-        proposal=torch.randn(N, H, K, F, 2, generator=g) * 3,
-        refinement=torch.randn(N, H, K, F, 2, generator=g) * 3,
-        target=torch.randn(N, H, F, 2, generator=g) * 3,
-        target_mask=target_mask,
-        predict_mask=torch.rand(N, H, generator=g) > 0.2,
-        logits=torch.randn(N, H, K, generator=g),
-        score=torch.rand(N, H, K, generator=g),
-        heading=(torch.rand(N, H, generator=g) - 0.5) * 6,
-        batch=torch.tensor([0, 0, 1, 1, 1]),
-    )
+    return {
+        "proposal": torch.randn(N, H, K, F, 2, generator=g) * 3,
+        "refinement": torch.randn(N, H, K, F, 2, generator=g) * 3,
+        "target": torch.randn(N, H, F, 2, generator=g) * 3,
+        "target_mask": target_mask,
+        "predict_mask": torch.rand(N, H, generator=g) > 0.2,
+        "logits": torch.randn(N, H, K, generator=g),
+        "score": torch.rand(N, H, K, generator=g),
+        "heading": (torch.rand(N, H, generator=g) - 0.5) * 6,
+        "batch": torch.tensor([0, 0, 1, 1, 1]),
+    }
 
 
 def naive_end(mask_row: list[bool]) -> int:
@@ -149,9 +149,13 @@ def test_score_target_matches_algorithm_1_loop() -> None:
 
 def make_output(c: dict, with_score: bool = True) -> GAMDTPOutput:
     return GAMDTPOutput(
-        proposal=c["proposal"].clone().requires_grad_(), refinement=c["refinement"].clone().requires_grad_(),
-        logits=c["logits"].clone().requires_grad_(), score=c["score"].clone().requires_grad_() if with_score else None,
-        valid_mask=torch.ones(N, H, dtype=torch.bool), frame_position=torch.zeros(N, H, 2), frame_heading=c["heading"],
+        proposal=c["proposal"].clone().requires_grad_(),
+        refinement=c["refinement"].clone().requires_grad_(),
+        logits=c["logits"].clone().requires_grad_(),
+        score=c["score"].clone().requires_grad_() if with_score else None,
+        valid_mask=torch.ones(N, H, dtype=torch.bool),
+        frame_position=torch.zeros(N, H, 2),
+        frame_heading=c["heading"],
     )
 
 
@@ -230,7 +234,9 @@ def test_joint_loss_uses_the_scene_mode_and_empty_masks_give_zero() -> None:
         mask[n, t] = True
     mode = joint_wta_mode(c["proposal"], c["target"], c["target_mask"], mask, c["batch"])
     expected = sum(
-        naive_huber(c["proposal"][n, t, mode[n, t]], c["target"][n, t], c["target_mask"][n, t], float(c["heading"][n, t]))
+        naive_huber(
+            c["proposal"][n, t, mode[n, t]], c["target"][n, t], c["target_mask"][n, t], float(c["heading"][n, t])
+        )
         for n, t in pairs
     ) / len(pairs)
     assert joint.proposal.item() == pytest.approx(expected, rel=1e-5)

@@ -26,7 +26,7 @@ from gamdtp.modules.heads import anchor_frame
 from gamdtp.modules.mamba_block import MambaBlock
 from gamdtp.modules.quality import QualityScore, running_max_over_agents
 
-MAMBA = dict(d_state=8, head_dim=8, chunk_size=4)
+MAMBA = {"d_state": 8, "head_dim": 8, "chunk_size": 4}
 
 
 def edge_set(edge_index: torch.Tensor) -> set[tuple[int, int]]:
@@ -56,7 +56,9 @@ def test_local_global_round_trip_and_wrap() -> None:
     points = torch.randn(4, 7, 2)
     position, heading = torch.randn(4, 2), torch.randn(4) * 3
     assert torch.allclose(to_global(to_local(points, position, heading), position, heading), points, atol=1e-5)
-    assert torch.allclose(rotate(torch.tensor([[1.0, 0.0]]), torch.tensor([math.pi / 2])), torch.tensor([[0.0, 1.0]]), atol=1e-7)
+    assert torch.allclose(
+        rotate(torch.tensor([[1.0, 0.0]]), torch.tensor([math.pi / 2])), torch.tensor([[0.0, 1.0]]), atol=1e-7
+    )
     angles = torch.tensor([math.pi, -math.pi, 3 * math.pi + 0.1, -0.2])
     wrapped = wrap_angle(angles)
     assert ((wrapped >= -math.pi) & (wrapped < math.pi)).all()
@@ -126,14 +128,18 @@ def test_grouped_radius_against_brute_force() -> None:
     group = torch.randint(0, 3, (30,), generator=g)  # unsorted groups
     got = edge_set(grouped_radius_graph(points, group, 3.0))
     expected = {
-        (j, i) for i in range(30) for j in range(30)
+        (j, i)
+        for i in range(30)
+        for j in range(30)
         if i != j and group[i] == group[j] and (points[i] - points[j]).pow(2).sum() < 9.0
     }
     assert got == expected
     lanes, lane_group = torch.rand(12, 2, generator=g) * 10, torch.randint(0, 3, (12,), generator=g)
     got = edge_set(grouped_radius(lanes, lane_group, points, group, 2.5))
     expected = {
-        (j, i) for i in range(30) for j in range(12)
+        (j, i)
+        for i in range(30)
+        for j in range(12)
         if group[i] == lane_group[j] and (points[i] - lanes[j]).pow(2).sum() < 2.5**2
     }
     assert got == expected

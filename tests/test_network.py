@@ -20,11 +20,20 @@ from gamdtp.losses import GAMDTPLoss
 from gamdtp.network import GAMDTP, GAMDTPConfig, GAMDTPOutput
 
 H, F, K = 6, 4, 3
-TINY = dict(
-    num_historical_steps=H, num_future_steps=F, hidden_dim=16, num_heads=2, num_modes=K, num_rep=1,
-    history_window=3, prediction_window=3, dropout=0.0, lane_radius=30.0, agent_radius=30.0,
-    mamba_kwargs=dict(d_state=8, head_dim=8, chunk_size=8),
-)
+TINY = {
+    "num_historical_steps": H,
+    "num_future_steps": F,
+    "hidden_dim": 16,
+    "num_heads": 2,
+    "num_modes": K,
+    "num_rep": 1,
+    "history_window": 3,
+    "prediction_window": 3,
+    "dropout": 0.0,
+    "lane_radius": 30.0,
+    "agent_radius": 30.0,
+    "mamba_kwargs": {"d_state": 8, "head_dim": 8, "chunk_size": 8},
+}
 
 
 def make_raw(seed: int, num_agents: int = 5, num_lanes: int = 4, focal: bool = True) -> RawScenario:
@@ -50,20 +59,41 @@ def make_raw(seed: int, num_agents: int = 5, num_lanes: int = 4, focal: bool = T
     ring = np.arange(num_lanes)
     relation = np.stack([ring, (ring + 1) % num_lanes])
     return RawScenario(
-        dataset="av2", split="train", scenario_id=f"scene{seed}", city="synthetic",
-        num_historical_steps=H, num_future_steps=F, timestamps=np.arange(t) * 0.1 + 3.0,
-        agent_track_ids=[f"track{i}" for i in range(num_agents)], agent_ids=np.arange(num_agents, dtype=np.int64),
-        agent_position=position + nan2, agent_heading=np.where(visible, yaw, np.nan), agent_velocity=velocity + nan2,
-        agent_visible=visible, agent_type=rng.integers(0, 4, num_agents), agent_category=np.full(num_agents, 2),
-        agent_length=np.full(num_agents, 4.5), agent_width=np.full(num_agents, 2.0),
-        focal_index=0 if focal else -1, av_index=1, agent_scored=np.ones(num_agents, dtype=bool),
+        dataset="av2",
+        split="train",
+        scenario_id=f"scene{seed}",
+        city="synthetic",
+        num_historical_steps=H,
+        num_future_steps=F,
+        timestamps=np.arange(t) * 0.1 + 3.0,
+        agent_track_ids=[f"track{i}" for i in range(num_agents)],
+        agent_ids=np.arange(num_agents, dtype=np.int64),
+        agent_position=position + nan2,
+        agent_heading=np.where(visible, yaw, np.nan),
+        agent_velocity=velocity + nan2,
+        agent_visible=visible,
+        agent_type=rng.integers(0, 4, num_agents),
+        agent_category=np.full(num_agents, 2),
+        agent_length=np.full(num_agents, 4.5),
+        agent_width=np.full(num_agents, 2.0),
+        focal_index=0 if focal else -1,
+        av_index=1,
+        agent_scored=np.ones(num_agents, dtype=bool),
         lane_ids=np.arange(num_lanes, dtype=np.int64) + 100,
-        lane_centerline_offsets=np.arange(num_lanes + 1, dtype=np.int64) * 5, lane_centerline_points=center.reshape(-1, 2),
-        lane_type=rng.integers(-1, 3, num_lanes), lane_is_intersection=rng.integers(-1, 2, num_lanes),
-        lane_turn_direction=rng.integers(-1, 3, num_lanes), lane_traffic_control=rng.integers(-1, 2, num_lanes),
-        polyline_offsets=np.arange(2 * num_lanes + 1, dtype=np.int64) * 5, polyline_points=np.concatenate(polylines),
-        polyline_lane=np.repeat(ring, 2), polyline_side=np.tile([0, 2], num_lanes),
-        lane_left=relation[:, :1], lane_right=relation[::-1, :1], lane_predecessor=relation, lane_successor=relation[::-1],
+        lane_centerline_offsets=np.arange(num_lanes + 1, dtype=np.int64) * 5,
+        lane_centerline_points=center.reshape(-1, 2),
+        lane_type=rng.integers(-1, 3, num_lanes),
+        lane_is_intersection=rng.integers(-1, 2, num_lanes),
+        lane_turn_direction=rng.integers(-1, 3, num_lanes),
+        lane_traffic_control=rng.integers(-1, 2, num_lanes),
+        polyline_offsets=np.arange(2 * num_lanes + 1, dtype=np.int64) * 5,
+        polyline_points=np.concatenate(polylines),
+        polyline_lane=np.repeat(ring, 2),
+        polyline_side=np.tile([0, 2], num_lanes),
+        lane_left=relation[:, :1],
+        lane_right=relation[::-1, :1],
+        lane_predecessor=relation,
+        lane_successor=relation[::-1],
     )
 
 
@@ -75,7 +105,7 @@ def transform_raw(raw: RawScenario, angle: float, shift: np.ndarray) -> RawScena
     def move(points: np.ndarray) -> np.ndarray:
         return points @ rot.T + shift
 
-    moved = RawScenario(**{**raw.__dict__})
+    moved = RawScenario(**raw.__dict__)
     moved.agent_position = move(raw.agent_position)
     moved.agent_velocity = raw.agent_velocity @ rot.T
     moved.agent_heading = raw.agent_heading + angle
@@ -120,7 +150,9 @@ def test_rotating_and_translating_the_scene_moves_the_predictions() -> None:
     c, s = math.cos(angle), math.sin(angle)
     rot = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
     expected = pred.trajectories @ rot.T + torch.from_numpy(shift)
-    assert torch.allclose(pred_moved.trajectories, expected, atol=2e-4), (pred_moved.trajectories - expected).abs().max()
+    assert torch.allclose(pred_moved.trajectories, expected, atol=2e-4), (
+        (pred_moved.trajectories - expected).abs().max()
+    )
     assert torch.allclose(pred_moved.probabilities, pred.probabilities, atol=1e-5)
     # the proposal too, and the (scene-frame) outputs rotate about the new origin
     out = model(graph(raw))
@@ -147,7 +179,7 @@ def test_predictions_at_a_step_ignore_later_steps() -> None:
     leaves all predictions made at steps <= t0 unchanged."""
     model = tiny_model()
     raw = make_raw(6)
-    changed = RawScenario(**{**raw.__dict__})
+    changed = RawScenario(**raw.__dict__)
     t0 = 2
     changed.agent_position = raw.agent_position.copy()
     changed.agent_position[:, t0 + 1 : H - 1] += np.random.default_rng(0).normal(0, 2, (raw.num_agents, H - t0 - 2, 2))
@@ -167,7 +199,8 @@ def test_to_predictions_world_coordinates_and_selection() -> None:
     pred = out.to_predictions(batch, with_yaw=True)
     agent = batch["agent"]
     rows = (agent.scored_mask & agent.visible_mask[:, H - 1]).nonzero().flatten()
-    assert pred.track_ids == [sum(agent.track_id, [])[i] for i in rows.tolist()]
+    track_ids = [track for scene in agent.track_id for track in scene]
+    assert pred.track_ids == [track_ids[i] for i in rows.tolist()]
     assert pred.scenario_ids == ["scene7", "scene8"]
     origin = batch.origin[agent.batch[rows]].view(-1, 1, 1, 2)
     assert torch.allclose(pred.trajectories, out.refinement[rows, H - 1].double() + origin)
@@ -180,7 +213,7 @@ def test_to_predictions_world_coordinates_and_selection() -> None:
 
 @pytest.mark.parametrize(
     "overrides",
-    [dict(fusion="attention", num_mamba_layers=0), dict(fusion="sum", num_mamba_layers=3), dict(use_score=False)],
+    [{"fusion": "attention", "num_mamba_layers": 0}, {"fusion": "sum", "num_mamba_layers": 3}, {"use_score": False}],
 )
 def test_ablation_switches(overrides: dict) -> None:
     model = tiny_model(**overrides)

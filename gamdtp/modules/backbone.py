@@ -60,7 +60,14 @@ class GAMBackbone(nn.Module):
 
         def layers() -> nn.ModuleList:
             return nn.ModuleList(
-                GAMLayer(hidden_dim, num_heads, edge_dim=hidden_dim, dropout=dropout, fusion=fusion, mamba_kwargs=mamba_kwargs)
+                GAMLayer(
+                    hidden_dim,
+                    num_heads,
+                    edge_dim=hidden_dim,
+                    dropout=dropout,
+                    fusion=fusion,
+                    mamba_kwargs=mamba_kwargs,
+                )
                 for _ in range(num_rep)
             )
 

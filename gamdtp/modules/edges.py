@@ -44,7 +44,7 @@ class QueryLayout:
     num_scenes: int
 
     @classmethod
-    def from_visibility(cls, visible: Tensor, agent_scene: Tensor, num_modes: int, num_scenes: int) -> "QueryLayout":
+    def from_visibility(cls, visible: Tensor, agent_scene: Tensor, num_modes: int, num_scenes: int) -> QueryLayout:
         """Pairs from ``visible [N, H]`` (bool) and the scenario ``agent_scene [N]`` of each agent."""
         agent, step = visible.nonzero(as_tuple=True)  # [P], [P]
         pair_index = torch.full(visible.shape, -1, dtype=torch.long, device=visible.device)  # [N, H]
@@ -104,7 +104,9 @@ def temporal_pair_edges(layout: QueryLayout, min_offset: int, max_offset: int) -
 
 def mode_edges(num_pairs: int, num_modes: int, device: torch.device | None = None) -> Tensor:
     """Complete graph without self-loops among the ``K`` queries of each pair: ``[2, P*K*(K-1)]``."""
-    k_src, k_dst = torch.meshgrid(torch.arange(num_modes, device=device), torch.arange(num_modes, device=device), indexing="ij")
+    k_src, k_dst = torch.meshgrid(
+        torch.arange(num_modes, device=device), torch.arange(num_modes, device=device), indexing="ij"
+    )
     off = k_src != k_dst  # [K, K]
     base = torch.arange(num_pairs, device=device).view(-1, 1) * num_modes  # [P, 1]
     return torch.stack([(base + k_src[off]).reshape(-1), (base + k_dst[off]).reshape(-1)])  # [2, E]
@@ -122,7 +124,12 @@ def grouped_radius_graph(position: Tensor, group: Tensor, r: float, max_num_neig
 
 
 def grouped_radius(
-    source: Tensor, source_group: Tensor, target: Tensor, target_group: Tensor, r: float, max_num_neighbors: int | None = None
+    source: Tensor,
+    source_group: Tensor,
+    target: Tensor,
+    target_group: Tensor,
+    r: float,
+    max_num_neighbors: int | None = None,
 ) -> Tensor:
     """Edges ``source i -> target j`` of the same group with ``||source_i - target_j|| <= r``, ``[2, E]``."""
     src_order = torch.argsort(source_group, stable=True)  # [S]
@@ -162,7 +169,9 @@ def reference_points(layout: QueryLayout, position: Tensor, focal: Tensor) -> Te
     group = layout.group  # [P]
     ones = torch.ones_like(position[:, 0])  # [P]
     count = torch.zeros(num_groups, dtype=position.dtype, device=position.device).index_add_(0, group, ones)  # [G]
-    total = torch.zeros(num_groups, 2, dtype=position.dtype, device=position.device).index_add_(0, group, position)  # [G, 2]
+    total = torch.zeros(num_groups, 2, dtype=position.dtype, device=position.device).index_add_(
+        0, group, position
+    )  # [G, 2]
     focal_w = focal.to(position.dtype)  # [P]
     focal_count = torch.zeros_like(count).index_add_(0, group, focal_w)  # [G]
     focal_total = torch.zeros_like(total).index_add_(0, group, position * focal_w.unsqueeze(-1))  # [G, 2]
@@ -195,7 +204,9 @@ def _compose(first: Tensor, second: Tensor, num_nodes: int) -> Tensor:
     start = torch.searchsorted(first_dst, second[0])  # [E2]
     count = torch.searchsorted(first_dst, second[0], right=True) - start  # [E2]
     row = torch.repeat_interleave(torch.arange(second.size(1), device=second.device), count)  # [J]
-    within = torch.arange(row.numel(), device=row.device) - torch.repeat_interleave(torch.cumsum(count, 0) - count, count)
+    within = torch.arange(row.numel(), device=row.device) - torch.repeat_interleave(
+        torch.cumsum(count, 0) - count, count
+    )
     key = torch.unique(first_src[start[row] + within] * num_nodes + second[1][row])  # [E]
     return torch.stack([key // num_nodes, key % num_nodes])  # [2, E]
 

@@ -40,7 +40,10 @@ class TwoLayerMLP(nn.Sequential):
 
     def __init__(self, in_dim: int, hidden_dim: int, out_dim: int) -> None:
         super().__init__(
-            nn.Linear(in_dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.ReLU(inplace=True), nn.Linear(hidden_dim, out_dim)
+            nn.Linear(in_dim, hidden_dim),
+            nn.LayerNorm(hidden_dim),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden_dim, out_dim),
         )
         reset_module(self)
 
@@ -87,7 +90,9 @@ def agent_motion_features(
     return torch.cat([speed.unsqueeze(-1), phi, scalars], dim=-1)  # [P, 7]
 
 
-def frame_heading(heading: Tensor, heading_known: Tensor, velocity: Tensor, velocity_known: Tensor, min_speed: float = 0.1) -> Tensor:
+def frame_heading(
+    heading: Tensor, heading_known: Tensor, velocity: Tensor, velocity_known: Tensor, min_speed: float = 0.1
+) -> Tensor:
     """Heading ``[P]`` of each state's frame: the heading where known, else the direction of the
     velocity where that is known and at least ``min_speed`` m/s, else 0 (world x axis: the only case,
     a standing agent with no heading, where a rotated scene is not seen in a rotated frame)."""

@@ -35,9 +35,7 @@ def to_global(points: Tensor, position: Tensor, heading: Tensor) -> Tensor:
     return rotate(points, heading.unsqueeze(-1)) + position.unsqueeze(-2)  # [..., F, 2]
 
 
-def relative_pose(
-    src_position: Tensor, src_heading: Tensor, dst_position: Tensor, dst_heading: Tensor
-) -> Tensor:
+def relative_pose(src_position: Tensor, src_heading: Tensor, dst_position: Tensor, dst_heading: Tensor) -> Tensor:
     r"""Edge geometry ``[d, phi, psi]`` of source poses seen from destination poses.
 
     With :math:`v = R(-\theta_{dst})(p_{src} - p_{dst})`: :math:`d = \lVert v \rVert`,

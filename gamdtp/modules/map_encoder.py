@@ -33,7 +33,7 @@ class MapEncoder(nn.Module):
         self.piece_encoder = LanePieceEncoder(hidden_dim, len(POLYLINE_SIDES))
         self.piece_edge_encoder = RelativeEdgeEncoder(hidden_dim)
         self.lane_edge_encoder = RelativeEdgeEncoder(hidden_dim, extra_dim=1 + len(LANE_RELATIONS))
-        kwargs = dict(num_heads=num_heads, edge_dim=hidden_dim, dropout=dropout, fusion="attention")
+        kwargs = {"num_heads": num_heads, "edge_dim": hidden_dim, "dropout": dropout, "fusion": "attention"}
         self.piece_to_lane = GAMLayer(hidden_dim, bipartite=True, **kwargs)
         self.lane_to_lane = GAMLayer(hidden_dim, **kwargs)
 
@@ -51,16 +51,25 @@ class MapEncoder(nn.Module):
         edge_index = data["lane_piece", "to", "lane"].edge_index  # [2, E]
         x_piece = self.piece_encoder(piece.length, piece.side)  # [S, D]
         geometry = relative_pose(
-            piece.position[edge_index[0]], piece.heading[edge_index[0]], lane.position[edge_index[1]], lane.heading[edge_index[1]]
+            piece.position[edge_index[0]],
+            piece.heading[edge_index[0]],
+            lane.position[edge_index[1]],
+            lane.heading[edge_index[1]],
         )  # [E, 3]
-        return self.piece_to_lane(x_lane, edge_index, edge_attr=self.piece_edge_encoder(geometry), x_src=x_piece)  # [M, D]
+        return self.piece_to_lane(
+            x_lane, edge_index, edge_attr=self.piece_edge_encoder(geometry), x_src=x_piece
+        )  # [M, D]
 
     def _lane_edges(self, data: HeteroData) -> tuple[Tensor, Tensor]:
         lane = data["lane"]
         relations = [data["lane", name, "lane"].edge_index for name in LANE_RELATIONS]
         hops = [1, 1, self.lane_hops, self.lane_hops]
         edge_index, relation, hop = lane_relation_edges(relations, lane.num_nodes, hops)
-        edge_index, relation, hop = edge_index.to(lane.position.device), relation.to(lane.position.device), hop.to(lane.position.device)
+        edge_index, relation, hop = (
+            edge_index.to(lane.position.device),
+            relation.to(lane.position.device),
+            hop.to(lane.position.device),
+        )
         if "visible_mask" in lane:
             keep = lane.visible_mask[edge_index[0]]  # [E]
             edge_index, relation, hop = edge_index[:, keep], relation[keep], hop[keep]

@@ -61,7 +61,12 @@ class StageContext:
 
 @dataclass
 class QueryPoses:
-    """Pose of each query ``[Q, 2]``, ``[Q]``; ``shared_over_modes`` when all K modes of a pair coincide."""
+    """Poses of the queries, ``position [R, 2]`` and ``heading [R]``.
+
+    With ``shared_over_modes`` (proposal: all K modes of a pair sit at the agent's pose) there is one
+    row per pair (``R = P``) and every edge set is searched and encoded once per pair, then repeated
+    over the modes; otherwise one row per query (``R = Q``).
+    """
 
     position: Tensor
     heading: Tensor
@@ -100,7 +105,13 @@ class PredictionStage(nn.Module):
         self.lane_radius = lane_radius
         self.agent_radius = agent_radius
         self.max_num_neighbors = max_num_neighbors
-        gam = dict(num_heads=num_heads, edge_dim=hidden_dim, dropout=dropout, fusion=fusion, mamba_kwargs=mamba_kwargs)
+        gam = {
+            "num_heads": num_heads,
+            "edge_dim": hidden_dim,
+            "dropout": dropout,
+            "fusion": fusion,
+            "mamba_kwargs": mamba_kwargs,
+        }
         self.history_gam = GAMLayer(hidden_dim, bipartite=True, **gam)
         self.lane_gam = GAMLayer(hidden_dim, bipartite=True, **gam)
         self.history_edge_encoder = RelativeEdgeEncoder(hidden_dim, extra_dim=1)
@@ -118,59 +129,74 @@ class PredictionStage(nn.Module):
         return x, self.trajectory_head(x).view(-1, self.num_future_steps, 2)
 
     def _encode_context(self, queries: Tensor, poses: QueryPoses, ctx: StageContext) -> Tensor:
-        k = ctx.layout.num_modes
-        history = expand_over_modes(ctx.history_edges, k, source_is_query=False)  # [2, E_h]
+        rows = _Rows(poses, ctx.layout)
+        history = ctx.history_edges if poses.shared_over_modes else expand_over_modes(ctx.history_edges, rows.k, False)
         src, dst = history
-        geometry = relative_pose(ctx.state_position[src], ctx.state_heading[src], poses.position[dst], poses.heading[dst])
-        delta_t = (ctx.state_time[src] - ctx.state_time[dst // k]).unsqueeze(-1)  # [E_h, 1]
-        x_history = self.history_gam(
-            queries, history, sequences=ctx.temporal_sequences,
-            edge_attr=self.history_edge_encoder(geometry, delta_t), x_src=ctx.state_embedding,
-        )  # [Q, D]
-        lanes = self._lane_edges(poses, ctx)  # [2, E_l]
+        geometry = relative_pose(
+            ctx.state_position[src], ctx.state_heading[src], poses.position[dst], poses.heading[dst]
+        )
+        delta_t = (ctx.state_time[src] - rows.time(ctx)[dst]).unsqueeze(-1)  # [E, 1]
+        history, history_attr = rows.lift(history, self.history_edge_encoder(geometry, delta_t), source_is_row=False)
+        lanes = grouped_radius(
+            ctx.lane_position, ctx.lane_scene, poses.position, rows.scene, self.lane_radius, self.max_num_neighbors
+        )  # [2, E]
         src, dst = lanes
         geometry = relative_pose(ctx.lane_position[src], ctx.lane_heading[src], poses.position[dst], poses.heading[dst])
+        lanes, lane_attr = rows.lift(lanes, self.lane_edge_encoder(geometry), source_is_row=False)
+        x_history = self.history_gam(
+            queries, history, sequences=ctx.temporal_sequences, edge_attr=history_attr, x_src=ctx.state_embedding
+        )  # [Q, D]
         x_lane = self.lane_gam(
-            queries, lanes, sequences=ctx.temporal_sequences,
-            edge_attr=self.lane_edge_encoder(geometry), x_src=ctx.lane_embedding,
+            queries, lanes, sequences=ctx.temporal_sequences, edge_attr=lane_attr, x_src=ctx.lane_embedding
         )  # [Q, D]
         return x_history + x_lane
 
-    def _lane_edges(self, poses: QueryPoses, ctx: StageContext) -> Tensor:
-        layout, r = ctx.layout, self.lane_radius
-        if poses.shared_over_modes:
-            pair_position = poses.position[:: layout.num_modes]  # [P, 2]
-            edges = grouped_radius(ctx.lane_position, ctx.lane_scene, pair_position, layout.scene, r, self.max_num_neighbors)
-            return expand_over_modes(edges, layout.num_modes, source_is_query=False)
-        return grouped_radius(
-            ctx.lane_position, ctx.lane_scene, poses.position, layout.expand(layout.scene), r, self.max_num_neighbors
-        )
-
-    def _agent_edges(self, poses: QueryPoses, layout: QueryLayout) -> Tensor:
-        k = layout.num_modes
-        if poses.shared_over_modes:
-            edges = grouped_radius_graph(poses.position[::k], layout.group, self.agent_radius, self.max_num_neighbors)
-            return expand_over_modes(edges, k)
-        modes = torch.arange(layout.num_queries, device=poses.position.device) % k  # [Q]
-        group = layout.expand(layout.group) * k + modes  # [Q] (scene, t, k)
-        return grouped_radius_graph(poses.position, group, self.agent_radius, self.max_num_neighbors)
-
     def _backbone_graphs(self, poses: QueryPoses, ctx: StageContext) -> BackboneGraphs:
-        layout = ctx.layout
-        time = layout.expand(ctx.state_time)  # [Q]
+        rows, layout = _Rows(poses, ctx.layout), ctx.layout
+        time = rows.time(ctx)  # [R]
 
         def relation(edge_index: Tensor, encoder: RelativeEdgeEncoder, sequences: Tensor, timed: bool) -> Relation:
             src, dst = edge_index
             geometry = relative_pose(poses.position[src], poses.heading[src], poses.position[dst], poses.heading[dst])
             extra = (time[src] - time[dst]).unsqueeze(-1) if timed else None  # [E, 1]
-            return Relation(edge_index, encoder(geometry, extra), sequences)
+            return Relation(*rows.lift(edge_index, encoder(geometry, extra)), sequences)
 
-        historical = expand_over_modes(ctx.historical_edges, layout.num_modes)  # [2, E]
-        return BackboneGraphs(
-            agent=relation(self._agent_edges(poses, layout), self.agent_edge_encoder, ctx.agent_sequences, False),
-            historical=relation(historical, self.historical_edge_encoder, ctx.temporal_sequences, True),
-            mode=relation(
-                mode_edges(layout.num_pairs, layout.num_modes, poses.position.device),
-                self.mode_edge_encoder, ctx.mode_sequences, False,
-            ),
+        agent = grouped_radius_graph(poses.position, rows.group, self.agent_radius, self.max_num_neighbors)  # [2, E]
+        historical = (
+            ctx.historical_edges if poses.shared_over_modes else expand_over_modes(ctx.historical_edges, rows.k)
         )
+        modes = mode_edges(layout.num_pairs, layout.num_modes, poses.position.device)  # [2, E] query level
+        src, dst = modes
+        mode_position = poses.position if not poses.shared_over_modes else layout.expand(poses.position)  # [Q, 2]
+        mode_heading = poses.heading if not poses.shared_over_modes else layout.expand(poses.heading)  # [Q]
+        geometry = relative_pose(mode_position[src], mode_heading[src], mode_position[dst], mode_heading[dst])
+        return BackboneGraphs(
+            agent=relation(agent, self.agent_edge_encoder, ctx.agent_sequences, False),
+            historical=relation(historical, self.historical_edge_encoder, ctx.temporal_sequences, True),
+            mode=Relation(modes, self.mode_edge_encoder(geometry), ctx.mode_sequences),
+        )
+
+
+class _Rows:
+    """Per-row (pair or query, see :class:`QueryPoses`) scene, group and time, and the lift of
+    row-level edges to query-level edges."""
+
+    def __init__(self, poses: QueryPoses, layout: QueryLayout) -> None:
+        self.shared = poses.shared_over_modes
+        self.layout = layout
+        self.k = layout.num_modes
+        if self.shared:
+            self.scene, self.group = layout.scene, layout.group  # [P]
+        else:
+            modes = torch.arange(layout.num_queries, device=layout.scene.device) % self.k  # [Q]
+            self.scene = layout.expand(layout.scene)  # [Q]
+            self.group = layout.expand(layout.group) * self.k + modes  # [Q] (scene, t, k)
+
+    def time(self, ctx: StageContext) -> Tensor:
+        return ctx.state_time if self.shared else self.layout.expand(ctx.state_time)  # [R]
+
+    def lift(self, edge_index: Tensor, edge_attr: Tensor, source_is_row: bool = True) -> tuple[Tensor, Tensor]:
+        """Row-level edges and attributes -> query-level (repeated over the modes when shared)."""
+        if not self.shared:
+            return edge_index, edge_attr
+        return expand_over_modes(edge_index, self.k, source_is_row), edge_attr.repeat_interleave(self.k, dim=0)
