@@ -186,9 +186,7 @@ def test_float32_within_1e4_of_float64(chunk_size: int, dt_shift: float) -> None
     inputs = make_inputs(16, 110, 1, head_dim=16, d_state=16, dt_shift=dt_shift)
     h0 = torch.randn(16, HEADS, 16, 16, dtype=torch.float64)
     y64, h64 = ssd_scan_reference(**inputs, initial_state=h0)
-    y32, h32 = ssd_scan(
-        **{k: v.float() for k, v in inputs.items()}, chunk_size=chunk_size, initial_state=h0.float()
-    )
+    y32, h32 = ssd_scan(**{k: v.float() for k, v in inputs.items()}, chunk_size=chunk_size, initial_state=h0.float())
     assert y32.dtype == h32.dtype == torch.float32
     assert (y32.double() - y64).abs().max() <= 1e-4 * y64.abs().max()
     assert (h32.double() - h64).abs().max() <= 1e-4 * h64.abs().max()

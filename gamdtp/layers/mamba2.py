@@ -182,7 +182,12 @@ class Mamba2(nn.Module):
         dtype = weight.dtype if dtype is None else dtype
         conv_state = torch.zeros(batch, self.conv_dim, self.d_conv, device=device, dtype=dtype)
         ssm_state = torch.zeros(
-            batch, self.n_heads, self.head_dim, self.d_state, device=device, dtype=torch.promote_types(dtype, torch.float32)
+            batch,
+            self.n_heads,
+            self.head_dim,
+            self.d_state,
+            device=device,
+            dtype=torch.promote_types(dtype, torch.float32),
         )
         return conv_state, ssm_state
 

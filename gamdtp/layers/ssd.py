@@ -22,6 +22,8 @@ A later backend (for example ``mamba-ssm``'s fused GPU kernels) plugs in by repl
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import Tensor
 
@@ -31,6 +33,17 @@ __all__ = ["ssd_scan", "ssd_scan_reference", "ssd_step"]
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
     """fp32 for half precision and fp32 inputs, fp64 for fp64 inputs (never downcast)."""
     return torch.promote_types(dtype, torch.float32)
+
+
+def _log_decay_cutoff(dtype: torch.dtype) -> float:
+    """Log-decays below this are flushed to a decay of exactly 0: ``exp`` of them would be within a factor
+    e^10 of the smallest normal number, and denormal arithmetic is an order of magnitude slower on CPUs."""
+    return math.log(torch.finfo(dtype).tiny) + 10.0  # fp32: -77.3, fp64: -698.4
+
+
+def _flushed_exp(log_decay: Tensor, cutoff: float) -> Tensor:
+    """``exp(log_decay)`` with arguments below ``cutoff`` flushed to 0 (see :func:`_log_decay_cutoff`)."""
+    return log_decay.masked_fill(log_decay < cutoff, float("-inf")).exp()
 
 
 def _check_inputs(
@@ -95,8 +108,10 @@ def ssd_scan(
 
     The segment sums are differences of cumulative sums *within one chunk* (bounded by :math:`Q` steps), computed
     in at least fp32, and the upper triangle is set to :math:`-\infty` **before** ``exp``, so that large
-    :math:`|\Delta A|` can neither overflow nor produce ``0 * inf = NaN`` gradients. The last chunk may be
-    shorter than ``chunk_size`` (no padding). The final state is only computed when asked for.
+    :math:`|\Delta A|` can neither overflow nor produce ``0 * inf = NaN`` gradients; decays below
+    :math:`e^{-77}` (fp32; :math:`e^{-698}` in fp64) are flushed to exactly 0, which keeps the products out of
+    the slow denormal range. The last chunk may be shorter than ``chunk_size`` (no padding). The final state is
+    only computed when asked for.
 
     Masking: at a step with ``mask == False``, :math:`\Delta_t` is set to 0, i.e. :math:`e^{\Delta_t A} = 1` and
     no input is added, so the state is carried unchanged, and the output there is set to exactly 0. Hence a
@@ -140,36 +155,41 @@ def ssd_scan(
     if initial_state is not None:
         state = initial_state.to(cdtype).reshape(batch, groups, rep * head_dim, d_state)  # [b, G, R·P, N]
 
+    cutoff = _log_decay_cutoff(cdtype)
     causal = torch.ones(chunk_size, chunk_size, dtype=torch.bool, device=x.device).tril()  # [Q, Q]
     ys: list[Tensor] = []
-    for start in range(0, length, chunk_size):
-        end = min(start + chunk_size, length)
-        q = end - start
-        x_c = x_dt[:, :, :, start:end]  # [b, G, R, q, P]
-        B_c, C_c = B[:, :, start:end], C[:, :, start:end]  # [b, G, q, N]
-        s = a[..., start:end].cumsum(-1)  # s_l = Σ_{k≤l} a_k, [b, G, R, q]
+    # split (not slicing) so that the backward joins the chunk gradients with one cat
+    chunks = (
+        list(zip(x_dt.split(chunk_size, 3), a.split(chunk_size, -1), B.split(chunk_size, 2), C.split(chunk_size, 2)))
+        if length > 0
+        else []
+    )
+    for index, (x_c, a_c, B_c, C_c) in enumerate(chunks):  # [b, G, R, q, P], [b, G, R, q], [b, G, q, N] x 2
+        q = x_c.shape[3]
+        s = a_c.cumsum(-1)  # s_l = Σ_{k≤l} a_k, [b, G, R, q]
         # 1. diagonal block: Y = (exp(seg) ∘ C Bᵀ) X̃ with seg_ls = s_l − s_s (l ≥ s), −inf above the diagonal
-        seg = (s.unsqueeze(-1) - s.unsqueeze(-2)).masked_fill(~causal[:q, :q], float("-inf"))  # [b, G, R, q, q]
+        seg = s.unsqueeze(-1) - s.unsqueeze(-2)  # [b, G, R, q, q]
+        seg = seg.masked_fill(~causal[:q, :q] | (seg < cutoff), float("-inf"))
         scores = C_c @ B_c.transpose(-1, -2)  # C_l · B_s, [b, G, q, q]
         y = (seg.exp() * scores.unsqueeze(2)) @ x_c  # [b, G, R, q, P]
         if state is not None:
             # 2. state to output: y_l += exp(s_l) · h_{t0−1} C_l
             y_off = (state @ C_c.transpose(-1, -2)).view(batch, groups, rep, head_dim, q)  # [b, G, R, P, q]
-            y = y + y_off.transpose(-1, -2) * s.exp().unsqueeze(-1)  # [b, G, R, q, P]
-        ys.append(y)
-        if end < length or return_final_state:
+            y = y + y_off.transpose(-1, -2) * _flushed_exp(s, cutoff).unsqueeze(-1)  # [b, G, R, q, P]
+        ys.append(y.permute(0, 3, 1, 2, 4))  # [b, q, G, R, P]
+        if index < len(chunks) - 1 or return_final_state:
             # 3. chunk state: h_end = exp(s_last) h_{t0−1} + Σ_s exp(s_last − s_s) x̃_s B_sᵀ
-            decay_to_end = (s[..., -1:] - s).exp()  # [b, G, R, q]
+            decay_to_end = _flushed_exp(s[..., -1:] - s, cutoff)  # [b, G, R, q]
             x_w = (x_c * decay_to_end.unsqueeze(-1)).transpose(-1, -2).reshape(batch, groups, rep * head_dim, q)
             chunk_state = x_w @ B_c  # [b, G, R·P, N]
             if state is None:
                 state = chunk_state
             else:
-                carry = s[..., -1].exp()[..., None, None]  # exp(s_last), [b, G, R, 1, 1]
+                carry = _flushed_exp(s[..., -1], cutoff)[..., None, None]  # exp(s_last), [b, G, R, 1, 1]
                 state = (state.view(batch, groups, rep, head_dim, d_state) * carry).view_as(chunk_state) + chunk_state
 
     if ys:
-        y = torch.cat(ys, dim=3).permute(0, 3, 1, 2, 4).reshape(batch, length, heads, head_dim)  # [b, L, H, P]
+        y = torch.cat(ys, dim=1).view(batch, length, heads, head_dim)  # [b, L, H, P]
     else:
         y = x_dt.new_zeros(batch, length, heads, head_dim)
     if mask is not None:
@@ -209,8 +229,7 @@ def ssd_step(
         ``(y, new_state)``: ``y`` ``[batch, heads, head_dim]`` in the dtype of ``x``, ``new_state`` like ``state``
         in the compute dtype.
     """
-    batch, heads, head_dim = x.shape
-    groups = B.shape[1]
+    heads, groups = x.shape[1], B.shape[1]
     cdtype = _compute_dtype(x.dtype)
     dt = dt.to(cdtype)  # [b, H]
     B_h = B.to(cdtype).repeat_interleave(heads // groups, dim=1)  # B of each head, [b, H, N]
