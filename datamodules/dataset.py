@@ -379,6 +379,39 @@ def build_cache(
     return report
 
 
+def default_cache_dir(source: ScenarioSource) -> Path:
+    """``<root>/processed``: where a cache goes when no ``cache_dir`` is given."""
+    return source.root / "processed"
+
+
+def ensure_cache(
+    source: ScenarioSource, cache_dir: str | Path, *, build: bool = True, force: bool = False, **options: Any
+) -> tuple[dict[str, Any], PreprocessReport | None]:
+    """The split's current manifest, building the cache first where needed (or when ``force``).
+
+    Returns the manifest and the :class:`PreprocessReport` (``None`` when the cache was already
+    complete and current). ``options`` go to :func:`build_cache`.
+
+    Raises:
+        CacheNotReadyError: the cache is missing or stale and ``build`` is False; the message
+            gives the command that builds it.
+    """
+    manifest, reason = (None, "rebuild requested") if force else read_manifest(source, cache_dir)
+    if manifest is not None:
+        return manifest, None
+    if not build:
+        raise CacheNotReadyError(
+            f"the {source.dataset} {source.split} cache is not ready: {reason}. Run "
+            f"`gamdtp preprocess --dataset {source.dataset} --root {source.root} --split {source.split} "
+            f"--cache-dir {cache_dir}` first"
+        )
+    report = build_cache(source, cache_dir, force=force, **options)
+    manifest, reason = read_manifest(source, cache_dir)
+    if manifest is None:
+        raise RuntimeError(f"the cache was built but is not readable: {reason}")
+    return manifest, report
+
+
 def _account(report: PreprocessReport, source: ScenarioSource, result: _Result, on_error: OnError) -> None:
     """Add one worker result to the report, raising for errors that must stop the run."""
     if result.status == "ok":
@@ -452,32 +485,21 @@ class ScenarioDataset(Dataset):
             if root is None or split is None:
                 raise ValueError("root and split are required when dataset is a name")
             self.source = make_source(dataset, root, split, **source_options)
-        self.cache_root = Path(cache_dir).expanduser() if cache_dir is not None else self.source.root / "processed"
-        self.report: PreprocessReport | None = None
-        manifest, reason = (None, "rebuild requested") if force_reload else read_manifest(self.source, self.cache_root)
-        if manifest is None:
-            if not build:
-                raise CacheNotReadyError(
-                    f"the {self.source.dataset} {self.source.split} cache is not ready: {reason}. Run "
-                    f"`gamdtp preprocess --dataset {self.source.dataset} --root {self.source.root} "
-                    f"--split {self.source.split} --cache-dir {self.cache_root}` first"
-                )
-            self.report = build_cache(
-                self.source,
-                self.cache_root,
-                num_workers=num_workers,
-                on_error=on_error,
-                force=force_reload,
-                quiet=quiet,
-                mp_context=mp_context,
-            )
-            if self.report.skipped:
-                log.warning("%s", self.report.summary())
-            manifest, reason = read_manifest(self.source, self.cache_root)
-            assert manifest is not None, reason
-        self.manifest = manifest
-        self.keys: list[str] = list(manifest["keys"])
-        self._fingerprint: str = manifest["fingerprint"]
+        self.cache_root = default_cache_dir(self.source) if cache_dir is None else Path(cache_dir).expanduser()
+        self.manifest, self.report = ensure_cache(
+            self.source,
+            self.cache_root,
+            build=build,
+            num_workers=num_workers,
+            on_error=on_error,
+            force=force_reload,
+            quiet=quiet,
+            mp_context=mp_context,
+        )
+        if self.report is not None and self.report.skipped:
+            log.warning("%s", self.report.summary())
+        self.keys: list[str] = list(self.manifest["keys"])
+        self._fingerprint: str = self.manifest["fingerprint"]
         super().__init__(str(self.source.root), transform, log=False)
 
     @property

@@ -1,0 +1,126 @@
+"""``gamdtp preprocess``: convert raw dataset splits into the graph cache, in parallel.
+
+Examples::
+
+    gamdtp preprocess --dataset av2 --root data/av2 --split train --split val --num-workers 16
+    gamdtp preprocess --dataset argoverse1 --root data/argoverse1 --split train --map-dir data/argoverse1/map_files
+    gamdtp preprocess --dataset interaction --root data/interaction --split recorded_trackfiles \\
+        --window-stride 10 --windows train
+
+A run can be interrupted at any time: finished scenarios are kept (each file is written
+atomically) and the next run converts only the rest. A split whose cache is complete and current
+is left as it is (``--force`` rebuilds it). For each split the command prints the scenarios
+written, those already cached, those skipped (grouped by reason), the time and the speed.
+
+Exit status: 0 done; 1 a scenario could not be read (the message names the file; ``--on-error
+skip`` counts such scenarios as skips instead); 2 wrong arguments or data root.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from datamodules.cache import CacheFileError
+from datamodules.dataset import default_cache_dir, ensure_cache, split_cache_dir
+from datamodules.errors import ScenarioReadError
+from datamodules.sources import SOURCES, make_source
+
+# option -> the datasets whose source takes it
+_SOURCE_OPTIONS: dict[str, tuple[str, ...]] = {
+    "num_historical_steps": ("av2", "argoverse1", "interaction"),
+    "num_future_steps": ("av2", "argoverse1", "interaction"),
+    "map_dir": ("argoverse1", "interaction"),
+    "map_radius": ("argoverse1",),
+    "window_stride": ("interaction",),
+    "windows": ("interaction",),
+    "val_fraction": ("interaction",),
+    "gap_frames": ("interaction",),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="gamdtp preprocess",
+        description="Convert raw scenarios into the graph cache (parallel, resumable).",
+    )
+    parser.add_argument("--dataset", required=True, choices=sorted(SOURCES), help="which dataset the root holds")
+    parser.add_argument("--root", required=True, help="the dataset folder (holding the split folders)")
+    parser.add_argument(
+        "--split", required=True, action="append", help="a split folder under the root; repeat for several"
+    )
+    parser.add_argument(
+        "--num-workers", type=int, default=os.cpu_count() or 1, help="worker processes, 0 = this process (default: all cores)"
+    )
+    parser.add_argument("--cache-dir", help="where the cache goes (default: <root>/processed)")
+    parser.add_argument(
+        "--on-error", choices=("raise", "skip"), default="raise",
+        help="an unreadable scenario stops the run (raise, default) or is counted as a skip",
+    )  # fmt: skip
+    parser.add_argument("--force", action="store_true", help="rebuild even a complete, current cache")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--num-historical-steps", type=int, help="observed steps (default: the dataset's)")
+    parser.add_argument("--num-future-steps", type=int, help="steps to predict (default: the dataset's)")
+    parser.add_argument("--map-dir", help="argoverse1: map folder; interaction: folder of <location>.osm")
+    parser.add_argument("--map-radius", type=float, help="argoverse1: lane crop margin around the agents (m)")
+    parser.add_argument("--window-stride", type=int, help="interaction recordings: frames between window starts")
+    parser.add_argument(
+        "--windows", choices=("all", "train", "val"), help="interaction recordings: all windows or a time-split part"
+    )
+    parser.add_argument("--val-fraction", type=float, help="interaction recordings: share of time for 'val'")
+    parser.add_argument("--gap-frames", type=int, help="interaction recordings: frames between 'train' and 'val'")
+    return parser
+
+
+def _source_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, Any]:
+    options = {}
+    for name, datasets in _SOURCE_OPTIONS.items():
+        value = getattr(args, name)
+        if value is None:
+            continue
+        if args.dataset not in datasets:
+            parser.error(f"--{name.replace('_', '-')} applies to {', '.join(datasets)} only, not {args.dataset}")
+        options[name] = value
+    return options
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``gamdtp preprocess`` with ``argv``; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    if args.num_workers < 0:
+        parser.error(f"--num-workers must be >= 0, got {args.num_workers}")
+    options = _source_options(parser, args)
+    for split in args.split:
+        try:
+            source = make_source(args.dataset, args.root, split, **options)
+            cache_dir = args.cache_dir if args.cache_dir is not None else default_cache_dir(source)
+            manifest, report = ensure_cache(
+                source,
+                cache_dir,
+                force=args.force,
+                num_workers=args.num_workers,
+                on_error=args.on_error,
+                quiet=args.quiet,
+            )
+        except (FileNotFoundError, ValueError) as error:
+            if isinstance(error, (ScenarioReadError, CacheFileError)):
+                notes = "".join(f"\n  {note}" for note in getattr(error, "__notes__", []))
+                print(f"gamdtp preprocess: error: {error}{notes}", file=sys.stderr)
+                return 1
+            print(f"gamdtp preprocess: error: {error}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("gamdtp preprocess: interrupted; finished scenarios are kept, run again to resume", file=sys.stderr)
+            return 130
+        if report is None:
+            print(
+                f"{args.dataset} {split}: up to date, {len(manifest['keys'])} scenarios "
+                f"({len(manifest['skipped'])} skipped) in {split_cache_dir(cache_dir, source)} (--force rebuilds)"
+            )
+        else:
+            print(report.summary())
+    return 0
