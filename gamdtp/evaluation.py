@@ -1,0 +1,118 @@
+"""Which metrics each benchmark reports, and which agents they are computed on.
+
+Every predictor (GAMDTP, the physics baselines) hands the same thing to an :class:`Evaluator`: the
+``K`` trajectories it predicts from the **current step** for every agent, in the origin frame of the
+batch, with their probabilities. The evaluator picks the agents the benchmark scores and updates
+the official metrics of :mod:`gamdtp.metrics`:
+
+* Argoverse 1 / Argoverse 2 (single-agent): the focal agent of each scenario; minADE, minFDE, MR
+  (2 m) and brier-minFDE for K = 6 and minADE, minFDE, MR for K = 1 (``..._k1``).
+* INTERACTION (multi-agent, joint): the scored agents (``track_to_predict``, every car in train/val)
+  visible at the current step, one joint prediction per scenario, the ego (``interesting_agent``)
+  excluded from the scores as in the official evaluation; minJointADE, minJointFDE, minJointMR, CCR
+  (predicted yaw from :func:`gamdtp.metrics.trajectory_yaw`, smoothed).
+
+Metric names are ``<stage>_<metric>`` (``val_minFDE``): no "/" so that checkpoint file names that
+include a monitored metric stay flat.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch_geometric.data import HeteroData
+from torchmetrics import Metric, MetricCollection
+
+from gamdtp.metrics import (
+    BrierMinFDE,
+    CrossCollisionRate,
+    MinADE,
+    MinFDE,
+    MinJointADE,
+    MinJointFDE,
+    MinJointMR,
+    MissRate,
+    trajectory_yaw,
+)
+
+DATASETS = ("av2", "argoverse1", "interaction")
+JOINT_DATASETS = frozenset({"interaction"})
+
+
+def _metrics(dataset: str) -> dict[str, Metric]:
+    if dataset not in DATASETS:
+        raise ValueError(f"unknown dataset {dataset!r}; expected one of {DATASETS}")
+    if dataset in JOINT_DATASETS:
+        return {
+            "minJointADE": MinJointADE(max_guesses=6),
+            "minJointFDE": MinJointFDE(max_guesses=6),
+            "minJointMR": MinJointMR(max_guesses=6),
+            "CCR": CrossCollisionRate(max_guesses=6),
+        }
+    return {
+        "minADE": MinADE(max_guesses=6),
+        "minFDE": MinFDE(max_guesses=6),
+        "MR": MissRate(max_guesses=6),
+        "brier_minFDE": BrierMinFDE(max_guesses=6),
+        "minADE_k1": MinADE(max_guesses=1),
+        "minFDE_k1": MinFDE(max_guesses=1),
+        "MR_k1": MissRate(max_guesses=1),
+    }
+
+
+def evaluated_agents(data: HeteroData, dataset: str) -> Tensor:
+    """``[N]`` bool: the agents the benchmark of ``dataset`` scores, among those with a target."""
+    agent = data["agent"]
+    h = int(agent.target_mask.size(1)) if "target_mask" in agent else None
+    current = agent.visible_mask[:, (h or agent.visible_mask.size(1)) - 1]  # [N]
+    chosen = agent.scored_mask if dataset in JOINT_DATASETS else agent.focal_mask
+    has_target = agent.target_mask[:, -1].any(-1) if "target_mask" in agent else torch.zeros_like(current)
+    return chosen & current & has_target
+
+
+class Evaluator(nn.Module):
+    """The metrics of one dataset and stage, fed with current-step predictions.
+
+    ``update(data, trajectories [N, K, F, 2], probabilities [N, K])``: trajectories in the origin
+    frame of ``data`` (the frame of ``agent.target``), one row per agent of the batch.
+    """
+
+    def __init__(self, dataset: str, prefix: str) -> None:
+        super().__init__()
+        self.dataset = dataset
+        self.metrics = MetricCollection(_metrics(dataset), prefix=f"{prefix}_", compute_groups=False)
+
+    def update(self, data: HeteroData, trajectories: Tensor, probabilities: Tensor) -> int:
+        """Update with one batch; returns the number of evaluated agents (0: nothing to score)."""
+        agent = data["agent"]
+        rows = evaluated_agents(data, self.dataset).nonzero().flatten()  # [A]
+        if rows.numel() == 0:
+            return 0
+        current = agent.target.size(1) - 1
+        pred = trajectories[rows].float()  # [A, K, F, 2]
+        prob = probabilities[rows].float()  # [A, K]
+        target = agent.target[rows, current]  # [A, F, 2]
+        valid = agent.target_mask[rows, current]  # [A, F]
+        if self.dataset not in JOINT_DATASETS:
+            self.metrics.update(pred, target, prob, valid)
+            return int(rows.numel())
+        batch = agent.batch[rows] if "batch" in agent else torch.zeros_like(rows)  # [A]
+        h = current + 1
+        start = agent.position[rows, current]  # [A, 2]
+        yaw = trajectory_yaw(pred, start_position=start[:, None], start_heading=agent.heading[rows, current][:, None])
+        extra = {
+            "minJointMR": dict(
+                target_heading=agent.heading[rows, h : h + pred.size(2)],
+                target_velocity=agent.velocity[rows, h : h + pred.size(2)],
+            ),
+            "CCR": dict(yaw=yaw, length=agent.length[rows], width=agent.width[rows]),
+        }
+        for name, metric in self.metrics.items(keep_base=True):
+            metric.update(pred, target, prob, valid, batch=batch, exclude_mask=agent.av_mask[rows], **extra.get(name, {}))
+        return int(rows.numel())
+
+    def compute(self) -> dict[str, Tensor]:
+        return self.metrics.compute()
+
+    def reset(self) -> None:
+        self.metrics.reset()

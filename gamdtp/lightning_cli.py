@@ -1,0 +1,107 @@
+"""``gamdtp fit|validate|test|predict``: the Lightning CLI over GAMDTP's modules and data.
+
+* ``--model`` takes any :class:`gamdtp.model.ForecastingModule` (GAMDTP, or a baseline such as
+  ``gamdtp.baselines.ConstantVelocity``); its ``dataset``, ``num_historical_steps`` and
+  ``num_future_steps`` are **linked** from the data section, so they are written once.
+* Configs are read with OmegaConf interpolation (``${model.init_args.hidden_dim}`` style absolute
+  paths work).
+* ``fit`` defaults: a CSV logger and a rich progress bar; the per-dataset configs in ``configs/``
+  add checkpointing on the benchmark's ranking metric.
+* ``predict`` writes the dataset's leaderboard file: unless the config already has a
+  :class:`~gamdtp.submission.SubmissionWriter` callback, the dataset's writer is added, writing to
+  ``<trainer.default_root_dir>/submission/<file>`` (Argoverse 1 ``.h5``, Argoverse 2 ``.parquet``,
+  INTERACTION ``.zip``); the path is printed at the end.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from jsonargparse import set_parsing_settings
+from lightning.pytorch.callbacks import RichProgressBar
+from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+
+from datamodules.datamodule import GAMDTPDataModule
+from gamdtp.model import ForecastingModule
+
+LINKED = ("dataset", "num_historical_steps", "num_future_steps")
+
+
+SUBMISSION_FILES = {"argoverse1": "argoverse1_submission.h5", "av2": "av2_submission.parquet", "interaction": "interaction_submission.zip"}
+
+
+class GAMDTPCLI(LightningCLI):
+    """LightningCLI with the data -> model links of :data:`LINKED` and a default submission writer."""
+
+    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
+        for name in LINKED:
+            parser.link_arguments(f"data.{name}", f"model.init_args.{name}", apply_on="parse")
+
+    def before_predict(self) -> None:
+        from gamdtp.submission import (
+            Argoverse1SubmissionWriter,
+            Argoverse2SubmissionWriter,
+            InteractionSubmissionWriter,
+            SubmissionWriter,
+        )
+
+        if any(isinstance(callback, SubmissionWriter) for callback in self.trainer.callbacks):
+            return
+        writers = {
+            "argoverse1": Argoverse1SubmissionWriter,
+            "av2": Argoverse2SubmissionWriter,
+            "interaction": InteractionSubmissionWriter,
+        }
+        dataset = self.model.dataset
+        path = Path(self.trainer.default_root_dir) / "submission" / SUBMISSION_FILES[dataset]
+        self.trainer.callbacks.append(writers[dataset](path))
+
+    def after_predict(self) -> None:
+        from gamdtp.submission import SubmissionWriter
+
+        for callback in self.trainer.callbacks:
+            if isinstance(callback, SubmissionWriter) and callback.result is not None and self.trainer.is_global_zero:
+                result = callback.result
+                print(f"wrote {result.path} ({result.num_scenarios} scenarios)")
+
+
+def run(command: str, argv: Sequence[str]) -> GAMDTPCLI:
+    """Run one Lightning sub-command (``fit`` ...) with the remaining command-line arguments."""
+    set_parsing_settings(omegaconf_absolute_to_relative_paths=True)
+    args = [command, *argv]
+    from_command_line = sys.argv[1:] == args  # `gamdtp <command> ...`: let the CLI read sys.argv itself
+    return GAMDTPCLI(
+        ForecastingModule,
+        GAMDTPDataModule,
+        subclass_mode_model=True,
+        parser_kwargs={"parser_mode": "omegaconf+"},
+        save_config_kwargs={"overwrite": True},
+        trainer_defaults={
+            "logger": {"class_path": "lightning.pytorch.loggers.CSVLogger", "init_args": {"save_dir": "runs"}},
+            "callbacks": [RichProgressBar()],
+        },
+        args=None if from_command_line else args,
+    )
+
+
+def _main(command: str, argv: Sequence[str] | None) -> int:
+    run(command, list(sys.argv[2:] if argv is None else argv))
+    return 0
+
+
+def main_fit(argv: Sequence[str] | None = None) -> int:
+    return _main("fit", argv)
+
+
+def main_validate(argv: Sequence[str] | None = None) -> int:
+    return _main("validate", argv)
+
+
+def main_test(argv: Sequence[str] | None = None) -> int:
+    return _main("test", argv)
+
+
+def main_predict(argv: Sequence[str] | None = None) -> int:
+    return _main("predict", argv)

@@ -1,0 +1,239 @@
+"""LightningModules: the shared forecasting base, and GAMDTP itself.
+
+:class:`ForecastingModule` owns everything a predictor shares with every other one (validation and
+test metrics through :class:`gamdtp.evaluation.Evaluator`, ``predict_step`` returning world-frame
+:class:`gamdtp.prediction.Predictions` for the submission writers). A predictor only implements
+:meth:`ForecastingModule.forecast`: ``K`` trajectories from the current step for every agent.
+:class:`GAMDTPModule` adds the network, the loss and the optimiser.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from lightning.pytorch import LightningModule
+from torch import Tensor
+from torch_geometric.data import HeteroData
+
+from gamdtp.evaluation import DATASETS, JOINT_DATASETS, Evaluator
+from gamdtp.losses import GAMDTPLoss
+from gamdtp.metrics import trajectory_yaw
+from gamdtp.network import GAMDTP, GAMDTPConfig
+from gamdtp.optim import parameter_groups, warmup_cosine
+from gamdtp.prediction import Predictions
+
+
+def _as_list(value: Any) -> list[Any]:
+    if isinstance(value, Tensor):
+        return value.flatten().tolist()
+    return list(value) if isinstance(value, (list, tuple)) else [value]
+
+
+def _flatten(values: Any) -> list[Any]:
+    """A batched per-agent list attribute is a list of per-scenario lists; flatten it."""
+    values = list(values)
+    if values and isinstance(values[0], (list, tuple)):
+        return [v for sub in values for v in sub]
+    return values
+
+
+def num_scenarios(data: HeteroData) -> int:
+    return int(getattr(data, "num_graphs", 1) or 1)
+
+
+def agent_batch(data: HeteroData) -> Tensor:
+    agent = data["agent"]
+    if "batch" in agent:
+        return agent.batch
+    return torch.zeros(agent.num_nodes, dtype=torch.long, device=agent.position.device)
+
+
+class ForecastingModule(LightningModule):
+    """Base of every predictor: evaluation, prediction output, logging.
+
+    Args:
+        dataset: ``"av2"``, ``"argoverse1"`` or ``"interaction"``: picks the metrics and the agents
+            that are scored and submitted.
+        num_historical_steps, num_future_steps: ``H`` and ``F`` (linked from the data config).
+        submission_yaw: ``"smoothed"`` or ``"diff"`` yaw in the predictions (INTERACTION files).
+    """
+
+    def __init__(
+        self,
+        dataset: str = "av2",
+        num_historical_steps: int = 50,
+        num_future_steps: int = 60,
+        submission_yaw: str = "smoothed",
+    ) -> None:
+        super().__init__()
+        if dataset not in DATASETS:
+            raise ValueError(f"dataset must be one of {DATASETS}, got {dataset!r}")
+        self.dataset = dataset
+        self.num_historical_steps = num_historical_steps
+        self.num_future_steps = num_future_steps
+        self.submission_yaw = submission_yaw
+        self.val_metrics = Evaluator(dataset, "val")
+        self.test_metrics = Evaluator(dataset, "test")
+
+    def forecast(self, data: HeteroData) -> tuple[Tensor, Tensor]:
+        """``(trajectories [N, K, F, 2], probabilities [N, K])`` from the current step, origin frame."""
+        raise NotImplementedError
+
+    # --- evaluation ---------------------------------------------------------------------------
+    def _evaluate(self, data: HeteroData, evaluator: Evaluator) -> None:
+        trajectories, probabilities = self.forecast(data)
+        count = evaluator.update(data, trajectories, probabilities)
+        if count:
+            self.log_dict(evaluator.metrics, on_step=False, on_epoch=True, batch_size=count)
+
+    def validation_step(self, data: HeteroData, batch_idx: int) -> None:
+        self._evaluate(data, self.val_metrics)
+
+    def test_step(self, data: HeteroData, batch_idx: int) -> None:
+        self._evaluate(data, self.test_metrics)
+
+    # --- prediction ---------------------------------------------------------------------------
+    def submitted_agents(self, data: HeteroData) -> Tensor:
+        """``[N]`` bool: agents written to the leaderboard file (visible at the current step):
+        AV1 the focal agent; AV2 the scored and focal agents; INTERACTION every ``track_to_predict``
+        agent, the ego included."""
+        agent = data["agent"]
+        current = agent.visible_mask[:, self.num_historical_steps - 1]  # [N]
+        if self.dataset == "argoverse1":
+            return agent.focal_mask & current
+        return (agent.scored_mask | agent.focal_mask) & current
+
+    def predict_step(self, data: HeteroData, batch_idx: int = 0, dataloader_idx: int = 0) -> Predictions:
+        trajectories, probabilities = self.forecast(data)
+        return self.to_predictions(data, trajectories, probabilities, self.submitted_agents(data))
+
+    def to_predictions(self, data: HeteroData, trajectories: Tensor, probabilities: Tensor, agent_mask: Tensor) -> Predictions:
+        """World-frame :class:`Predictions` of the agents in ``agent_mask [N]``; probabilities in
+        float64, renormalised to sum to one."""
+        agent = data["agent"]
+        rows = agent_mask.nonzero().flatten()  # [A]
+        batch = agent_batch(data)[rows]  # [A]
+        origin = data.origin.view(-1, 2).to(torch.float64)  # [B, 2]
+        local = trajectories[rows].detach().to(torch.float64)  # [A, K, F, 2]
+        current = self.num_historical_steps - 1
+        yaw = trajectory_yaw(
+            local,
+            mode=self.submission_yaw,  # type: ignore[arg-type]
+            start_position=agent.position[rows, current].to(torch.float64)[:, None],
+            start_heading=agent.heading[rows, current].to(torch.float64)[:, None],
+        )  # [A, K, F]
+        probabilities = probabilities[rows].detach().to(torch.float64).clamp_min(0)  # [A, K]
+        probabilities = probabilities / probabilities.sum(-1, keepdim=True).clamp_min(1e-12)
+        track_ids = _flatten(agent.track_id)
+        return Predictions(
+            dataset=self.dataset,
+            scenario_ids=[str(s) for s in _as_list(data.scenario_id)],
+            case_ids=[int(c) for c in _as_list(data.case_id)],
+            track_ids=[str(track_ids[i]) for i in rows.tolist()],
+            batch=batch.cpu(),
+            trajectories=(local + origin[batch].view(-1, 1, 1, 2)).cpu(),
+            probabilities=probabilities.cpu(),
+            focal_mask=agent.focal_mask[rows].cpu(),
+            ego_mask=agent.av_mask[rows].cpu(),
+            yaw=yaw.cpu(),
+        )
+
+
+class GAMDTPModule(ForecastingModule):
+    """GAMDTP trained with eq. 10-15 (see :mod:`gamdtp.losses`), AdamW and warm-up + cosine.
+
+    Network arguments are those of :class:`gamdtp.network.GAMDTPConfig`; ``joint`` defaults to
+    ``True`` for INTERACTION (one winner-takes-all mode per scene). ``keep_proposal_below``: at
+    inference, keep the proposal of a mode whose predicted quality score is below this value
+    (``None``: always the refinement). ``warmup_epochs`` / ``max_epochs`` shape the schedule,
+    which is stepped per epoch.
+    """
+
+    def __init__(
+        self,
+        dataset: str = "av2",
+        num_historical_steps: int = 50,
+        num_future_steps: int = 60,
+        hidden_dim: int = 128,
+        num_heads: int = 8,
+        num_modes: int = 6,
+        num_rep: int = 2,
+        fusion: str = "gate",
+        use_score: bool = True,
+        num_mamba_layers: int = 1,
+        dropout: float = 0.1,
+        lane_radius: float = 50.0,
+        agent_radius: float = 50.0,
+        history_window: int = 50,
+        prediction_window: int = 50,
+        lane_hops: int = 4,
+        max_num_neighbors: int | None = None,
+        mamba_kwargs: dict[str, Any] | None = None,
+        joint: bool | None = None,
+        score_weight: float = 0.01,
+        huber_beta: float = 1.0,
+        keep_proposal_below: float | None = None,
+        lr: float = 3e-4,
+        weight_decay: float = 1e-4,
+        warmup_epochs: int = 4,
+        max_epochs: int = 64,
+        submission_yaw: str = "smoothed",
+    ) -> None:
+        super().__init__(dataset, num_historical_steps, num_future_steps, submission_yaw)
+        self.save_hyperparameters()
+        self.net = GAMDTP(
+            GAMDTPConfig(
+                num_historical_steps=num_historical_steps,
+                num_future_steps=num_future_steps,
+                hidden_dim=hidden_dim,
+                num_heads=num_heads,
+                num_modes=num_modes,
+                num_rep=num_rep,
+                fusion=fusion,
+                use_score=use_score,
+                num_mamba_layers=num_mamba_layers,
+                dropout=dropout,
+                lane_radius=lane_radius,
+                agent_radius=agent_radius,
+                history_window=min(history_window, num_historical_steps),
+                prediction_window=min(prediction_window, num_historical_steps),
+                lane_hops=lane_hops,
+                max_num_neighbors=max_num_neighbors,
+                mamba_kwargs=dict(mamba_kwargs or {}),
+            )
+        )
+        self.loss = GAMDTPLoss(
+            joint=dataset in JOINT_DATASETS if joint is None else joint,
+            score_weight=score_weight,
+            beta=huber_beta,
+        )
+
+    def forward(self, data: HeteroData):  # noqa: ANN201 - GAMDTPOutput
+        return self.net(data)
+
+    def forecast(self, data: HeteroData) -> tuple[Tensor, Tensor]:
+        output = self.net(data)
+        current = self.num_historical_steps - 1
+        trajectories = output.trajectories(self.hparams.keep_proposal_below)[:, current]  # [N, K, F, 2]
+        return trajectories, torch.softmax(output.logits[:, current], dim=-1)
+
+    def training_step(self, data: HeteroData, batch_idx: int) -> Tensor:
+        output = self.net(data)
+        agent = data["agent"]
+        terms = self.loss(output, agent.target, agent.target_mask, agent.predict_mask, agent_batch(data))
+        self.log_dict(
+            {f"train_{name}": value for name, value in terms.as_dict().items() if name != "loss"},
+            on_step=True,
+            on_epoch=True,
+            prog_bar=False,
+            batch_size=num_scenarios(data),
+        )
+        self.log("train_loss", terms.total, prog_bar=True, on_step=True, on_epoch=False, batch_size=num_scenarios(data))
+        return terms.total
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        groups = parameter_groups(self, self.hparams.weight_decay)
+        optimizer = torch.optim.AdamW(groups, lr=self.hparams.lr)
+        scheduler = warmup_cosine(optimizer, self.hparams.warmup_epochs, self.hparams.max_epochs)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
