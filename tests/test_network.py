@@ -249,3 +249,71 @@ def test_overfitting_a_tiny_scene_drives_the_loss_down() -> None:
     assert all(math.isfinite(total) for total, _ in losses)
     assert losses[-1][1] < 0.3 * losses[0][1], losses
     assert losses[-1][0] < 0.5 * losses[0][0], losses
+
+
+def test_single_agent_without_lanes_or_history() -> None:
+    raw = make_raw(12, num_agents=1, num_lanes=1)
+    empty_lanes = {
+        "lane_ids": np.zeros(0, dtype=np.int64),
+        "lane_centerline_offsets": np.zeros(1, dtype=np.int64),
+        "lane_centerline_points": np.zeros((0, 2)),
+        "polyline_offsets": np.zeros(1, dtype=np.int64),
+        "polyline_points": np.zeros((0, 2)),
+        **{name: np.zeros(0, dtype=np.int64) for name in ("polyline_lane", "polyline_side")},
+        **{name: np.zeros(0, dtype=np.int64) for name in ("lane_type", "lane_is_intersection")},
+        **{name: np.zeros(0, dtype=np.int64) for name in ("lane_turn_direction", "lane_traffic_control")},
+        **{name: np.zeros((2, 0), dtype=np.int64) for name in ("lane_left", "lane_right")},
+        **{name: np.zeros((2, 0), dtype=np.int64) for name in ("lane_predecessor", "lane_successor")},
+    }
+    visible = np.zeros_like(raw.agent_visible)
+    visible[0, H - 2 :] = True  # seen at the last two historical steps and in the future
+    raw = RawScenario(**{**raw.__dict__, **empty_lanes, "agent_visible": visible, "av_index": -1})
+    raw.agent_position = np.where(visible[..., None], np.full((1, H + F, 2), 1234.5), np.nan)
+    raw.agent_velocity = np.where(visible[..., None], np.zeros((1, H + F, 2)), np.nan)  # standing still
+    raw.agent_heading = np.full(visible.shape, np.nan)  # heading unknown
+    data = graph(raw)
+    model = tiny_model().train()
+    out = model(data)
+    agent = data["agent"]
+    loss = GAMDTPLoss()(out, agent.target, agent.target_mask, agent.predict_mask)
+    loss.total.backward()
+    assert out.valid_mask.sum() == 2 and loss.num_pairs == 1 and math.isfinite(loss.total.item())
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(grad).all() for grad in grads)
+
+
+def real_samples(root) -> list:
+    """One scenario of each dataset's real sample (read with the package's readers)."""
+    from datamodules.readers.argoverse1 import read_argoverse1_scenario
+    from datamodules.readers.av2 import read_av2_scenario
+    from datamodules.readers.interaction import read_interaction_cases
+
+    av2 = min((root / "av2" / "val").iterdir())
+    av1 = min((root / "argoverse1" / "val" / "data").glob("*.csv"))
+    interaction = min((root / "interaction" / "train").glob("*_train.csv"))
+    return [
+        read_av2_scenario(av2, split="val"),
+        read_argoverse1_scenario(av1, split="val"),
+        read_interaction_cases(interaction)[0],
+    ]
+
+
+@pytest.mark.sample_data
+def test_real_samples_forward_and_backward(sample_data) -> None:
+    for raw in real_samples(sample_data):
+        h, f = raw.num_historical_steps, raw.num_future_steps
+        torch.manual_seed(0)
+        model = GAMDTP(GAMDTPConfig(**{**TINY, "num_historical_steps": h, "num_future_steps": f})).train()
+        data = graph(raw)
+        out = model(Batch.from_data_list([data]))
+        observed = raw.agent_visible[:, :h]
+        n = int(observed.any(axis=1).sum())  # the graph keeps the agents seen in the history
+        assert out.refinement.shape == (n, h, K, f, 2), raw.dataset
+        assert int(out.valid_mask.sum()) == int(observed.sum()), raw.dataset
+        agent = data["agent"]
+        loss = GAMDTPLoss(joint=raw.dataset == "interaction")(out, agent.target, agent.target_mask, agent.predict_mask)
+        loss.total.backward()
+        assert loss.num_pairs > 0 and math.isfinite(loss.total.item()), raw.dataset
+        assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None), raw.dataset
+        pred = out.to_predictions(data)
+        assert len(pred.track_ids) == int((agent.scored_mask & agent.visible_mask[:, h - 1]).sum()) > 0
