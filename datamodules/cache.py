@@ -139,7 +139,13 @@ def read_json(path: Path) -> dict[str, Any] | None:
 
 def save_scenario(path: Path, key: str, fingerprint_: str, data: Mapping[str, Any]) -> int:
     """Save one scenario dictionary atomically; returns the file size in bytes."""
-    payload = {"format": FILE_FORMAT, "version": CACHE_VERSION, "fingerprint": fingerprint_, "key": key, "data": dict(data)}
+    payload = {
+        "format": FILE_FORMAT,
+        "version": CACHE_VERSION,
+        "fingerprint": fingerprint_,
+        "key": key,
+        "data": dict(data),
+    }
     return atomic_write(path, lambda handle: torch.save(payload, handle))
 
 
@@ -165,7 +171,11 @@ def load_scenario(path: str | os.PathLike[str], expected_fingerprint: str | None
         raise CacheFileError(path, "cache file is missing; rebuild the cache (gamdtp preprocess --force)") from error
     except (RuntimeError, EOFError, OSError, zipfile.BadZipFile, ValueError) as error:
         raise CacheFileError(path, f"corrupt cache file ({type(error).__name__}: {error})") from error
-    if not isinstance(payload, dict) or payload.get("format") != FILE_FORMAT or not isinstance(payload.get("data"), dict):
+    if (
+        not isinstance(payload, dict)
+        or payload.get("format") != FILE_FORMAT
+        or not isinstance(payload.get("data"), dict)
+    ):
         raise CacheFileError(path, f"not a gamdtp scenario file (expected a dict with format={FILE_FORMAT!r})")
     if payload.get("version") != CACHE_VERSION:
         raise CacheFileError(

@@ -213,7 +213,9 @@ class GAMDTPDataModule(LightningDataModule):
         for role in self._roles():
             source = self.source(role)
             if not source.split_dir.is_dir() and read_manifest(source, self._cache_dir(source))[0] is None:
-                log.info("%s split %r: no raw folder %s and no cache; left out", self.dataset, source.split, source.split_dir)
+                log.info(
+                    "%s split %r: no raw folder %s and no cache; left out", self.dataset, source.split, source.split_dir
+                )
                 continue
             _, report = ensure_cache(
                 source,

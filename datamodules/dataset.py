@@ -18,6 +18,7 @@ scenario and the worker's traceback in the message.
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import logging
 import multiprocessing
@@ -27,9 +28,9 @@ import sys
 import time
 import traceback
 from collections import Counter
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -39,6 +40,11 @@ import torch
 from torch_geometric.data import Dataset
 
 from datamodules import cache
+
+try:
+    import fcntl
+except ImportError:  # not POSIX: no lock (one preprocessing run at a time is then the user's job)
+    fcntl = None  # type: ignore[assignment]
 from datamodules.errors import ScenarioReadError, ScenarioSkipped
 from datamodules.sources import ScenarioSource, check_key, make_source
 
@@ -220,8 +226,14 @@ class _Progress:
         if quiet or total == 0:
             return
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-        from rich.progress import TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         self._bar = Progress(
             TextColumn("{task.description}"),
@@ -346,37 +358,56 @@ def build_cache(
         duplicates = [key for key, count in Counter(keys).items() if count > 1]
         raise ValueError(f"{source}: duplicate scenario keys {duplicates[:5]}")
     report = PreprocessReport(source.dataset, source.split, directory, total=len(keys), num_workers=num_workers)
-    report.rebuilt_reason = _prepare_folder(directory, header, force)
-    (directory / cache.MANIFEST_NAME).unlink(missing_ok=True)
-    present = {entry.name for entry in os.scandir(directory)}
-    missing = [key for key in keys if cache.file_name(key) not in present]
-    report.reused = len(keys) - len(missing)
-    context = mp_context or ("forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn")
-    progress = _Progress(f"{source.dataset} {source.split}", len(missing), quiet)
-    try:
-        for results in _run(source, directory, header["fingerprint"], _tasks(source, missing), num_workers, context):
-            for result in results:
-                _account(report, source, result, on_error)
-            progress.advance(len(results))
-    finally:
-        progress.close()
-    skipped = {skip.key for skip in report.skipped}
-    sizes = {entry.name: entry.stat().st_size for entry in os.scandir(directory) if entry.name.endswith(cache.SUFFIX)}
-    kept = [key for key in keys if key not in skipped]
-    absent = [key for key in kept if cache.file_name(key) not in sizes]
-    if absent:
-        raise RuntimeError(f"{directory}: {len(absent)} converted scenarios have no file (e.g. {absent[0]})")
+    with _exclusive(directory):  # the whole conversion, so that two runs never overlap
+        report.rebuilt_reason = _prepare_folder(directory, header, force)
+        (directory / cache.MANIFEST_NAME).unlink(missing_ok=True)
+        present = {entry.name for entry in os.scandir(directory)}
+        missing = [key for key in keys if cache.file_name(key) not in present]
+        report.reused = len(keys) - len(missing)
+        context = mp_context or ("forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn")
+        progress = _Progress(f"{source.dataset} {source.split}", len(missing), quiet)
+        try:
+            for results in _run(
+                source, directory, header["fingerprint"], _tasks(source, missing), num_workers, context
+            ):
+                for result in results:
+                    _account(report, source, result, on_error)
+                progress.advance(len(results))
+        finally:
+            progress.close()
+        skipped = {skip.key for skip in report.skipped}
+        sizes = {
+            entry.name: entry.stat().st_size for entry in os.scandir(directory) if entry.name.endswith(cache.SUFFIX)
+        }
+        kept = [key for key in keys if key not in skipped]
+        absent = [key for key in kept if cache.file_name(key) not in sizes]
+        if absent:
+            raise RuntimeError(f"{directory}: {len(absent)} converted scenarios have no file (e.g. {absent[0]})")
+        manifest = {
+            **header,
+            "root": str(source.root),
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "keys": kept,
+            "sizes": [sizes[cache.file_name(key)] for key in kept],
+            "skipped": [vars(skip) for skip in report.skipped],
+        }
+        cache.write_json(directory / cache.MANIFEST_NAME, manifest)
     report.seconds = time.perf_counter() - start
-    manifest = {
-        **header,
-        "root": str(source.root),
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "keys": kept,
-        "sizes": [sizes[cache.file_name(key)] for key in kept],
-        "skipped": [vars(skip) for skip in report.skipped],
-    }
-    cache.write_json(directory / cache.MANIFEST_NAME, manifest)
     return report
+
+
+@contextlib.contextmanager
+def _exclusive(directory: Path) -> Iterator[None]:
+    """Hold an advisory lock on a cache folder, so that two runs never build it at once."""
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    with open(directory.parent / f".{directory.name}.lock", "a+b") as handle:
+        if fcntl is not None:
+            try:
+                fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                log.warning("waiting for another preprocessing run to finish %s", directory)
+                fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        yield
 
 
 def default_cache_dir(source: ScenarioSource) -> Path:
@@ -426,8 +457,10 @@ def _account(report: PreprocessReport, source: ScenarioSource, result: _Result, 
         assert result.error is not None
         if result.status == "error" and on_error == "raise":
             error = result.error
-            error.add_note(f"scenario {result.key!r} of {source.dataset} {source.split}; use on_error='skip' "
-                           "(gamdtp preprocess --on-error skip) to count such scenarios as skips instead")
+            error.add_note(
+                f"scenario {result.key!r} of {source.dataset} {source.split}; use on_error='skip' "
+                "(gamdtp preprocess --on-error skip) to count such scenarios as skips instead"
+            )
             raise error
         report.skipped.append(Skip(result.key, result.error.path, result.error.reason))
 

@@ -53,7 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--split", required=True, action="append", help="a split folder under the root; repeat for several"
     )
     parser.add_argument(
-        "--num-workers", type=int, default=os.cpu_count() or 1, help="worker processes, 0 = this process (default: all cores)"
+        "--num-workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="worker processes, 0 = this process (default: all cores)",
     )
     parser.add_argument("--cache-dir", help="where the cache goes (default: <root>/processed)")
     parser.add_argument(

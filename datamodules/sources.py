@@ -304,8 +304,14 @@ class InteractionSource(ScenarioSource):
         self.check_split_dir()
         if not self.is_recording_split():
             if self.windows != "all":
-                raise ValueError(f"{self.split_dir} holds case files: windows={self.windows!r} applies to recordings only")
-            return [f"{csv.stem}-{case}" for csv in sorted(self.split_dir.glob("*.csv")) for case in list_interaction_cases(csv)]
+                raise ValueError(
+                    f"{self.split_dir} holds case files: windows={self.windows!r} applies to recordings only"
+                )
+            return [
+                f"{csv.stem}-{case}"
+                for csv in sorted(self.split_dir.glob("*.csv"))
+                for case in list_interaction_cases(csv)
+            ]
         return [
             f"{vehicle_csv.parent.name}-{vehicle_csv.stem}-f{start}"
             for vehicle_csv in self._recordings()
@@ -374,7 +380,12 @@ class InteractionSource(ScenarioSource):
                 skipped = result.skipped
             else:
                 cases = read_interaction_cases(
-                    path, self._map_path(location_of(path)), split=self.split, case_ids=numbers, skipped=skipped, **options
+                    path,
+                    self._map_path(location_of(path)),
+                    split=self.split,
+                    case_ids=numbers,
+                    skipped=skipped,
+                    **options,
                 )
                 scenarios = {raw.case_id: raw for raw in cases}
         except ScenarioReadError as error:
@@ -382,7 +393,7 @@ class InteractionSource(ScenarioSource):
                 yield key, error
             return
         reasons = dict(skipped)
-        for key, number in zip(keys, numbers):
+        for key, number in zip(keys, numbers, strict=True):
             if number in scenarios:
                 yield key, scenarios[number]
             elif number in reasons:

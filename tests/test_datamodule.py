@@ -8,11 +8,11 @@ import pandas as pd
 import pytest
 import torch
 from jsonargparse import ArgumentParser
+from synthetic_av2 import write_av2_scenario
+from synthetic_interaction import SyntheticTrack, write_lanelet2_osm, write_recording
 
 from datamodules.datamodule import GAMDTPDataModule
 from datamodules.dataset import CacheNotReadyError
-from synthetic_av2 import write_av2_scenario
-from synthetic_interaction import SyntheticTrack, write_lanelet2_osm, write_recording
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +46,7 @@ def test_prepare_data_setup_and_every_loader(av2_root: Path, tmp_path: Path) -> 
         preprocess_workers=0, num_visible_steps=2,
     )  # fmt: skip
     module.prepare_data()
-    assert sorted(path.name for path in tmp_path.iterdir()) == ["av2_test", "av2_train", "av2_val"]
+    assert sorted(path.name for path in tmp_path.iterdir() if path.is_dir()) == ["av2_test", "av2_train", "av2_val"]
     module.setup("fit")
     train = list(module.train_dataloader())
     assert [batch.num_graphs for batch in train] == [2, 1]
@@ -84,7 +84,9 @@ def test_preprocess_false_only_checks_and_names_the_command(av2_root: Path, tmp_
     module = GAMDTPDataModule(str(av2_root), "av2", cache_dir=str(tmp_path), preprocess=False, test_split=None)
     with pytest.raises(CacheNotReadyError, match="gamdtp preprocess --dataset av2"):
         module.prepare_data()
-    GAMDTPDataModule(str(av2_root), "av2", cache_dir=str(tmp_path), test_split=None, preprocess_workers=0).prepare_data()
+    GAMDTPDataModule(
+        str(av2_root), "av2", cache_dir=str(tmp_path), test_split=None, preprocess_workers=0
+    ).prepare_data()
     module.prepare_data()
     module.setup("fit")
     assert len(module.datasets["train"]) == 3 and len(module.datasets["val"]) == 2

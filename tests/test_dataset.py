@@ -2,24 +2,26 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 import pickle
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
 import pandas as pd
 import pytest
 import torch
+from fake_source import FakeSource, make_raw, reads
 
 from datamodules import cache
 from datamodules.dataset import CacheNotReadyError, ScenarioDataset, build_cache, split_cache_dir
 from datamodules.errors import ScenarioReadError
 from datamodules.graph import build_graph, graph_to_dict
 from datamodules.sources import make_source
-from fake_source import FakeSource, make_raw, reads
 
 TESTS = Path(__file__).resolve().parent
 
@@ -50,7 +52,9 @@ def test_cache_holds_what_build_graph_gives(tmp_path: Path) -> None:
     assert dataset.sizes == [(directory / cache.file_name(key)).stat().st_size for key in source.keys()]
 
 
-def test_crash_mid_write_leaves_no_partial_file_and_resume_redoes_only_missing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_crash_mid_write_leaves_no_partial_file_and_resume_redoes_only_missing(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     source = FakeSource(tmp_path, count=7, log_dir=tmp_path)
     real_save = torch.save
     calls = []
@@ -84,6 +88,7 @@ def test_crash_mid_write_leaves_no_partial_file_and_resume_redoes_only_missing(t
 
 _KILLED_RUN = """
 import sys
+import threading
 sys.path.insert(0, {tests!r})
 from fake_source import FakeSource
 from datamodules.dataset import build_cache
@@ -142,7 +147,11 @@ def test_cache_version_bump_invalidates(tmp_path: Path, monkeypatch: pytest.Monk
     with pytest.raises(CacheNotReadyError, match=f"cache_version {cache.CACHE_VERSION - 1} -> {cache.CACHE_VERSION}"):
         ScenarioDataset(None, source, None, cache_dir=tmp_path / "cache", build=False)
     rebuilt = ScenarioDataset(None, source, None, cache_dir=tmp_path / "cache", quiet=True)
-    assert rebuilt.report is not None and rebuilt.report.written == 2 and "cache_version" in str(rebuilt.report.rebuilt_reason)
+    assert (
+        rebuilt.report is not None
+        and rebuilt.report.written == 2
+        and "cache_version" in str(rebuilt.report.rebuilt_reason)
+    )
     assert rebuilt[1].scenario_id == "s001"
 
 
@@ -178,7 +187,9 @@ def test_crafted_pickle_is_refused_naming_the_file(tmp_path: Path) -> None:
 
 def test_parallel_equals_serial(tmp_path: Path) -> None:
     serial = ScenarioDataset(None, FakeSource(tmp_path, count=8), None, cache_dir=tmp_path / "a", quiet=True)
-    parallel = ScenarioDataset(None, FakeSource(tmp_path, count=8), None, cache_dir=tmp_path / "b", num_workers=2, quiet=True)
+    parallel = ScenarioDataset(
+        None, FakeSource(tmp_path, count=8), None, cache_dir=tmp_path / "b", num_workers=2, quiet=True
+    )
     assert parallel.keys == serial.keys and len(parallel) == 8
     for index in range(8):
         _assert_equal_dicts(graph_to_dict(parallel[index]), graph_to_dict(serial[index]), serial.keys[index])
@@ -190,7 +201,9 @@ def test_skips_are_counted_reported_and_recorded(tmp_path: Path, num_workers: in
     with pytest.raises(ScenarioReadError, match="s004: missing column 'x'") as caught:
         build_cache(source, tmp_path / "cache", num_workers=num_workers, quiet=True)
     assert any("on_error='skip'" in note for note in caught.value.__notes__)
-    dataset = ScenarioDataset(None, source, None, cache_dir=tmp_path / "cache", on_error="skip", num_workers=num_workers, quiet=True)
+    dataset = ScenarioDataset(
+        None, source, None, cache_dir=tmp_path / "cache", on_error="skip", num_workers=num_workers, quiet=True
+    )
     assert dataset.keys == [key for key in source.keys() if key not in {"s002", "s004", "s007"}]
     report = dataset.report
     assert report is not None and report.total == 9 and len(report.skipped) == 3
@@ -213,6 +226,21 @@ class _BuggySource(FakeSource):
 def test_a_bug_is_never_skipped(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match=r"(?s)scenario 's001'.*unexpected error.*TypeError: a bug in a reader"):
         build_cache(_BuggySource(tmp_path, count=3), tmp_path / "cache", on_error="skip", num_workers=2, quiet=True)
+
+
+def test_two_runs_never_build_one_folder_at_once(tmp_path: Path) -> None:
+    source = FakeSource(tmp_path, count=3)
+    directory = split_cache_dir(tmp_path / "cache", source)
+    directory.parent.mkdir(parents=True)
+    finished = threading.Event()
+    with open(directory.parent / f".{directory.name}.lock", "a+b") as held:
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX)  # another run holds the folder
+        worker = threading.Thread(target=lambda: (build_cache(source, tmp_path / "cache", quiet=True), finished.set()))
+        worker.start()
+        time.sleep(0.5)
+        assert not finished.is_set() and not directory.exists()
+    worker.join(30)
+    assert finished.is_set() and len(_scenario_files(directory)) == 3
 
 
 def test_length_comes_from_the_manifest(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -287,10 +315,13 @@ def test_sample_recording_windows(sample_data: Path, tmp_path: Path) -> None:
     assert cached.report is not None and len(cached) + len(cached.report.skipped) == expected
     starts = [int(key.rpartition("-f")[2]) for key in cached.keys]
     assert starts == sorted(starts) and all((start - int(frames.min())) % stride == 0 for start in starts)
-    train = make_source("interaction", sample_data / "interaction", "recorded_trackfiles", window_stride=stride, windows="train")
-    val = make_source("interaction", sample_data / "interaction", "recorded_trackfiles", window_stride=stride, windows="val")
+    train = make_source(
+        "interaction", sample_data / "interaction", "recorded_trackfiles", window_stride=stride, windows="train"
+    )
+    val = make_source(
+        "interaction", sample_data / "interaction", "recorded_trackfiles", window_stride=stride, windows="val"
+    )
     train_starts = [int(key.rpartition("-f")[2]) for key in train.keys()]
     val_starts = [int(key.rpartition("-f")[2]) for key in val.keys()]
     assert train_starts and val_starts and max(train_starts) + 40 - 1 < min(val_starts)
     assert train.cache_name != val.cache_name
-

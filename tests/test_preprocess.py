@@ -6,11 +6,11 @@ import json
 from pathlib import Path
 
 import pytest
+from synthetic_av2 import write_av2_scenario
 
 from datamodules import cache
 from datamodules.preprocess import main
 from gamdtp.cli import main as gamdtp_main
-from synthetic_av2 import write_av2_scenario
 
 
 @pytest.fixture()
@@ -26,9 +26,22 @@ def _manifest(cache_dir: Path, name: str) -> dict:
     return json.loads((cache_dir / name / cache.MANIFEST_NAME).read_text())
 
 
-def test_converts_splits_and_prints_a_summary(av2_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_converts_splits_and_prints_a_summary(
+    av2_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     cache_dir = tmp_path / "cache"
-    args = ["--dataset", "av2", "--root", str(av2_root), "--split", "train", "--split", "val", "--cache-dir", str(cache_dir)]
+    args = [
+        "--dataset",
+        "av2",
+        "--root",
+        str(av2_root),
+        "--split",
+        "train",
+        "--split",
+        "val",
+        "--cache-dir",
+        str(cache_dir),
+    ]
     assert gamdtp_main(["preprocess", *args, "--num-workers", "0", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "av2 train: 3 scenarios, 3 written, 0 already cached, 0 skipped" in out
@@ -56,11 +69,23 @@ def test_resumes_after_an_interruption(av2_root: Path, tmp_path: Path, capsys: p
     assert victim.is_file() and not list(folder.glob(f".*{cache.TMP_SUFFIX}"))
 
 
-def test_an_unreadable_scenario_is_named_or_counted(av2_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_an_unreadable_scenario_is_named_or_counted(
+    av2_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     broken = sorted((av2_root / "train").iterdir())[1]
     parquet = next(broken.glob("*.parquet"))
     parquet.write_bytes(b"not a parquet file")
-    args = ["--dataset", "av2", "--root", str(av2_root), "--split", "train", "--cache-dir", str(tmp_path / "c"), "--quiet"]
+    args = [
+        "--dataset",
+        "av2",
+        "--root",
+        str(av2_root),
+        "--split",
+        "train",
+        "--cache-dir",
+        str(tmp_path / "c"),
+        "--quiet",
+    ]
     assert main([*args, "--num-workers", "0"]) == 1
     err = capsys.readouterr().err
     assert str(parquet) in err and "--on-error skip" in err
