@@ -100,11 +100,15 @@ def test_av2_broken_files(av2_file: Path, tmp_path: Path, capsys) -> None:
     short.loc[0, "predicted_trajectory_x"] = short.loc[0, "predicted_trajectory_x"][:59]
     halved = table.copy()
     halved["probability"] = halved["probability"] / 2
+    mixed = table.copy()
+    one_track = (mixed.scenario_id == "s1") & (mixed.track_id == mixed.track_id[mixed.scenario_id == "s1"].iloc[0])
+    mixed.loc[one_track, "probability"] = [0.5, 0.1, 0.1, 0.1, 0.1, 0.1]
     cases = {
         "wrong_modes": (table.drop(index=[0]), "scenario s0 track 3: 5 modes, expected 6"),
         "missing_frames": (short, "1 trajectories do not have 60 points"),
         "probabilities": (halved, "scenario s0: probabilities sum to 0.5, not 1"),
         "duplicate_ids": (pd.concat([table, table.iloc[:6]]), "6 repeated rows (duplicate ids)"),
+        "mixed_probabilities": (mixed, "scenario s1: tracks carry different probabilities"),
     }
     for name, (broken, message) in cases.items():
         path = tmp_path / f"{name}.parquet"

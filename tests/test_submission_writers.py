@@ -75,6 +75,8 @@ def test_argoverse1_h5_round_trip_and_layout(tmp_path: Path) -> None:
         assert dataset.compression == "gzip" and dataset.compression_opts == 9
     back = read_argoverse1_h5(path)
     assert list(back) == [101, 7, 2500]
+    fast = read_argoverse1_h5(write_argoverse1_h5(predictions, tmp_path / "fast.h5", compression_level=1))
+    assert all(np.array_equal(fast[s][0], back[s][0]) and np.array_equal(fast[s][1], back[s][1]) for s in back)
     for i, seq in enumerate([101, 7, 2500]):
         row = 3 * i  # the focal agent
         order = torch.argsort(predictions.probabilities[row], descending=True, stable=True)
@@ -201,6 +203,9 @@ def test_interaction_yaw_options(tmp_path: Path) -> None:
     )
     with pytest.raises(ValueError, match="carry no yaw"):
         write_interaction_zip(predictions, tmp_path / "p.zip", yaw_mode="predicted")
+    predictions.ego_mask[:] = False
+    with pytest.raises(ValueError, match="0 interesting agents"):
+        write_interaction_zip(predictions, tmp_path / "e.zip")
 
 
 def test_interaction_keeps_the_six_most_confident_joint_modes() -> None:

@@ -99,6 +99,11 @@ def interaction_tables(predictions: Predictions, yaw_mode: YawMode = "auto") -> 
     for scenario_id, case_id, rows in zip(predictions.scenario_ids, predictions.case_ids, scenario_rows(predictions)):
         if len(rows) == 0:
             continue
+        if int(ego[rows].sum()) != 1:
+            raise ValueError(
+                f"scenario {scenario_id!r} case {case_id}: {int(ego[rows].sum())} interesting agents among the "
+                "predicted agents; the submission needs every track_to_predict agent, the ego included, once"
+            )
         order = np.argsort(-probabilities[rows].mean(0), kind="stable")[:kept]  # [K'] joint mode order
         values = np.concatenate([trajectories[rows][:, order], yaw[rows][:, order, :, None]], axis=-1)  # [n, K', F, 3]
         values = values.transpose(0, 2, 1, 3).reshape(len(rows) * f, kept * 3)  # [n * F, K' * 3]

@@ -113,6 +113,30 @@ def check_argoverse1(path: Path, num_modes: int, expected: Path | None) -> tuple
 
 
 # ----------------------------------------------------------------------------- Argoverse 2
+def _av2_probability_problems(table: pd.DataFrame, num_modes: int) -> list[str]:
+    """Modes per (scenario, track); the same probabilities for all tracks of a scenario, summing to 1."""
+    keys = ["scenario_id", "track_id"]
+    sizes = table.groupby(keys, sort=True).size()
+    problems = [
+        f"scenario {s} track {t}: {n} modes, expected {num_modes}" for (s, t), n in sizes[sizes != num_modes].items()
+    ]
+    complete = table.set_index(keys).index.isin(sizes.index[sizes == num_modes])
+    rows = table.loc[complete, [*keys, "probability"]].sort_values(
+        [*keys, "probability"], ascending=[True, True, False]
+    )
+    rows["mode"] = rows.groupby(keys).cumcount()
+    per_track = rows.set_index([*keys, "mode"])["probability"].unstack("mode").astype(np.float64)  # [tracks, K]
+    first = per_track.groupby(level="scenario_id").transform("first")
+    differs = (~np.isclose(per_track.to_numpy(), first.to_numpy())).any(axis=1)
+    mixed = sorted(set(per_track.index[differs].get_level_values("scenario_id")))
+    problems += [f"scenario {s}: tracks carry different probabilities (they must share the scenario's)" for s in mixed]
+    sums = first.groupby(level="scenario_id").first().sum(axis=1)
+    for scenario, total in sums[~np.isclose(sums.to_numpy(), 1.0)].items():
+        if scenario not in mixed:
+            problems.append(f"scenario {scenario}: probabilities sum to {total:.6g}, not 1")
+    return problems
+
+
 def check_av2(path: Path, num_modes: int, expected: Path | None) -> tuple[list[str], str]:
     """Problems of an Argoverse 2 parquet submission (ours, then the official loader's), and a summary."""
     submission = require("av2.datasets.motion_forecasting.eval.submission", "checking an Argoverse 2 submission")
@@ -148,17 +172,7 @@ def check_av2(path: Path, num_modes: int, expected: Path | None) -> tuple[list[s
     probability = table["probability"].to_numpy(dtype=np.float64)
     if ((probability < 0) | (probability > 1)).any() or not np.isfinite(probability).all():
         problems.append("probabilities outside [0, 1]")
-    for (scenario, track), rows in table.groupby(["scenario_id", "track_id"], sort=True):
-        if len(rows) != num_modes:
-            problems.append(f"scenario {scenario} track {track}: {len(rows)} modes, expected {num_modes}")
-    for scenario, rows in table.groupby("scenario_id", sort=True):
-        per_track = [np.sort(r.to_numpy(dtype=np.float64)) for _, r in rows.groupby("track_id")["probability"]]
-        if any(p.shape != per_track[0].shape or not np.allclose(p, per_track[0]) for p in per_track):
-            problems.append(
-                f"scenario {scenario}: tracks carry different probabilities (they must share the scenario's)"
-            )
-        elif not np.isclose(per_track[0].sum(), 1.0):
-            problems.append(f"scenario {scenario}: probabilities sum to {per_track[0].sum():.6g}, not 1")
+    problems += _av2_probability_problems(table, num_modes)
     try:
         submission.ChallengeSubmission.from_parquet(path)
     except Exception as error:  # the official loader asserts / raises ValueError

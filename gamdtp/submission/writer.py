@@ -60,7 +60,10 @@ def merge_parts(part_paths: Sequence[str | Path], output_path: str | Path, datas
     if dataset not in FORMATS:
         raise ValueError(f"unknown submission format {dataset!r}; choose one of {sorted(FORMATS)}")
     if not part_paths:
-        raise ValueError(f"no prediction parts to merge into {output_path}: did predict produce any batch?")
+        raise ValueError(
+            f"no prediction parts to merge into {output_path}: did predict produce any batch? (with "
+            "write_interval='epoch', call trainer.predict(..., return_predictions=True) or use 'batch')"
+        )
     parts = [load_part(path) for path in part_paths]
     for path, part in zip(part_paths, parts):
         if part.dataset != dataset:
@@ -147,9 +150,23 @@ class SubmissionWriter(BasePredictionWriter):
 
 
 class Argoverse1SubmissionWriter(SubmissionWriter):
-    """Writes the Argoverse 1 h5 file (focal agent, ``argoverse_forecasting`` rows)."""
+    """Writes the Argoverse 1 h5 file (focal agent, ``argoverse_forecasting`` rows).
+
+    Args:
+        compression_level: gzip level, 9 as the official code (slow: see
+            :func:`~gamdtp.submission.argoverse1.write_argoverse1_h5`).
+    """
 
     dataset = "argoverse1"
+
+    def __init__(
+        self, output_path: str | Path, compression_level: int = 9, write_interval: Literal["batch", "epoch"] = "batch"
+    ) -> None:
+        super().__init__(output_path, write_interval)
+        self.compression_level = compression_level
+
+    def options(self) -> dict[str, Any]:
+        return {"compression_level": self.compression_level}
 
 
 class Argoverse2SubmissionWriter(SubmissionWriter):
