@@ -22,6 +22,11 @@ def av2_root(tmp_path: Path) -> Path:
     return root
 
 
+def _args(root: Path, cache_dir: Path, *splits: str) -> list[str]:
+    split_args = [item for split in splits for item in ("--split", split)]
+    return ["--dataset", "av2", "--root", str(root), *split_args, "--cache-dir", str(cache_dir)]
+
+
 def _manifest(cache_dir: Path, name: str) -> dict:
     return json.loads((cache_dir / name / cache.MANIFEST_NAME).read_text())
 
@@ -30,18 +35,7 @@ def test_converts_splits_and_prints_a_summary(
     av2_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     cache_dir = tmp_path / "cache"
-    args = [
-        "--dataset",
-        "av2",
-        "--root",
-        str(av2_root),
-        "--split",
-        "train",
-        "--split",
-        "val",
-        "--cache-dir",
-        str(cache_dir),
-    ]
+    args = _args(av2_root, cache_dir, "train", "val")
     assert gamdtp_main(["preprocess", *args, "--num-workers", "0", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "av2 train: 3 scenarios, 3 written, 0 already cached, 0 skipped" in out
@@ -56,7 +50,7 @@ def test_converts_splits_and_prints_a_summary(
 
 def test_resumes_after_an_interruption(av2_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     cache_dir = tmp_path / "cache"
-    args = ["--dataset", "av2", "--root", str(av2_root), "--split", "train", "--cache-dir", str(cache_dir), "--quiet"]
+    args = [*_args(av2_root, cache_dir, "train"), "--quiet"]
     assert main([*args, "--num-workers", "0"]) == 0
     folder = cache_dir / "av2_train"
     (folder / cache.MANIFEST_NAME).unlink()  # as if the run had been killed before its end
@@ -75,17 +69,7 @@ def test_an_unreadable_scenario_is_named_or_counted(
     broken = sorted((av2_root / "train").iterdir())[1]
     parquet = next(broken.glob("*.parquet"))
     parquet.write_bytes(b"not a parquet file")
-    args = [
-        "--dataset",
-        "av2",
-        "--root",
-        str(av2_root),
-        "--split",
-        "train",
-        "--cache-dir",
-        str(tmp_path / "c"),
-        "--quiet",
-    ]
+    args = [*_args(av2_root, tmp_path / "c", "train"), "--quiet"]
     assert main([*args, "--num-workers", "0"]) == 1
     err = capsys.readouterr().err
     assert str(parquet) in err and "--on-error skip" in err
