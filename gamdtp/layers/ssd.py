@@ -235,8 +235,8 @@ def ssd_step(
     B_h = B.to(cdtype).repeat_interleave(heads // groups, dim=1)  # B of each head, [b, H, N]
     C_h = C.to(cdtype).repeat_interleave(heads // groups, dim=1)  # [b, H, N]
     decay = torch.exp(dt * A.to(cdtype))  # exp(Δ A), [b, H]
-    update = (dt.unsqueeze(-1) * x.to(cdtype)).unsqueeze(-1) * B_h.unsqueeze(-2)  # Δ x Bᵀ, [b, H, P, N]
-    new_state = decay[:, :, None, None] * state.to(cdtype) + update  # [b, H, P, N]
+    x_dt = dt.unsqueeze(-1) * x.to(cdtype)  # Δ x, [b, H, P]
+    new_state = torch.addcmul(decay[:, :, None, None] * state.to(cdtype), x_dt.unsqueeze(-1), B_h.unsqueeze(-2))
     if mask is not None:
         new_state = torch.where(mask[:, None, None, None], new_state, state.to(cdtype))
     y = (new_state @ C_h.unsqueeze(-1)).squeeze(-1)  # h C, [b, H, P]
