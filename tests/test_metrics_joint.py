@@ -433,3 +433,14 @@ def test_ego_collision_rate_needs_a_collision_in_every_mode() -> None:
         s["pred"], s["target"], exclude_mask=torch.zeros(2, dtype=torch.bool), target_heading=heading, **shape
     )
     assert int(no_ego.count) == 0  # a scene without an ego is not counted
+
+
+def test_batches_without_counted_agents_add_nothing() -> None:
+    generator = torch.Generator().manual_seed(8)
+    scenes = _random_scenes(generator)
+    scenes["valid_mask"] = torch.zeros_like(scenes["valid_mask"])
+    metrics = _collection()
+    _update(metrics, scenes)
+    for name, metric in metrics.items():
+        assert int(metric.count) == 0, name
+        assert math.isnan(metric.compute().item()), name

@@ -343,7 +343,8 @@ class EgoCollisionRate(JointMetric):
         ego = (exclude_mask.bool() & valid.any(-1)).nonzero().flatten()  # [E]
         match = batch[ego][:, None] == s.scene_values[None]  # [E, S]
         has_scene = match.any(-1)  # [E] the ego's scene has counted agents
-        ego, ego_scene = ego[has_scene], match[has_scene].long().argmax(-1)  # [E'], [E']
+        ego, match = ego[has_scene], match[has_scene]  # [E'], [E', S]
+        ego_scene = match.nonzero()[:, 1]  # [E'] (rows of match have exactly one True)
         if torch.unique(ego_scene).numel() != ego_scene.numel():
             raise ValueError("EgoCollisionRate needs at most one ego (exclude_mask) per scene")
         ego_row = torch.full((s.num_scenes,), -1, dtype=torch.long, device=ego.device)
