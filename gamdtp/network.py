@@ -111,7 +111,7 @@ class GAMDTPOutput:
     score: Tensor | None  # [N, H, K] predicted quality score, None without the score head
     valid_mask: Tensor  # [N, H] bool: the agent is visible at t, so (n, t) has queries
     frame_position: Tensor  # [N, H, 2] the agent's position at t (frame of the predictions at t)
-    frame_heading: Tensor  # [N, H] the agent's heading at t
+    frame_heading: Tensor  # [N, H] heading of that frame (the agent's heading, see embeddings.frame_heading)
 
     def trajectories(self, keep_proposal_below: float | None = None) -> Tensor:
         """The output trajectories ``[N, H, K, F, 2]``: the refinement, or, given a threshold, the
@@ -144,11 +144,12 @@ class GAMDTPOutput:
         local = self.trajectories(keep_proposal_below)[rows, last].detach().to(torch.float64)  # [A, K, F, 2]
         world = local + origin[batch].view(-1, 1, 1, 2)  # [A, K, F, 2]
         yaw = _yaw(local, agent.position[rows, last].to(torch.float64)) if with_yaw else None
+        track_ids = _flat(agent.track_id)
         return Predictions(
             dataset=_first(data.dataset),
             scenario_ids=_as_list(data.scenario_id),
             case_ids=[int(c) for c in _as_list(data.case_id)],
-            track_ids=[_flat(agent.track_id)[i] for i in rows.tolist()],
+            track_ids=[track_ids[i] for i in rows.tolist()],
             batch=batch,
             trajectories=world,
             probabilities=torch.softmax(self.logits[rows, last].detach().to(torch.float64), dim=-1),

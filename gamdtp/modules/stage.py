@@ -11,8 +11,13 @@ and a trajectory per query expressed *in the query's own frame*:
 
 The proposal stage's queries sit at the agents' poses at ``t`` (the same for all modes, so radius
 searches run once per pair and are shared over the modes); the refinement stage's queries sit at
-each proposal's anchor (one pose per mode). Edge geometry is always relative to the destination
-query's pose, so both stages are query-centric.
+each proposal's anchor (one pose per mode), so its lane and agent graphs are searched around the
+anchors. Edge geometry is always relative to the destination query's pose, so both stages are
+query-centric. Time differences on temporal edges are those of the observed steps
+(``timestamps[t'] - timestamps[t]``) in both stages. The Mamba orders (time per (agent, mode),
+agents by distance to the focal agent at ``t``, modes per pair) come from the
+:class:`StageContext` and are the same for both stages; the two context GAM layers also run their
+Mamba branch along time, causally.
 """
 
 from __future__ import annotations
