@@ -317,3 +317,20 @@ def test_real_samples_forward_and_backward(sample_data) -> None:
         assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None), raw.dataset
         pred = out.to_predictions(data)
         assert len(pred.track_ids) == int((agent.scored_mask & agent.visible_mask[:, h - 1]).sum()) > 0
+
+
+def test_permuting_the_agents_permutes_the_predictions() -> None:
+    """The agent Mamba runs in distance order, not row order, so the network is equivariant to
+    the order in which a reader lists the agents."""
+    model = tiny_model()
+    raw = make_raw(13, num_agents=6)
+    order = np.array([3, 0, 5, 1, 4, 2])
+    fields = ("agent_position", "agent_heading", "agent_velocity", "agent_visible", "agent_type", "agent_category")
+    fields += ("agent_length", "agent_width", "agent_ids", "agent_scored")
+    permuted = RawScenario(**{**raw.__dict__, **{name: getattr(raw, name)[order] for name in fields}})
+    permuted.agent_track_ids = [raw.agent_track_ids[i] for i in order]
+    permuted.focal_index = int(np.flatnonzero(order == raw.focal_index)[0])
+    permuted.av_index = int(np.flatnonzero(order == raw.av_index)[0])
+    out, out_permuted = model(graph(raw)), model(graph(permuted))
+    assert torch.allclose(out_permuted.refinement, out.refinement[torch.from_numpy(order)], atol=1e-5)
+    assert torch.allclose(out_permuted.logits, out.logits[torch.from_numpy(order)], atol=1e-5)
