@@ -117,6 +117,15 @@ def test_split_scan_with_initial_state_equals_single_pass() -> None:
     torch.testing.assert_close(h2, h, rtol=1e-12, atol=1e-12)
 
 
+def test_initial_state_may_be_a_broadcast_view() -> None:
+    inputs = make_inputs(3, 40, 2)
+    h0 = torch.randn(1, HEADS, 3, 5, dtype=torch.float64).expand(3, -1, -1, -1)  # a learnt state shared by rows
+    y, h = ssd_scan(**inputs, chunk_size=16, initial_state=h0)
+    y_ref, h_ref = ssd_scan_reference(**inputs, initial_state=h0.contiguous())
+    torch.testing.assert_close(y, y_ref, rtol=1e-10, atol=1e-10)
+    torch.testing.assert_close(h, h_ref, rtol=1e-10, atol=1e-10)
+
+
 def test_final_state_only_on_demand() -> None:
     inputs = make_inputs(2, 70, 1)
     y, h = ssd_scan(**inputs, chunk_size=32, return_final_state=False)

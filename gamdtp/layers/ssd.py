@@ -186,7 +186,8 @@ def ssd_scan(
                 state = chunk_state
             else:
                 carry = _flushed_exp(s[..., -1], cutoff)[..., None, None]  # exp(s_last), [b, G, R, 1, 1]
-                state = (state.view(batch, groups, rep, head_dim, d_state) * carry).view_as(chunk_state) + chunk_state
+                state = (state.reshape(batch, groups, rep, head_dim, d_state) * carry).reshape_as(chunk_state)
+                state = state + chunk_state
 
     if ys:
         y = torch.cat(ys, dim=1).view(batch, length, heads, head_dim)  # [b, L, H, P]
@@ -198,7 +199,7 @@ def ssd_scan(
     if return_final_state:
         if state is None:
             state = x_dt.new_zeros(batch, groups, rep * head_dim, d_state)
-        final_state = state.reshape(batch, heads, head_dim, d_state)  # [b, H, P, N]
+        final_state = state.reshape(batch, heads, head_dim, d_state).to(cdtype)  # [b, H, P, N] (bf16 under autocast)
     return y.to(x.dtype), final_state
 
 
