@@ -1,0 +1,292 @@
+"""gamdtp.viz: plot_scenario / plot_scenarios on generated scenes, and `gamdtp plot` end to end."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch_geometric.data import Batch
+
+pytest.importorskip("matplotlib")
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+from matplotlib.collections import LineCollection
+from raw_scenarios import hand_made_raw, random_raw
+from synthetic_av2 import write_av2_scenario
+
+from datamodules.graph import build_graph
+from datamodules.scenario import POLYLINE_SIDES
+from datamodules.sources import make_source
+from datamodules.transforms import TargetBuilder
+from gamdtp.baselines import ConstantVelocity
+from gamdtp.model import GAMDTPModule
+from gamdtp.viz import mode_alphas, plot_scenario, plot_scenarios
+from gamdtp.viz.cli import build_parser, load_model, main
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(autouse=True)
+def _close_figures():
+    yield
+    plt.close("all")
+
+
+def _scene(raw):
+    return TargetBuilder(1)(build_graph(raw))
+
+
+def _mode_lines(ax) -> list:
+    return [line for line in ax.get_lines() if line.get_gid() == "mode"]
+
+
+def _predicted_rows(data) -> np.ndarray:
+    agent, current = data["agent"], int(data.num_historical_steps) - 1
+    return ((agent.focal_mask | agent.scored_mask) & agent.visible_mask[:, current]).nonzero().flatten().numpy()
+
+
+def _random_modes(data, k: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    generator = torch.Generator().manual_seed(seed)
+    n, f = data["agent"].num_nodes, data["agent"].target.shape[2]
+    trajectories = torch.randn(n, k, f, 2, generator=generator) * 10  # [N, K, F, 2]
+    probabilities = torch.softmax(torch.randn(n, k, generator=generator) * 2, dim=-1)  # [N, K]
+    return trajectories, probabilities
+
+
+def _match(line, candidates: np.ndarray) -> int:
+    """Index of the candidate [C, F, 2] equal to the line's points after its start."""
+    xy = np.asarray(line.get_xydata())[1:]  # [F, 2]
+    errors = np.abs(candidates - xy[None]).reshape(len(candidates), -1).max(-1)  # [C]
+    assert errors.min() < 1e-6, "a mode line matches no predicted trajectory"
+    return int(errors.argmin())
+
+
+def test_scene_without_prediction_draws_map_agents_scale_and_no_modes():
+    data = _scene(hand_made_raw())
+    ax = plot_scenario(data)
+    assert isinstance(ax, matplotlib.axes.Axes)
+    assert _mode_lines(ax) == []
+    assert ax.get_aspect() == 1.0
+    assert any(artist.get_gid() == "scale_bar" for artist in ax.artists)
+    assert "hand-made" in ax.figure.get_suptitle()
+    # the history of every agent is one line, in world coordinates (origin added back)
+    h = int(data.num_historical_steps)
+    world = (data["agent"].position.double() + data.origin.view(1, 1, 2)).numpy()  # [N, T, 2]
+    visible = data["agent"].visible_mask.numpy()
+    histories = [c for c in ax.collections if isinstance(c, LineCollection) and c.get_zorder() == 3]
+    assert len(histories) == 1
+    drawn = histories[0].get_segments()
+    assert len(drawn) == data["agent"].num_nodes
+    expected = {tuple(np.round(world[i, t], 6)) for i in range(len(world)) for t in range(h) if visible[i, t]}
+    got = {tuple(np.round(p, 6)) for segment in drawn for p in segment if np.isfinite(p).all()}
+    assert got == expected
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_lane_polylines_are_rebuilt_from_the_pieces(seed: int):
+    """Every raw polyline with two points or more comes back as one drawn line, point for point."""
+    raw = random_raw(seed)
+    data = _scene(raw)
+    ax = plot_scenario(data, legend=False)
+    lanes = [c for c in ax.collections if isinstance(c, LineCollection) and c.get_zorder() == 1]
+    drawn = [np.asarray(s) for c in lanes for s in c.get_segments()]
+    offsets = raw.polyline_offsets
+    expected = [raw.polyline_points[a:b] for a, b in itertools.pairwise(offsets) if b - a >= 2]
+    assert len(drawn) == len(expected)
+    for line in expected:  # float32 origin-relative storage: millimetre agreement
+        assert any(len(d) == len(line) and np.allclose(d, line, atol=1e-3) for d in drawn)
+    center = POLYLINE_SIDES.index("center")
+    dashed = [c for c in lanes if c.get_linestyle()[0][1] is not None]
+    num_centerlines = sum(
+        1 for i, (a, b) in enumerate(itertools.pairwise(offsets)) if b - a >= 2 and raw.polyline_side[i] == center
+    )
+    assert sum(len(c.get_segments()) for c in dashed) == num_centerlines
+
+
+@pytest.mark.parametrize("frame", ["world", "agent"])
+@pytest.mark.parametrize("seed", [0, 5])
+def test_tuple_prediction_one_line_per_mode_and_alpha_follows_probability(frame: str, seed: int):
+    data = _scene(random_raw(seed))
+    k = 4
+    trajectories, probabilities = _random_modes(data, k, seed)
+    rows = _predicted_rows(data)
+    ax = plot_scenario(data, (trajectories, probabilities), frame=frame)
+    lines = _mode_lines(ax)
+    assert len(lines) == k * len(rows)
+    if frame != "world":
+        return
+    candidates = (trajectories[rows].double() + data.origin.view(1, 1, 1, 2)).reshape(-1, trajectories.shape[2], 2)
+    alpha = np.full(len(candidates), np.nan)
+    for line in lines:
+        alpha[_match(line, candidates.numpy())] = line.get_alpha()
+    alpha = alpha.reshape(len(rows), k)
+    p = probabilities[rows].numpy()
+    assert np.isfinite(alpha).all()
+    for a in range(len(rows)):
+        assert np.argsort(alpha[a]).tolist() == np.argsort(p[a]).tolist()
+        assert alpha[a].max() == pytest.approx(1.0)
+
+
+def test_mode_alphas_monotone_and_bounded():
+    p = np.array([[0.1, 0.6, 0.3], [0.0, 0.5, 0.5]])
+    alpha = mode_alphas(p)
+    assert alpha[0].argsort().tolist() == [0, 2, 1]
+    assert alpha[0, 1] == pytest.approx(1.0) and alpha[1, 0] == pytest.approx(0.2)
+    assert ((alpha >= 0.2) & (alpha <= 1.0)).all()
+
+
+def test_agent_frame_puts_the_agent_at_the_origin_heading_along_x():
+    """A mode straight ahead along the agent's heading ends on the +x axis, at its length."""
+    data = _scene(random_raw(7))
+    agent, current = data["agent"], int(data.num_historical_steps) - 1
+    row = 0  # the focal agent of random_raw, visible at the current step
+    heading = float(agent.heading[row, current])
+    distance = torch.arange(1, int(data.num_future_steps) + 1, dtype=torch.float32) * 2.0  # [F]
+    ahead = agent.position[row, current] + distance[:, None] * torch.tensor([math.cos(heading), math.sin(heading)])
+    trajectories = torch.zeros(agent.num_nodes, 1, int(data.num_future_steps), 2)
+    trajectories[row, 0] = ahead
+    probabilities = torch.ones(agent.num_nodes, 1)
+    ax = plot_scenario(data, (trajectories, probabilities), frame="agent", agent=row)
+    line = next(line for line in _mode_lines(ax) if np.allclose(line.get_xydata()[0], 0, atol=1e-4))
+    xy = np.asarray(line.get_xydata())  # [F + 1, 2]
+    np.testing.assert_allclose(xy[1:, 0], distance.numpy(), atol=1e-3)
+    np.testing.assert_allclose(xy[1:, 1], 0.0, atol=1e-3)
+    xlim, ylim = ax.get_xlim(), ax.get_ylim()
+    assert xlim[0] < 0 < xlim[1] and ylim[0] < 0 < ylim[1]
+
+
+def test_predictions_record_draws_the_same_modes_as_the_forecast_tuple():
+    scenes = [_scene(random_raw(seed)) for seed in (0, 3)]
+    batch = Batch.from_data_list(scenes)
+    model = ConstantVelocity(num_historical_steps=5, num_future_steps=4)
+    trajectories, probabilities = _random_modes(batch, 3)
+    predictions = model.to_predictions(batch, trajectories, probabilities, model.submitted_agents(batch))
+    for index, data in enumerate(scenes):
+        rows = (batch["agent"].batch == index).nonzero().flatten()
+        own = (trajectories[rows], probabilities[rows])
+        from_tuple = [np.asarray(line.get_xydata()) for line in _mode_lines(plot_scenario(data, own))]
+        from_record = [np.asarray(line.get_xydata()) for line in _mode_lines(plot_scenario(data, predictions))]
+        assert len(from_tuple) == len(from_record) == 3 * len(_predicted_rows(data))
+        assert sorted(xy.round(4).tobytes() for xy in from_tuple) == sorted(xy.round(4).tobytes() for xy in from_record)
+
+
+def test_bad_inputs_are_named():
+    data = _scene(random_raw(2))
+    trajectories, probabilities = _random_modes(data, 2)
+    with pytest.raises(ValueError, match="trajectories must be"):
+        plot_scenario(data, (trajectories[1:], probabilities[1:]))
+    with pytest.raises(ValueError, match="frame must be"):
+        plot_scenario(data, frame="ego")
+    with pytest.raises(ValueError, match="agent=99"):
+        plot_scenario(data, agent=99)
+    with pytest.raises(ValueError, match="plot_scenarios"):
+        plot_scenario(Batch.from_data_list([data, data]))
+
+
+def test_plot_scenarios_grid_and_radius():
+    scenes = [_scene(random_raw(seed)) for seed in range(4)]
+    figure = plot_scenarios(scenes, ncols=3, radius=15.0, frame="agent")
+    axes = figure.get_axes()
+    assert len(axes) == 6 and sum(ax.axison for ax in axes) == 4
+    for ax in axes[:4]:
+        assert ax.get_xlim() == pytest.approx((-15.0, 15.0))
+    assert len(figure.legends) == 1
+
+
+# ---------------------------------------------------------------------------------------------
+# gamdtp plot
+
+
+def _run(capsys, dataset: str, root: Path, split: str, *options: str) -> tuple[int, list[str], str]:
+    """``gamdtp plot`` in this process: exit code, printed paths, stderr."""
+    code = main(["--dataset", dataset, "--root", str(root), "--split", split, *options])
+    captured = capsys.readouterr()
+    return code, captured.out.split(), captured.err
+
+
+def _assert_pngs(paths: list[str], output: Path) -> None:
+    assert paths
+    for path in map(Path, paths):
+        assert path.parent == output and path.suffix == ".png"
+        assert path.read_bytes()[:8] == PNG_MAGIC
+
+
+BASELINE = ("--model", "gamdtp.baselines.ConstantVelocity")
+
+
+def test_cli_constant_velocity_on_generated_av2(tmp_path: Path, capsys):
+    root = tmp_path / "av2"
+    ids = [write_av2_scenario(root / "val", seed=seed, split="val").name for seed in (1, 2)]
+    output = tmp_path / "plots"
+    code, paths, err = _run(
+        capsys, "av2", root, "val", *BASELINE, "--output", str(output), "--frame", "agent", "--dpi", "60"
+    )
+    assert code == 0, err
+    assert sorted(Path(p).name for p in paths) == sorted(f"av2_val_{i}.png" for i in ids)
+    _assert_pngs(paths, output)
+    code, _, err = _run(capsys, "av2", root, "val", "--scenario", "nope", "--output", str(output))
+    assert code == 2 and "no scenario 'nope'" in err
+    code, _, err = _run(capsys, "av2", root, "val", "--model", "torch.nn.Linear")
+    assert code == 2 and "ForecastingModule" in err
+
+
+def test_cli_gamdtp_checkpoint(tmp_path: Path, capsys):
+    """A GAMDTPModule checkpoint (Lightning layout, loaded with weights_only=True) draws its K modes."""
+    import lightning
+
+    root = tmp_path / "av2"
+    scenario = write_av2_scenario(root / "val", seed=3, split="val").name
+    model = GAMDTPModule(
+        hidden_dim=16,
+        num_heads=2,
+        num_modes=3,
+        num_rep=1,
+        lane_hops=1,
+        history_window=10,
+        prediction_window=5,
+        mamba_kwargs={"d_state": 8, "head_dim": 8, "chunk_size": 8},
+    )
+    checkpoint = tmp_path / "tiny.ckpt"
+    torch.save(
+        {
+            "state_dict": model.state_dict(),
+            "hyper_parameters": dict(model.hparams),
+            "pytorch-lightning_version": lightning.__version__,
+        },
+        checkpoint,
+    )
+    output = tmp_path / "plots"
+    options = ("--scenario", scenario, "--checkpoint", str(checkpoint), "--output", str(output), "--dpi", "60")
+    code, paths, err = _run(capsys, "av2", root, "val", *options)
+    assert code == 0, err
+    _assert_pngs(paths, output)
+    args = build_parser().parse_args(["--dataset", "av2", "--root", str(root), "--split", "val", *options])
+    loaded = load_model(args, "av2", 50, 60)
+    assert isinstance(loaded, GAMDTPModule) and not loaded.training
+    for name, value in model.state_dict().items():
+        assert torch.equal(loaded.state_dict()[name], value), name
+    with pytest.raises(ValueError, match="num_future_steps=60"):
+        load_model(args, "av2", 50, 30)
+
+
+SAMPLE_SPLITS = {"av2": "val", "argoverse1": "train", "interaction": "train"}
+
+
+@pytest.mark.parametrize("dataset", sorted(SAMPLE_SPLITS))
+def test_cli_real_samples(dataset: str, sample_data: Path, tmp_path: Path, capsys):
+    root = sample_data / dataset
+    split = SAMPLE_SPLITS[dataset]
+    keys = make_source(dataset, root, split).keys()[:2]
+    output = tmp_path / dataset
+    code, paths, err = _run(
+        capsys, dataset, root, split, "--scenario", *keys, *BASELINE, "--output", str(output), "--dpi", "50"
+    )
+    assert code == 0, err
+    assert len(paths) == len(keys)
+    _assert_pngs(paths, output)
