@@ -116,6 +116,11 @@ def test_av2_broken_files(av2_file: Path, tmp_path: Path, capsys) -> None:
         code, lines = _run(capsys, str(path))
         assert code == 1, name
         assert any(message in line for line in lines), (name, lines)
+    tied = table.copy()
+    tied["probability"] = np.tile([0.3, 0.2, 0.2, 0.1, 0.1, 0.1], len(table) // 6)
+    tied.to_parquet(tmp_path / "tied.parquet")
+    code, lines = _run(capsys, str(tmp_path / "tied.parquet"))
+    assert code == 1 and sum("worlds are ambiguous" in line for line in lines) == 2
     halved.to_parquet(tmp_path / "official.parquet")
     _, lines = _run(capsys, str(tmp_path / "official.parquet"))
     assert any("the official av2 loader rejects the file" in line for line in lines)

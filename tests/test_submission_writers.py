@@ -115,12 +115,31 @@ def test_argoverse2_parquet_round_trip_through_challenge_submission(tmp_path: Pa
         order = torch.argsort(expected_prob, descending=True)
         probabilities, trajectories = submission.predictions[scenario]
         assert probabilities.dtype == np.float64 and np.isclose(probabilities.sum(), 1.0)
-        np.testing.assert_allclose(probabilities, (expected_prob[order] / expected_prob.sum()).numpy(), rtol=1e-12)
+        np.testing.assert_allclose(
+            probabilities, (expected_prob[order] / expected_prob.sum()).numpy(), rtol=0, atol=1e-8
+        )  # tie break
         assert sorted(trajectories) == sorted(predictions.track_ids[r] for r in rows)
         for r in rows:
             np.testing.assert_array_equal(
                 trajectories[predictions.track_ids[r]], predictions.trajectories[r, order].numpy()
             )
+
+
+def test_argoverse2_tied_probabilities_keep_their_worlds(tmp_path: Path, monkeypatch) -> None:
+    pytest.importorskip("av2")
+    import gamdtp.submission.argoverse2 as argoverse2
+
+    predictions = make_predictions("av2", [f"s{i}" for i in range(20)], agents_per_scenario=3, num_steps=60)
+    predictions.probabilities[:] = torch.tensor([0.3, 0.2, 0.2, 0.1, 0.1, 0.1], dtype=torch.float64)
+    path = write_argoverse2_parquet(predictions, tmp_path / "tied.parquet", tracks="all")  # verified inside
+    probabilities, trajectories = read_argoverse2_parquet(path).predictions["s3"]
+    np.testing.assert_allclose(probabilities, [0.3, 0.2, 0.2, 0.1, 0.1, 0.1], atol=1e-8)
+    for row in range(9, 12):
+        np.testing.assert_array_equal(trajectories[predictions.track_ids[row]], predictions.trajectories[row].numpy())
+    monkeypatch.setattr(argoverse2, "TIE_BREAK", 0.0)  # without the tie break av2 mixes the worlds up
+    with pytest.raises(ValueError, match="worlds mixed up"):
+        write_argoverse2_parquet(predictions, tmp_path / "mixed.parquet", tracks="all")
+    assert not (tmp_path / "mixed.parquet").exists() and len(list(tmp_path.iterdir())) == 1
 
 
 def test_argoverse2_renormalises_float32_probabilities() -> None:

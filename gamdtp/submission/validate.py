@@ -130,6 +130,14 @@ def _av2_probability_problems(table: pd.DataFrame, num_modes: int) -> list[str]:
     differs = (~np.isclose(per_track.to_numpy(), first.to_numpy())).any(axis=1)
     mixed = sorted(set(per_track.index[differs].get_level_values("scenario_id")))
     problems += [f"scenario {s}: tracks carry different probabilities (they must share the scenario's)" for s in mixed]
+    tracks = per_track.groupby(level="scenario_id").size()
+    tied = pd.Series((np.diff(per_track.to_numpy(), axis=1) == 0).any(axis=1), index=per_track.index)
+    tied = tied.groupby(level="scenario_id").any() & (tracks > 1)
+    problems += [
+        f"scenario {s}: several tracks and modes of equal probability: the worlds are ambiguous "
+        "(av2's loader pairs them up by sorting on probability)"
+        for s in tied.index[tied]
+    ]
     sums = first.groupby(level="scenario_id").first().sum(axis=1)
     for scenario, total in sums[~np.isclose(sums.to_numpy(), 1.0)].items():
         if scenario not in mixed:

@@ -174,18 +174,24 @@ class Argoverse2SubmissionWriter(SubmissionWriter):
 
     Args:
         tracks: ``"focal"`` (single-agent challenge) or ``"all"`` predicted agents (multi-world).
+        verify: read the file back with av2's loader and check the numbers before keeping it.
     """
 
     dataset = "av2"
 
     def __init__(
-        self, output_path: str | Path, tracks: Tracks = "focal", write_interval: Literal["batch", "epoch"] = "batch"
+        self,
+        output_path: str | Path,
+        tracks: Tracks = "focal",
+        verify: bool = True,
+        write_interval: Literal["batch", "epoch"] = "batch",
     ) -> None:
         super().__init__(output_path, write_interval)
         self.tracks = tracks
+        self.verify = verify
 
     def options(self) -> dict[str, Any]:
-        return {"tracks": self.tracks}
+        return {"tracks": self.tracks, "verify": self.verify}
 
 
 class InteractionSubmissionWriter(SubmissionWriter):
