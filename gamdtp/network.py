@@ -254,8 +254,9 @@ class GAMDTP(nn.Module):
             velocity, heading, velocity_known, agent.length[n], agent.width[n], agent.size_mask[n]
         )  # [P, 6]
         lane = data["lane"]
-        lane_keep = lane.visible_mask if "visible_mask" in lane else torch.ones(lane.num_nodes, dtype=torch.bool)
-        lane_scene = lane.batch if "batch" in lane else torch.zeros(lane.num_nodes, dtype=torch.long)
+        device = agent.position.device
+        lane_keep = lane.get("visible_mask", torch.ones(lane.num_nodes, dtype=torch.bool, device=device))  # [M]
+        lane_scene = lane.get("batch", torch.zeros(lane.num_nodes, dtype=torch.long, device=device))  # [M]
         return StageContext(
             layout=layout,
             state_embedding=self.agent_encoder(motion, agent.type[n]),

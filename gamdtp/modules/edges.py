@@ -235,6 +235,7 @@ def lane_relation_edges(relations: list[Tensor], num_lanes: int, hops: list[int]
             relation_parts.append(torch.full((int(new.sum()),), r, dtype=torch.long, device=base.device))
             hop_parts.append(torch.full((int(new.sum()),), hop, dtype=torch.long, device=base.device))
     if not edge_parts:
-        empty = torch.zeros(0, dtype=torch.long)
-        return torch.zeros(2, 0, dtype=torch.long), empty, empty
+        device = relations[0].device if relations else None
+        empty = torch.zeros(0, dtype=torch.long, device=device)
+        return torch.zeros(2, 0, dtype=torch.long, device=device), empty, empty
     return torch.cat(edge_parts, dim=1), torch.cat(relation_parts), torch.cat(hop_parts)

@@ -65,11 +65,6 @@ class MapEncoder(nn.Module):
         relations = [data["lane", name, "lane"].edge_index for name in LANE_RELATIONS]
         hops = [1, 1, self.lane_hops, self.lane_hops]
         edge_index, relation, hop = lane_relation_edges(relations, lane.num_nodes, hops)
-        edge_index, relation, hop = (
-            edge_index.to(lane.position.device),
-            relation.to(lane.position.device),
-            hop.to(lane.position.device),
-        )
         if "visible_mask" in lane:
             keep = lane.visible_mask[edge_index[0]]  # [E]
             edge_index, relation, hop = edge_index[:, keep], relation[keep], hop[keep]
