@@ -65,3 +65,26 @@ def test_batch_shapes_and_bad_input() -> None:
         trajectory_yaw(torch.zeros(3, 3))
     with pytest.raises(ValueError, match="mode"):
         trajectory_yaw(trajectory, mode="spline")
+
+
+def test_noisy_difference_yaw_creates_false_collisions_smoothed_yaw_does_not() -> None:
+    from gamdtp.metrics import CrossCollisionRate
+
+    generator = torch.Generator().manual_seed(3)
+    k, f = 6, 30
+    lane = 0.4 * torch.arange(1, f + 1, dtype=torch.float64)  # 4 m/s along x
+    clean = torch.stack(
+        [
+            torch.stack([lane, torch.zeros(f, dtype=torch.float64)], -1),
+            torch.stack([lane, torch.full((f,), 3.0, dtype=torch.float64)], -1),
+        ]
+    )  # [2, F, 2] 3 m apart
+    pred = clean[:, None] + 0.12 * torch.randn(2, k, f, 2, generator=generator, dtype=torch.float64)  # [2, K, F, 2]
+    size = {"length": torch.full((2,), 4.5, dtype=torch.float64), "width": torch.full((2,), 1.8, dtype=torch.float64)}
+    rates = {}
+    for mode in ("diff", "smoothed"):
+        ccr = CrossCollisionRate()
+        yaw = trajectory_yaw(pred, mode=mode, start_position=clean[:, None, 0] - torch.tensor([0.4, 0.0]))
+        ccr.update(pred, clean, batch=torch.zeros(2, dtype=torch.long), yaw=yaw, **size)
+        rates[mode] = ccr.compute().item()
+    assert rates["smoothed"] == 0.0 and rates["diff"] > 0.5  # 12 cm of noise on 40 cm steps
