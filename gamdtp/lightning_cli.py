@@ -5,7 +5,8 @@
   ``num_future_steps`` are **linked** from the data section, so they are written once.
 * Configs are read with OmegaConf interpolation (``${model.init_args.hidden_dim}`` style absolute
   paths work).
-* ``fit`` defaults: a CSV logger and a rich progress bar; the per-dataset configs in ``configs/``
+* ``fit`` defaults: a CSV logger under ``trainer.default_root_dir`` (``runs/``; set
+  ``trainer.logger`` to a TensorBoardLogger to use TensorBoard) and a rich progress bar; the per-dataset configs in ``configs/``
   add checkpointing on the benchmark's ranking metric.
 * ``predict`` writes the dataset's leaderboard file: unless the config already has a
   :class:`~gamdtp.submission.SubmissionWriter` callback, the dataset's writer is added, writing to
@@ -18,9 +19,12 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from jsonargparse import set_parsing_settings
+from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import RichProgressBar
+from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from datamodules.datamodule import GAMDTPDataModule
@@ -38,6 +42,11 @@ class GAMDTPCLI(LightningCLI):
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         for name in LINKED:
             parser.link_arguments(f"data.{name}", f"model.init_args.{name}", apply_on="parse")
+
+    def _instantiate_trainer(self, config: dict[str, Any], callbacks: list[Any]) -> Trainer:
+        if config.get("logger") in (None, True):  # default: CSV files under default_root_dir (no extra dependency)
+            config["logger"] = CSVLogger(save_dir=config.get("default_root_dir") or "runs")
+        return super()._instantiate_trainer(config, callbacks)
 
     def before_predict(self) -> None:
         from gamdtp.submission import (
@@ -78,10 +87,7 @@ def run(command: str, argv: Sequence[str]) -> GAMDTPCLI:
         subclass_mode_model=True,
         parser_kwargs={"parser_mode": "omegaconf+"},
         save_config_kwargs={"overwrite": True},
-        trainer_defaults={
-            "logger": {"class_path": "lightning.pytorch.loggers.CSVLogger", "init_args": {"save_dir": "runs"}},
-            "callbacks": [RichProgressBar()],
-        },
+        trainer_defaults={"default_root_dir": "runs", "callbacks": [RichProgressBar()]},
         args=None if from_command_line else args,
     )
 
