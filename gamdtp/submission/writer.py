@@ -7,7 +7,13 @@ Every rank saves its predictions as part files ``<output>.parts/rank<r>-<n>.npz`
 ``write_interval="batch"``, which streams, or once with ``"epoch"``). In ``on_predict_end``, after a
 barrier, rank 0 calls :func:`merge_parts`: it reads all parts, keeps the first copy of every
 scenario key ``(scenario_id, case_id)`` (a padding ``DistributedSampler`` repeats samples), writes
-the leaderboard file atomically and removes the parts.
+the leaderboard file atomically and removes the parts. With ``write_interval="batch"`` pass
+``return_predictions=False`` to ``trainer.predict`` so that nothing is held in memory.
+
+Example::
+
+    writer = InteractionSubmissionWriter("submission/interaction.zip", yaw_mode="smoothed")
+    Trainer(callbacks=[writer]).predict(model, datamodule=data, return_predictions=False)
 """
 
 from __future__ import annotations
@@ -75,6 +81,8 @@ def merge_parts(part_paths: Sequence[str | Path], output_path: str | Path, datas
 
 def _flatten(predictions: Any) -> list[Predictions]:
     """Predictions of ``write_on_epoch_end`` (a list per dataloader, or one list) as a flat list."""
+    if predictions is None:  # a predict_step with nothing to report for this batch
+        return []
     if isinstance(predictions, Predictions):
         return [predictions]
     if isinstance(predictions, (list, tuple)):
