@@ -106,9 +106,11 @@ def time_split(source: ScenarioSource, repeats: int) -> Timing:
     groups: dict[str, list[str]] = {}
     for key in keys:
         groups.setdefault(source.group(key), []).append(key)
-    with tempfile.TemporaryDirectory() as folder:
-        _one_pass(source, list(groups.values()), Path(folder))  # warm-up: imports and map caches
-        passes = [_one_pass(source, list(groups.values()), Path(folder)) for _ in range(repeats)]
+    passes = []
+    for _ in range(repeats + 1):  # pass 0 warms up: imports and map caches
+        with tempfile.TemporaryDirectory() as folder:  # a fresh folder each pass, as in a real run
+            passes.append(_one_pass(source, list(groups.values()), Path(folder)))
+    passes = passes[1:]
     best = min(passes, key=lambda p: p[0] + p[1] + p[2])
     count = max(len(best[4]), 1)
     return Timing(len(best[4]), *(1e3 * seconds / count for seconds in best[:4]), sizes=best[4])

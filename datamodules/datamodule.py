@@ -208,11 +208,21 @@ class GAMDTPDataModule(LightningDataModule):
         """Convert (or, with ``preprocess=False``, check) the cache of every configured split.
 
         A split whose raw folder does not exist and whose cache is not ready is left out here
-        (with a log line); ``setup`` reports it if a stage needs it.
+        (with a log line); ``setup`` reports it if a stage needs it. A missing ``root`` with no
+        ready cache at all is an error.
         """
-        for role in self._roles():
+        roles = self._roles()
+        ready = {
+            role: read_manifest(self.source(role), self._cache_dir(self.source(role)))[0] is not None for role in roles
+        }
+        if not self.root.is_dir() and not any(ready.values()):
+            raise FileNotFoundError(
+                f"data.root {self.root} does not exist and no cache is ready: set data.root to the {self.dataset} "
+                f"folder holding the split folders {sorted({str(self.splits[role]) for role in roles})}"
+            )
+        for role in roles:
             source = self.source(role)
-            if not source.split_dir.is_dir() and read_manifest(source, self._cache_dir(source))[0] is None:
+            if not source.split_dir.is_dir() and not ready[role]:
                 log.info(
                     "%s split %r: no raw folder %s and no cache; left out", self.dataset, source.split, source.split_dir
                 )

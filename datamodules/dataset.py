@@ -416,19 +416,27 @@ def default_cache_dir(source: ScenarioSource) -> Path:
 
 
 def ensure_cache(
-    source: ScenarioSource, cache_dir: str | Path, *, build: bool = True, force: bool = False, **options: Any
+    source: ScenarioSource,
+    cache_dir: str | Path,
+    *,
+    build: bool = True,
+    force: bool = False,
+    rescan: bool = False,
+    **options: Any,
 ) -> tuple[dict[str, Any], PreprocessReport | None]:
-    """The split's current manifest, building the cache first where needed (or when ``force``).
+    """The split's current manifest, building the cache first where needed.
 
-    Returns the manifest and the :class:`PreprocessReport` (``None`` when the cache was already
-    complete and current). ``options`` go to :func:`build_cache`.
+    A complete, current cache is used as it is, without listing the raw split again; ``rescan``
+    lists it anyway and converts the scenarios added since (the others are kept), ``force``
+    converts everything again. Returns the manifest and the :class:`PreprocessReport` (``None``
+    when nothing had to be done). ``options`` go to :func:`build_cache`.
 
     Raises:
         CacheNotReadyError: the cache is missing or stale and ``build`` is False; the message
             gives the command that builds it.
     """
     manifest, reason = (None, "rebuild requested") if force else read_manifest(source, cache_dir)
-    if manifest is not None:
+    if manifest is not None and not (rescan and build):
         return manifest, None
     if not build:
         raise CacheNotReadyError(

@@ -9,7 +9,8 @@ Examples::
 
 A run can be interrupted at any time: finished scenarios are kept (each file is written
 atomically) and the next run converts only the rest. A split whose cache is complete and current
-is left as it is (``--force`` rebuilds it). For each split the command prints the scenarios
+is left as it is, without listing the raw files again (``--rescan`` converts scenarios added
+since, ``--force`` rebuilds everything). For each split the command prints the scenarios
 written, those already cached, those skipped (grouped by reason), the time and the speed.
 
 Exit status: 0 done; 1 a scenario could not be read (the message names the file; ``--on-error
@@ -64,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="an unreadable scenario stops the run (raise, default) or is counted as a skip",
     )  # fmt: skip
     parser.add_argument("--force", action="store_true", help="rebuild even a complete, current cache")
+    parser.add_argument(
+        "--rescan", action="store_true", help="list the raw split again and convert scenarios added since the last run"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--num-historical-steps", type=int, help="observed steps (default: the dataset's)")
     parser.add_argument("--num-future-steps", type=int, help="steps to predict (default: the dataset's)")
@@ -105,6 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 source,
                 cache_dir,
                 force=args.force,
+                rescan=args.rescan,
                 num_workers=args.num_workers,
                 on_error=args.on_error,
                 quiet=args.quiet,

@@ -90,7 +90,7 @@ class ScenarioSource(abc.ABC):
         if not self.split_dir.is_dir():
             raise FileNotFoundError(
                 f"{self.dataset} split {self.split!r}: folder {self.split_dir} does not exist; "
-                f"expected {self.layout_hint()} (check --root and --split)"
+                f"expected {self.layout_hint()} (check the dataset root and the split name)"
             )
         return self.split_dir
 

@@ -111,6 +111,12 @@ def test_lightning_trainer_runs_on_the_module(av2_root: Path, tmp_path: Path) ->
     assert metrics and all(torch.isfinite(torch.tensor(value)) for value in metrics.values())
 
 
+def test_a_wrong_root_says_what_to_fix(tmp_path: Path) -> None:
+    module = GAMDTPDataModule(str(tmp_path / "nowhere"), "av2", cache_dir=str(tmp_path / "cache"))
+    with pytest.raises(FileNotFoundError, match=r"data.root .*nowhere does not exist.*set data.root to the av2 folder"):
+        module.prepare_data()
+
+
 def test_arguments_are_checked() -> None:
     with pytest.raises(ValueError, match="data.dataset must be one of"):
         GAMDTPDataModule("x", "waymo")

@@ -256,7 +256,7 @@ def test_length_comes_from_the_manifest(tmp_path: Path, monkeypatch: pytest.Monk
 
 
 def test_missing_split_folder_says_what_to_fix(tmp_path: Path) -> None:
-    with pytest.raises(FileNotFoundError, match=r"av2 split 'train'.*does not exist.*check --root and --split"):
+    with pytest.raises(FileNotFoundError, match=r"av2 split 'train'.*does not exist.*check the dataset root and the split name"):
         ScenarioDataset(tmp_path, "av2", "train", quiet=True)
     with pytest.raises(ValueError, match="unknown dataset 'waymo'"):
         ScenarioDataset(tmp_path, "waymo", "train")

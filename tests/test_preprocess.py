@@ -46,6 +46,11 @@ def test_converts_splits_and_prints_a_summary(
     assert "av2 train: up to date, 3 scenarios (0 skipped)" in capsys.readouterr().out
     assert main([*args, "--quiet", "--force", "--num-workers", "0"]) == 0
     assert "rebuilt: rebuild requested" in capsys.readouterr().out
+    write_av2_scenario(av2_root / "train", seed=11, num_other_agents=1)  # added after the build
+    assert main([*args, "--quiet"]) == 0
+    assert "av2 train: up to date, 3 scenarios" in capsys.readouterr().out
+    assert main([*args, "--quiet", "--rescan", "--num-workers", "0"]) == 0
+    assert "av2 train: 4 scenarios, 1 written, 3 already cached" in capsys.readouterr().out
 
 
 def test_resumes_after_an_interruption(av2_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -83,7 +88,7 @@ def test_an_unreadable_scenario_is_named_or_counted(
 def test_wrong_root_and_wrong_options_say_what_to_fix(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--dataset", "av2", "--root", str(tmp_path / "nowhere"), "--split", "train"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "does not exist" in err[0] and "check --root and --split" in err[0]
+    assert len(err) == 1 and "does not exist" in err[0] and "check the dataset root and the split name" in err[0]
     with pytest.raises(SystemExit) as caught:
         main(["--dataset", "av2", "--root", str(tmp_path), "--split", "train", "--window-stride", "5"])
     assert caught.value.code == 2 and "--window-stride applies to interaction only" in capsys.readouterr().err
