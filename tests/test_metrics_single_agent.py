@@ -9,7 +9,16 @@ import pytest
 import torch
 from torchmetrics import MetricCollection
 
-from gamdtp.metrics import BrierMinFDE, MinADE, MinFDE, MissRate
+from gamdtp.metrics import (
+    BrierMinADE,
+    BrierMinFDE,
+    MinADE,
+    MinFDE,
+    MissRate,
+    ProbMinADE,
+    ProbMinFDE,
+    ProbMissRate,
+)
 
 av2_metrics = pytest.importorskip("av2.datasets.motion_forecasting.eval.metrics")
 
@@ -79,6 +88,57 @@ def test_equals_official_av2_functions_followed_by_fde_selection(max_guesses: in
     for name, value in expected.items():
         assert result[name].item() == pytest.approx(value, rel=1e-12, abs=1e-12), name
     assert int(metrics["minFDE"].count) == 3 * 39  # the agent without valid steps is skipped
+
+
+def _argoverse1_oracle(forecasts, gts, probabilities, max_guesses: int, miss_threshold: float = 2.0) -> dict:
+    """``get_displacement_errors_and_miss_rate`` of argoverse-api, re-typed: lists and Python floats."""
+    sums = dict.fromkeys(
+        ["minADE", "minFDE", "MR", "p-minADE", "p-minFDE", "p-MR", "brier-minADE", "brier-minFDE"], 0.0
+    )
+    for forecast, gt, probs in zip(forecasts, gts, probabilities):
+        kept = min(max_guesses, len(forecast))
+        order = np.argsort([-x for x in probs], kind="stable")[:kept]
+        pruned = [forecast[i] for i in order]
+        pruned_probs = [probs[i] / sum(probs[j] for j in order) for i in order]
+        fdes = [float(np.linalg.norm(p[-1] - gt[-1])) for p in pruned]
+        best = min(range(kept), key=lambda j: (fdes[j], j))
+        ade = float(np.mean(np.linalg.norm(pruned[best] - gt, axis=-1)))
+        fde, p = fdes[best], pruned_probs[best]
+        penalty = min(-np.log(p), -np.log(0.05))
+        sums["minADE"] += ade
+        sums["minFDE"] += fde
+        sums["MR"] += float(fde > miss_threshold)
+        sums["p-minADE"] += ade + penalty
+        sums["p-minFDE"] += fde + penalty
+        sums["p-MR"] += 1.0 if fde > miss_threshold else 1.0 - p
+        sums["brier-minADE"] += ade + (1 - p) ** 2
+        sums["brier-minFDE"] += fde + (1 - p) ** 2
+    return {name: value / len(forecasts) for name, value in sums.items()}
+
+
+@pytest.mark.parametrize("max_guesses", [1, 6])
+def test_argoverse1_metrics_equal_the_official_algorithm(max_guesses: int) -> None:
+    generator = torch.Generator().manual_seed(21 + max_guesses)
+    pred, target, prob, _ = _random_batch(60, 9, 30, generator, masked=False)
+    prob = torch.softmax(3 * torch.randn(60, 9, generator=generator, dtype=torch.float64), -1)  # many p < 0.05
+    expected = _argoverse1_oracle(list(pred[2:].numpy()), list(target[2:].numpy()), prob[2:].tolist(), max_guesses)
+    metrics = MetricCollection(
+        {
+            "minADE": MinADE(max_guesses),
+            "minFDE": MinFDE(max_guesses),
+            "MR": MissRate(max_guesses),
+            "p-minADE": ProbMinADE(max_guesses),
+            "p-minFDE": ProbMinFDE(max_guesses),
+            "p-MR": ProbMissRate(max_guesses),
+            "brier-minADE": BrierMinADE(max_guesses),
+            "brier-minFDE": BrierMinFDE(max_guesses),
+        },
+        compute_groups=False,
+    )
+    metrics.update(pred[2:], target[2:], prob=prob[2:])
+    result = metrics.compute()
+    for name, value in expected.items():
+        assert result[name].item() == pytest.approx(value, rel=1e-12), name
 
 
 def test_worked_example_fde_selected_ade() -> None:

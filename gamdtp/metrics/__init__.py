@@ -1,7 +1,8 @@
 """Official motion-forecasting metrics as torchmetrics classes (DDP-safe float64 sum / int64 count states).
 
 Single-agent (Argoverse 1 / 2): :class:`MinADE`, :class:`MinFDE`, :class:`MissRate`,
-:class:`BrierMinFDE`. Joint, one value per scene (INTERACTION multi-agent): :class:`MinJointADE`,
+:class:`BrierMinFDE` (+ the Argoverse 1 p-metrics :class:`BrierMinADE`, :class:`ProbMinADE`,
+:class:`ProbMinFDE`, :class:`ProbMissRate`). Joint, one value per scene (INTERACTION multi-agent): :class:`MinJointADE`,
 :class:`MinJointFDE`, :class:`MinJointMR`, :class:`CrossCollisionRate`,
 :class:`ConsistentMinJointMR`, :class:`EgoCollisionRate`. Every metric's ``update`` takes
 ``(pred [N, K, F, 2], target [N, F, 2], prob [N, K] | None, valid_mask [N, F] | None)``; joint metrics
@@ -21,6 +22,7 @@ from typing import Any
 # pay for Lightning and torchmetrics
 _EXPORTS: dict[str, str] = {
     "AverageMetric": "gamdtp.metrics.base",
+    "BrierMinADE": "gamdtp.metrics.single_agent",
     "BrierMinFDE": "gamdtp.metrics.single_agent",
     "ConsistentMinJointMR": "gamdtp.metrics.joint",
     "EgoCollisionRate": "gamdtp.metrics.joint",
@@ -32,6 +34,9 @@ _EXPORTS: dict[str, str] = {
     "MinJointFDE": "gamdtp.metrics.joint",
     "MinJointMR": "gamdtp.metrics.joint",
     "MissRate": "gamdtp.metrics.single_agent",
+    "ProbMinADE": "gamdtp.metrics.single_agent",
+    "ProbMinFDE": "gamdtp.metrics.single_agent",
+    "ProbMissRate": "gamdtp.metrics.single_agent",
     "SelectedModeMetric": "gamdtp.metrics.single_agent",
     "interaction_miss": "gamdtp.metrics.joint",
     "longitudinal_threshold": "gamdtp.metrics.joint",

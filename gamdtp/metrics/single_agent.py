@@ -10,7 +10,9 @@ averages over agents. For each agent:
    ``argmin_k ade_k`` instead) and every metric reads that same mode:
 
    ``minADE = ade_k*``, ``minFDE = fde_k*``, ``MR = 1[fde_k* > miss_threshold]`` (strict),
-   ``brier-minFDE = fde_k* + (1 - p_k*)^2``.
+   ``brier-minFDE = fde_k* + (1 - p_k*)^2``; the Argoverse 1 extras ``brier-minADE``,
+   ``p-minADE = ade_k* + min(-log p_k*, -log 0.05)``, ``p-minFDE`` likewise and
+   ``p-MR = 1 if missed else 1 - p_k*``.
 
 This is the official Argoverse 1 evaluation (``get_displacement_errors_and_miss_rate``) and the
 selection the av2 per-mode functions (``compute_ade``/``compute_fde``/...) are meant to be followed by.
@@ -20,8 +22,10 @@ States are a float64 ``sum`` and an int64 ``count``, both reduced by summation a
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
+import torch
 from torch import Tensor
 
 from gamdtp.metrics.base import AverageMetric
@@ -100,12 +104,68 @@ class MissRate(SelectedModeMetric):
         return (_pick(fde, best) > self.miss_threshold).double()
 
 
-class BrierMinFDE(SelectedModeMetric):
-    """brier-minFDE: ``fde_k* + (1 - p_k*)^2`` with ``p`` renormalised over the kept top-K modes."""
+LOW_PROB_THRESHOLD = 0.05
+"""Argoverse 1 ``LOW_PROB_THRESHOLD_FOR_METRICS``: ``-log p`` is clamped at ``-log 0.05`` in the p-metrics."""
+
+
+class _ProbabilityMetric(SelectedModeMetric):
+    """Base of the metrics that read the selected mode's (renormalised) probability."""
 
     def _check_prob(self, prob: Tensor | None) -> None:
         if prob is None:
-            raise ValueError("BrierMinFDE needs prob [N, K]")
+            raise ValueError(f"{type(self).__name__} needs prob [N, K]")
+
+    @staticmethod
+    def _penalty(prob: Tensor, best: Tensor) -> Tensor:
+        """Argoverse 1 p-metric penalty ``min(-log p_k*, -log 0.05)``."""
+        return (-torch.log(_pick(prob, best))).clamp(max=-math.log(LOW_PROB_THRESHOLD))
+
+
+class BrierMinADE(_ProbabilityMetric):
+    """brier-minADE (Argoverse 1): ``ade_k* + (1 - p_k*)^2``."""
+
+    def _agent_values(self, ade: Tensor, fde: Tensor, prob: Tensor | None, best: Tensor) -> Tensor:
+        assert prob is not None
+        return _pick(ade, best) + (1.0 - _pick(prob, best)) ** 2
+
+
+class ProbMinADE(_ProbabilityMetric):
+    """p-minADE (Argoverse 1): ``ade_k* + min(-log p_k*, -log 0.05)``."""
+
+    def _agent_values(self, ade: Tensor, fde: Tensor, prob: Tensor | None, best: Tensor) -> Tensor:
+        assert prob is not None
+        return _pick(ade, best) + self._penalty(prob, best)
+
+
+class ProbMinFDE(_ProbabilityMetric):
+    """p-minFDE (Argoverse 1): ``fde_k* + min(-log p_k*, -log 0.05)``."""
+
+    def _agent_values(self, ade: Tensor, fde: Tensor, prob: Tensor | None, best: Tensor) -> Tensor:
+        assert prob is not None
+        return _pick(fde, best) + self._penalty(prob, best)
+
+
+class ProbMissRate(_ProbabilityMetric):
+    """p-MR (Argoverse 1): 1 for a miss, else ``1 - p_k*``."""
+
+    def __init__(
+        self,
+        max_guesses: int = 6,
+        miss_threshold: float = 2.0,
+        min_criterion: Literal["FDE", "ADE"] = "FDE",
+        **kwargs,
+    ) -> None:
+        super().__init__(max_guesses=max_guesses, min_criterion=min_criterion, **kwargs)
+        self.miss_threshold = miss_threshold
+
+    def _agent_values(self, ade: Tensor, fde: Tensor, prob: Tensor | None, best: Tensor) -> Tensor:
+        assert prob is not None
+        missed = _pick(fde, best) > self.miss_threshold
+        return torch.where(missed, torch.ones_like(missed, dtype=prob.dtype), 1.0 - _pick(prob, best))
+
+
+class BrierMinFDE(_ProbabilityMetric):
+    """brier-minFDE: ``fde_k* + (1 - p_k*)^2`` with ``p`` renormalised over the kept top-K modes."""
 
     def _agent_values(self, ade: Tensor, fde: Tensor, prob: Tensor | None, best: Tensor) -> Tensor:
         assert prob is not None
