@@ -230,6 +230,9 @@ def test_interaction_against_real_test_inputs(tmp_path: Path, sample_data: Path,
     path = write_interaction_zip(dropped, tmp_path / "missing.zip")
     code, lines = _run(capsys, str(path), "--expected", str(local))
     assert code == 1 and any("expected (case, track) agents missing" in line for line in lines), lines
+    (local / "DR_Elsewhere_obs.csv").write_text((local / files[0].name).read_text())
+    code, lines = _run(capsys, str(tmp_path / "sub.zip"), "--expected", str(local))
+    assert code == 1 and lines == [f"{tmp_path / 'sub.zip'}: no {'_sub.csv'} file for the inputs of DR_Elsewhere"]
 
 
 def test_usage_errors(tmp_path: Path, capsys) -> None:

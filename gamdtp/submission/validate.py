@@ -108,7 +108,8 @@ def check_argoverse1(path: Path, num_modes: int, expected: Path | None) -> tuple
         elif not np.isclose(prob[:, 0].sum(), 1.0):
             problems.append(f"sequence {seq}: probabilities sum to {prob[:, 0].sum():.6g}, not 1")
     if expected is not None:
-        problems += _id_problems(set(unique.tolist()), {int(p.stem) for p in expected.glob("*.csv")}, "sequences")
+        inputs = {int(p.stem) for p in expected.glob("*.csv") if p.stem.isdigit()}
+        problems += _id_problems(set(unique.tolist()), inputs, "sequences")
     return problems, f"{len(unique)} sequences"
 
 
@@ -296,6 +297,12 @@ def check_interaction(path: Path, num_modes: int | None, expected: Path | None) 
         problems += table_problems
         if expected is not None and not any("missing columns" in p for p in table_problems):
             problems += _expected_interaction(Path(name).name, table, expected)
+    if expected is not None:
+        submitted = {Path(name).name[: -len(SUFFIX)] for name in tables}
+        absent = sorted(p.name[: -len("_obs.csv")] for p in expected.glob("*_obs.csv"))
+        absent = [location for location in absent if location not in submitted]
+        if absent:
+            problems.append(f"no {SUFFIX} file for the inputs of {_few(absent)}")
     cases = sum(t["case_id"].nunique() for t in tables.values() if "case_id" in t)
     return problems, f"{len(tables)} scenario files, {cases} cases"
 
