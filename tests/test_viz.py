@@ -230,10 +230,30 @@ def test_cli_constant_velocity_on_generated_av2(tmp_path: Path, capsys):
     assert code == 0, err
     assert sorted(Path(p).name for p in paths) == sorted(f"av2_val_{i}.png" for i in ids)
     _assert_pngs(paths, output)
+    cached = tmp_path / "cached"
+    code, paths, err = _run(
+        capsys,
+        "av2",
+        root,
+        "val",
+        "--scenario",
+        ids[1],
+        "--cache-dir",
+        str(tmp_path / "cache"),
+        "--output",
+        str(cached),
+    )
+    assert code == 0, err
+    assert [Path(p).name for p in paths] == [f"av2_val_{ids[1]}.png"]
+    _assert_pngs(paths, cached)
     code, _, err = _run(capsys, "av2", root, "val", "--scenario", "nope", "--output", str(output))
     assert code == 2 and "no scenario 'nope'" in err
     code, _, err = _run(capsys, "av2", root, "val", "--model", "torch.nn.Linear")
     assert code == 2 and "ForecastingModule" in err
+
+
+TINY_GAMDTP = {"hidden_dim": 16, "num_heads": 2, "num_modes": 3, "num_rep": 1, "lane_hops": 1, "history_window": 10}
+TINY_GAMDTP |= {"prediction_window": 5, "mamba_kwargs": {"d_state": 8, "head_dim": 8, "chunk_size": 8}}
 
 
 def test_cli_gamdtp_checkpoint(tmp_path: Path, capsys):
@@ -242,16 +262,7 @@ def test_cli_gamdtp_checkpoint(tmp_path: Path, capsys):
 
     root = tmp_path / "av2"
     scenario = write_av2_scenario(root / "val", seed=3, split="val").name
-    model = GAMDTPModule(
-        hidden_dim=16,
-        num_heads=2,
-        num_modes=3,
-        num_rep=1,
-        lane_hops=1,
-        history_window=10,
-        prediction_window=5,
-        mamba_kwargs={"d_state": 8, "head_dim": 8, "chunk_size": 8},
-    )
+    model = GAMDTPModule(**TINY_GAMDTP)
     checkpoint = tmp_path / "tiny.ckpt"
     torch.save(
         {

@@ -267,14 +267,21 @@ def _draw_map(ax: Axes, data: HeteroData, view: _View, show_lane_ids: bool) -> N
 
 
 def _roles(data: HeteroData) -> tuple[np.ndarray, np.ndarray]:
-    """Colour and emphasis (0 other, 1 AV, 2 scored, 3 focal) of every agent."""
+    """Colour and rank of every agent: 0 other, 1 scored, 2 AV / ego, 3 focal (a scored AV, such
+    as INTERACTION's ``interesting_agent``, keeps the AV colour). Higher ranks are drawn on top."""
     store = data["agent"]
     rank = np.zeros(store.num_nodes, dtype=np.int64)
-    rank[store.av_mask.cpu().numpy()] = 1
-    rank[store.scored_mask.cpu().numpy()] = 2
+    rank[store.scored_mask.cpu().numpy()] = 1
+    rank[store.av_mask.cpu().numpy()] = 2
     rank[store.focal_mask.cpu().numpy()] = 3
-    colors = np.array([OTHER_COLOR, AV_COLOR, SCORED_COLOR, FOCAL_COLOR])[rank]
+    colors = np.array([OTHER_COLOR, SCORED_COLOR, AV_COLOR, FOCAL_COLOR])[rank]
     return colors, rank
+
+
+def _emphasised(data: HeteroData) -> np.ndarray:
+    """``[N]`` bool: the focal and scored agents (the benchmark's agents)."""
+    store = data["agent"]
+    return (store.focal_mask | store.scored_mask).cpu().numpy()
 
 
 def _box_corners(center: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
@@ -298,7 +305,7 @@ def _draw_agents(ax: Axes, data: HeteroData, view: _View, truth_rows: np.ndarray
     visible = store.visible_mask.cpu().numpy()  # [N, T]
     colors, rank = _roles(data)
     order = np.argsort(rank, kind="stable")  # emphasised agents drawn last, on top
-    width = np.array([0.8, 1.2, 1.5, 2.0])[rank]  # [N]
+    width = np.array([0.8, 1.5, 1.5, 2.0])[rank]  # [N]
     history = _nan_where(position[:, :h], visible[:, :h])  # [N, H, 2]
     ax.add_collection(
         collections.LineCollection(
@@ -443,8 +450,7 @@ def _limits(
     if radius is not None:
         center = position[agent, h - 1]  # [2]
         return (center[0] - radius, center[0] + radius), (center[1] - radius, center[1] + radius)
-    _, rank = _roles(data)
-    rows = np.flatnonzero(rank >= 2)
+    rows = np.flatnonzero(_emphasised(data))
     if len(rows) == 0:
         rows = np.array([agent])
     points = [position[rows][store.visible_mask[rows].cpu().numpy()]]  # [P, 2]
@@ -497,8 +503,8 @@ def _legend_handles(data: HeteroData, modes: _Modes | None) -> list[Any]:
     handles = []
     for mask, color, name in (
         (store.focal_mask, FOCAL_COLOR, "focal agent"),
-        (store.scored_mask & ~store.focal_mask, SCORED_COLOR, "scored agent"),
-        (store.av_mask & ~store.scored_mask & ~store.focal_mask, AV_COLOR, "AV / ego"),
+        (store.av_mask & ~store.focal_mask, AV_COLOR, "AV / ego"),
+        (store.scored_mask & ~store.av_mask & ~store.focal_mask, SCORED_COLOR, "scored agent"),
         (~(store.av_mask | store.scored_mask | store.focal_mask), OTHER_COLOR, "other agent"),
     ):
         if bool(mask.any()):
@@ -511,11 +517,10 @@ def _legend_handles(data: HeteroData, modes: _Modes | None) -> list[Any]:
         )
     if modes is not None and len(modes.agents):
         focal = store.focal_mask[torch.as_tensor(modes.agents, dtype=torch.long)]  # [A]
-        for present, color, name in ((focal.any(), FOCAL_MODE_COLOR, "focal"), ((~focal).any(), MODE_COLOR, "other")):
+        names = ("focal agent's modes", "other agents' modes") if bool(focal.any()) else ("", "predicted modes")
+        for present, color, name in ((focal.any(), FOCAL_MODE_COLOR, names[0]), ((~focal).any(), MODE_COLOR, names[1])):
             if bool(present):
-                handles.append(
-                    lines.Line2D([], [], color=color, marker="o", markersize=3, label=f"{name} predicted modes")
-                )
+                handles.append(lines.Line2D([], [], color=color, marker="o", markersize=3, label=name))
         handles.append(lines.Line2D([], [], color="none", label="(opacity = probability)"))
     return handles
 
@@ -584,7 +589,7 @@ def plot_scenario(
     _draw_map(ax, data, view, show_lane_ids)
     _, rank = _roles(data)
     truth_rows = np.flatnonzero(rank >= 1)
-    compared = set(np.flatnonzero(rank >= 2).tolist())
+    compared = set(np.flatnonzero(_emphasised(data)).tolist())
     if modes is not None:
         truth_rows = np.union1d(truth_rows, modes.agents)
         compared |= set(modes.agents.tolist())
