@@ -334,3 +334,20 @@ def test_permuting_the_agents_permutes_the_predictions() -> None:
     out, out_permuted = model(graph(raw)), model(graph(permuted))
     assert torch.allclose(out_permuted.refinement, out.refinement[torch.from_numpy(order)], atol=1e-5)
     assert torch.allclose(out_permuted.logits, out.logits[torch.from_numpy(order)], atol=1e-5)
+
+
+def test_random_scenes_give_finite_outputs_and_gradients() -> None:
+    """Varied sizes (including no lanes, agents seen at one step) from the shared random scenes."""
+    from raw_scenarios import random_raw
+
+    model = tiny_model(num_historical_steps=5, num_future_steps=4).train()
+    graphs = [graph(random_raw(seed)) for seed in range(8)]
+    batch = Batch.from_data_list(graphs)
+    assert min(g["lane"].num_nodes for g in graphs) == 0  # the draw includes a scene without lanes
+    out = model(batch)
+    agent = batch["agent"]
+    loss = GAMDTPLoss(score_target_max=10.0)(out, agent.target, agent.target_mask, agent.predict_mask, agent.batch)
+    loss.total.backward()
+    assert torch.isfinite(out.refinement).all() and torch.isfinite(out.score).all()
+    assert math.isfinite(loss.total.item()) and loss.num_pairs > 0
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
