@@ -87,8 +87,8 @@ class MinFDE(SelectedModeMetric):
         return _pick(fde, best)
 
 
-class MissRate(SelectedModeMetric):
-    """Miss rate: fraction of agents whose selected mode ends more than ``miss_threshold`` metres away."""
+class _ThresholdMetric(SelectedModeMetric):
+    """Base of the metrics with a miss test ``fde_k* > miss_threshold`` (metres, strict)."""
 
     def __init__(
         self,
@@ -99,6 +99,10 @@ class MissRate(SelectedModeMetric):
     ) -> None:
         super().__init__(max_guesses=max_guesses, min_criterion=min_criterion, **kwargs)
         self.miss_threshold = miss_threshold
+
+
+class MissRate(_ThresholdMetric):
+    """Miss rate: fraction of agents whose selected mode ends more than ``miss_threshold`` metres away."""
 
     def _agent_values(self, ade: Tensor, fde: Tensor, prob: Tensor | None, best: Tensor) -> Tensor:
         return (_pick(fde, best) > self.miss_threshold).double()
@@ -145,18 +149,8 @@ class ProbMinFDE(_ProbabilityMetric):
         return _pick(fde, best) + self._penalty(prob, best)
 
 
-class ProbMissRate(_ProbabilityMetric):
+class ProbMissRate(_ProbabilityMetric, _ThresholdMetric):
     """p-MR (Argoverse 1): 1 for a miss, else ``1 - p_k*``."""
-
-    def __init__(
-        self,
-        max_guesses: int = 6,
-        miss_threshold: float = 2.0,
-        min_criterion: Literal["FDE", "ADE"] = "FDE",
-        **kwargs,
-    ) -> None:
-        super().__init__(max_guesses=max_guesses, min_criterion=min_criterion, **kwargs)
-        self.miss_threshold = miss_threshold
 
     def _agent_values(self, ade: Tensor, fde: Tensor, prob: Tensor | None, best: Tensor) -> Tensor:
         assert prob is not None
