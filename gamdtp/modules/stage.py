@@ -135,12 +135,12 @@ class PredictionStage(nn.Module):
 
     def _encode_context(self, queries: Tensor, poses: QueryPoses, ctx: StageContext) -> Tensor:
         rows = _Rows(poses, ctx.layout)
-        history = ctx.history_edges if poses.shared_over_modes else expand_over_modes(ctx.history_edges, rows.k, False)
+        history = rows.from_pair_edges(ctx.history_edges, source_is_row=False)  # [2, E]
         src, dst = history
         geometry = relative_pose(
             ctx.state_position[src], ctx.state_heading[src], poses.position[dst], poses.heading[dst]
         )
-        delta_t = (ctx.state_time[src] - rows.time(ctx)[dst]).unsqueeze(-1)  # [E, 1]
+        delta_t = (ctx.state_time[src] - rows.from_pairs(ctx.state_time)[dst]).unsqueeze(-1)  # [E, 1]
         history, history_attr = rows.lift(history, self.history_edge_encoder(geometry, delta_t), source_is_row=False)
         lanes = grouped_radius(
             ctx.lane_position, ctx.lane_scene, poses.position, rows.scene, self.lane_radius, self.max_num_neighbors
@@ -158,7 +158,7 @@ class PredictionStage(nn.Module):
 
     def _backbone_graphs(self, poses: QueryPoses, ctx: StageContext) -> BackboneGraphs:
         rows, layout = _Rows(poses, ctx.layout), ctx.layout
-        time = rows.time(ctx)  # [R]
+        time = rows.from_pairs(ctx.state_time)  # [R]
 
         def relation(edge_index: Tensor, encoder: RelativeEdgeEncoder, sequences: Tensor, timed: bool) -> Relation:
             src, dst = edge_index
@@ -167,13 +167,10 @@ class PredictionStage(nn.Module):
             return Relation(*rows.lift(edge_index, encoder(geometry, extra)), sequences)
 
         agent = grouped_radius_graph(poses.position, rows.group, self.agent_radius, self.max_num_neighbors)  # [2, E]
-        historical = (
-            ctx.historical_edges if poses.shared_over_modes else expand_over_modes(ctx.historical_edges, rows.k)
-        )
+        historical = rows.from_pair_edges(ctx.historical_edges)  # [2, E]
         modes = mode_edges(layout.num_pairs, layout.num_modes, poses.position.device)  # [2, E] query level
         src, dst = modes
-        mode_position = poses.position if not poses.shared_over_modes else layout.expand(poses.position)  # [Q, 2]
-        mode_heading = poses.heading if not poses.shared_over_modes else layout.expand(poses.heading)  # [Q]
+        mode_position, mode_heading = rows.to_queries(poses.position), rows.to_queries(poses.heading)  # [Q, 2], [Q]
         geometry = relative_pose(mode_position[src], mode_heading[src], mode_position[dst], mode_heading[dst])
         return BackboneGraphs(
             agent=relation(agent, self.agent_edge_encoder, ctx.agent_sequences, False),
@@ -197,8 +194,17 @@ class _Rows:
             self.scene = layout.expand(layout.scene)  # [Q]
             self.group = layout.expand(layout.group) * self.k + modes  # [Q] (scene, t, k)
 
-    def time(self, ctx: StageContext) -> Tensor:
-        return ctx.state_time if self.shared else self.layout.expand(ctx.state_time)  # [R]
+    def from_pairs(self, values: Tensor) -> Tensor:
+        """Per-pair ``values [P, ...]`` at row level ``[R, ...]``."""
+        return values if self.shared else self.layout.expand(values)
+
+    def to_queries(self, values: Tensor) -> Tensor:
+        """Per-row ``values [R, ...]`` at query level ``[Q, ...]``."""
+        return self.layout.expand(values) if self.shared else values
+
+    def from_pair_edges(self, edge_index: Tensor, source_is_row: bool = True) -> Tensor:
+        """Pair-level edges ``[2, E]`` at row level (expanded over the modes when rows are queries)."""
+        return edge_index if self.shared else expand_over_modes(edge_index, self.k, source_is_row)
 
     def lift(self, edge_index: Tensor, edge_attr: Tensor, source_is_row: bool = True) -> tuple[Tensor, Tensor]:
         """Row-level edges and attributes -> query-level (repeated over the modes when shared)."""
