@@ -161,6 +161,24 @@ def test_agent_frame_puts_the_agent_at_the_origin_heading_along_x():
     assert xlim[0] < 0 < xlim[1] and ylim[0] < 0 < ylim[1]
 
 
+def test_agent_frame_of_an_agent_unseen_at_the_current_step_uses_its_last_observation():
+    for seed in range(20):
+        data = _scene(random_raw(seed))
+        agent, h = data["agent"], int(data.num_historical_steps)
+        rows = (~agent.visible_mask[:, h - 1]).nonzero().flatten()
+        if len(rows):
+            break
+    row = int(rows[0])
+    last = int(agent.visible_mask[row, :h].nonzero().flatten()[-1])
+    ax = plot_scenario(data, frame="agent", agent=row, radius=10.0)
+    assert ax.get_xlim() == pytest.approx((-10.0, 10.0)) and ax.get_ylim() == pytest.approx((-10.0, 10.0))
+    history = next(c for c in ax.collections if isinstance(c, LineCollection) and c.get_zorder() == 3)
+    # the agent's own history passes through the frame origin at its last observed step
+    points = np.concatenate([s for s in history.get_segments()])
+    assert np.isclose(points, 0.0, atol=1e-4).all(-1).any()
+    assert last < h - 1
+
+
 def test_predictions_record_draws_the_same_modes_as_the_forecast_tuple():
     scenes = [_scene(random_raw(seed)) for seed in (0, 3)]
     batch = Batch.from_data_list(scenes)

@@ -88,25 +88,29 @@ def _make_view(data: HeteroData, frame: Frame, agent: int) -> _View:
         return _View(origin, np.eye(2), 0.0)
     if frame != "agent":
         raise ValueError(f"frame must be 'world' or 'agent', got {frame!r}")
-    store, current = data["agent"], int(data.num_historical_steps) - 1
-    center = store.position[agent, current].double().cpu().numpy()  # [2]
-    angle = _current_heading(data, agent)
+    center, angle = _anchor(data, agent)
     c, s = math.cos(angle), math.sin(angle)
     # row vector p @ [[c, -s], [s, c]] rotates p by -angle: the heading ends up along +x
     return _View(-center, np.array([[c, -s], [s, c]]), angle)
 
 
-def _current_heading(data: HeteroData, agent: int) -> float:
-    """The agent's heading at the current step, else the direction of its last observed motion."""
-    store, current = data["agent"], int(data.num_historical_steps) - 1
-    mask = store.heading_mask if "heading_mask" in store else store.visible_mask
-    if bool(mask[agent, current]):
-        return float(store.heading[agent, current])
-    steps = store.visible_mask[agent, : current + 1].nonzero().flatten()  # [V]
+def _anchor(data: HeteroData, agent: int) -> tuple[np.ndarray, float]:
+    """Origin-relative position ``[2]`` and heading of ``agent`` at its last observed historical
+    step (the current step when visible); the heading falls back to the direction of its last
+    observed motion, then to 0."""
+    store, h = data["agent"], int(data.num_historical_steps)
+    steps = store.visible_mask[agent, :h].nonzero().flatten()  # [V]
+    if len(steps) == 0:
+        raise ValueError(f"agent {agent} of scenario {data.scenario_id!r} is never observed in the history")
+    last = int(steps[-1])
+    position = store.position[agent, last].double().cpu().numpy()  # [2]
+    known = store.heading_mask if "heading_mask" in store else store.visible_mask
+    if bool(known[agent, last]):
+        return position, float(store.heading[agent, last])
     if len(steps) >= 2:
-        delta = store.position[agent, steps[-1]] - store.position[agent, steps[-2]]  # [2]
-        return float(torch.atan2(delta[1], delta[0]))
-    return 0.0
+        delta = store.position[agent, last] - store.position[agent, int(steps[-2])]  # [2]
+        return position, float(torch.atan2(delta[1], delta[0]))
+    return position, 0.0
 
 
 def default_agent(data: HeteroData) -> int:
@@ -444,11 +448,12 @@ def _draw_modes(ax: Axes, data: HeteroData, view: _View, modes: _Modes, annotate
 def _limits(
     data: HeteroData, view: _View, agent: int, radius: float | None, modes: _Modes | None
 ) -> tuple[tuple[float, float], tuple[float, float]]:
-    """A square window: ``radius`` around ``agent``, else fitted to the emphasised agents' motion."""
-    store, h = data["agent"], int(data.num_historical_steps)
+    """A square window of ``radius`` around ``agent``, else a window fitted to the emphasised agents'
+    motion (and predictions), at most ``MAX_ASPECT`` times wider than high."""
+    store = data["agent"]
     position = view.points(store.position.double().cpu().numpy())  # [N, T, 2]
     if radius is not None:
-        center = position[agent, h - 1]  # [2]
+        center = view.points(_anchor(data, agent)[0])  # [2]
         return (center[0] - radius, center[0] + radius), (center[1] - radius, center[1] + radius)
     rows = np.flatnonzero(_emphasised(data))
     if len(rows) == 0:
@@ -459,7 +464,7 @@ def _limits(
     cloud = np.concatenate(points)
     cloud = cloud[np.isfinite(cloud).all(-1)]
     if len(cloud) == 0:
-        cloud = position[agent, h - 1 : h]
+        cloud = view.points(_anchor(data, agent)[0])[None]  # [1, 2]
     low, high = cloud.min(0), cloud.max(0)
     center = (low + high) / 2
     half = np.maximum((high - low) / 2 * 1.15 + 8.0, MIN_HALF_WIDTH)  # [2]
