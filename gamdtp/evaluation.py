@@ -10,7 +10,8 @@ the official metrics of :mod:`gamdtp.metrics`:
 * INTERACTION (multi-agent, joint): the scored agents (``track_to_predict``, every car in train/val)
   visible at the current step, one joint prediction per scenario, the ego (``interesting_agent``)
   excluded from the scores as in the official evaluation; minJointADE, minJointFDE, minJointMR, CCR
-  (predicted yaw from :func:`gamdtp.metrics.trajectory_yaw`, smoothed).
+  and consistent-minJointMR (the leaderboard's ranking metric; predicted yaw from
+  :func:`gamdtp.metrics.trajectory_yaw`, smoothed).
 
 Metric names are ``<stage>_<metric>`` (``val_minFDE``): no "/" so that checkpoint file names that
 include a monitored metric stay flat.
@@ -25,6 +26,7 @@ from torchmetrics import Metric, MetricCollection
 
 from gamdtp.metrics import (
     BrierMinFDE,
+    ConsistentMinJointMR,
     CrossCollisionRate,
     MinADE,
     MinFDE,
@@ -48,6 +50,7 @@ def _metrics(dataset: str) -> dict[str, Metric]:
             "minJointFDE": MinJointFDE(max_guesses=6),
             "minJointMR": MinJointMR(max_guesses=6),
             "CCR": CrossCollisionRate(max_guesses=6),
+            "consistent_minJointMR": ConsistentMinJointMR(max_guesses=6),
         }
     return {
         "minADE": MinADE(max_guesses=6),
@@ -100,13 +103,12 @@ class Evaluator(nn.Module):
         h = current + 1
         start = agent.position[rows, current]  # [A, 2]
         yaw = trajectory_yaw(pred, start_position=start[:, None], start_heading=agent.heading[rows, current][:, None])
-        extra = {
-            "minJointMR": dict(
-                target_heading=agent.heading[rows, h : h + pred.size(2)],
-                target_velocity=agent.velocity[rows, h : h + pred.size(2)],
-            ),
-            "CCR": dict(yaw=yaw, length=agent.length[rows], width=agent.width[rows]),
-        }
+        ground_truth = dict(
+            target_heading=agent.heading[rows, h : h + pred.size(2)],
+            target_velocity=agent.velocity[rows, h : h + pred.size(2)],
+        )
+        shape = dict(yaw=yaw, length=agent.length[rows], width=agent.width[rows])
+        extra = {"minJointMR": ground_truth, "CCR": shape, "consistent_minJointMR": {**ground_truth, **shape}}
         for name, metric in self.metrics.items(keep_base=True):
             metric.update(pred, target, prob, valid, batch=batch, exclude_mask=agent.av_mask[rows], **extra.get(name, {}))
         return int(rows.numel())

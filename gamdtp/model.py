@@ -148,6 +148,12 @@ class GAMDTPModule(ForecastingModule):
     inference, keep the proposal of a mode whose predicted quality score is below this value
     (``None``: always the refinement). ``warmup_epochs`` / ``max_epochs`` shape the schedule,
     which is stepped per epoch.
+
+    ``score_target_max`` clips the quality-score target of eq. 9. Read literally (Algorithm 1), the
+    target is ``|d_p - d_r| / epsilon`` for every agent whose refinement error is the running
+    maximum (always the first agent of a step), i.e. up to ``1e6`` times the error change: such
+    entries then dominate the score loss and its logged value. The default clip at 1 keeps the
+    paper's ratio where it is a ratio and bounds the rest; ``None`` restores the literal target.
     """
 
     def __init__(
@@ -172,6 +178,7 @@ class GAMDTPModule(ForecastingModule):
         mamba_kwargs: dict[str, Any] | None = None,
         joint: bool | None = None,
         score_weight: float = 0.01,
+        score_target_max: float | None = 1.0,
         huber_beta: float = 1.0,
         keep_proposal_below: float | None = None,
         lr: float = 3e-4,
@@ -207,6 +214,7 @@ class GAMDTPModule(ForecastingModule):
             joint=dataset in JOINT_DATASETS if joint is None else joint,
             score_weight=score_weight,
             beta=huber_beta,
+            score_target_max=score_target_max,
         )
 
     def forward(self, data: HeteroData):  # noqa: ANN201 - GAMDTPOutput
