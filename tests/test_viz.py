@@ -191,6 +191,9 @@ def test_predictions_record_draws_the_same_modes_as_the_forecast_tuple():
         from_tuple = [np.asarray(line.get_xydata()) for line in _mode_lines(plot_scenario(data, own))]
         from_record = [np.asarray(line.get_xydata()) for line in _mode_lines(plot_scenario(data, predictions))]
         assert len(from_tuple) == len(from_record) == 3 * len(_predicted_rows(data))
+        single = Batch.from_data_list([data])
+        from_batch = [np.asarray(line.get_xydata()) for line in _mode_lines(plot_scenario(single, predictions))]
+        assert [xy.round(4).tobytes() for xy in from_batch] == [xy.round(4).tobytes() for xy in from_record]
         assert sorted(xy.round(4).tobytes() for xy in from_tuple) == sorted(xy.round(4).tobytes() for xy in from_record)
 
 

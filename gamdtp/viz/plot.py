@@ -550,8 +550,8 @@ def plot_scenario(
     """Draw one scene (map, agents, ground truth) and optionally its predictions.
 
     Args:
-        data: one :class:`~datamodules.graph.ScenarioData` (not a batch of several; see
-            :func:`plot_scenarios`). The ground-truth future is drawn where ``visible_mask`` says so.
+        data: one :class:`~datamodules.graph.ScenarioData`, or a batch holding one (for several,
+            see :func:`plot_scenarios`). The ground-truth future is drawn where ``visible_mask`` says so.
         prediction: a :class:`~gamdtp.prediction.Predictions` (world frame; the rows of this
             scenario are matched by ``scenario_id`` / ``case_id`` and track id), or the
             ``(trajectories [N, K, F, 2] origin frame, probabilities [N, K])`` tuple of
@@ -572,8 +572,10 @@ def plot_scenario(
         The axes. Predicted mode lines carry ``gid="mode"``.
     """
     plt = _matplotlib()
-    if int(getattr(data, "num_graphs", 1) or 1) > 1:
-        raise ValueError("plot_scenario draws one scenario: use plot_scenarios(batch) for a batch")
+    if isinstance(data, Batch):  # e.g. from a DataLoader with batch_size=1
+        if data.num_graphs != 1:
+            raise ValueError("plot_scenario draws one scenario: use plot_scenarios(batch) for a batch")
+        data = data.get_example(0)
     store = data["agent"]
     agent = default_agent(data) if agent is None else int(agent)
     if not 0 <= agent < store.num_nodes:
