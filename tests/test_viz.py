@@ -277,6 +277,26 @@ TINY_GAMDTP = {"hidden_dim": 16, "num_heads": 2, "num_modes": 3, "num_rep": 1, "
 TINY_GAMDTP |= {"prediction_window": 5, "mamba_kwargs": {"d_state": 8, "head_dim": 8, "chunk_size": 8}}
 
 
+def test_cli_reports_a_skipped_scenario_and_draws_the_rest(tmp_path: Path, capsys, monkeypatch):
+    from datamodules.errors import ScenarioSkipped
+    from datamodules.sources import AV2Source
+
+    root = tmp_path / "av2"
+    ids = [write_av2_scenario(root / "val", seed=seed, split="val").name for seed in (4, 5)]
+    read = AV2Source.read
+
+    def read_or_skip(self, key):
+        if key == ids[0]:
+            raise ScenarioSkipped(self.path(key), "nothing to predict")
+        return read(self, key)
+
+    monkeypatch.setattr(AV2Source, "read", read_or_skip)
+    code, paths, err = _run(capsys, "av2", root, "val", "--output", str(tmp_path / "plots"), "--dpi", "40")
+    assert code == 0, err
+    assert [Path(p).name for p in paths] == [f"av2_val_{ids[1]}.png"]
+    assert f"skipped {ids[0]}" in err and "nothing to predict" in err
+
+
 def test_cli_gamdtp_checkpoint(tmp_path: Path, capsys):
     """A GAMDTPModule checkpoint (Lightning layout, loaded with weights_only=True) draws its K modes."""
     import lightning

@@ -127,6 +127,7 @@ def _selected_keys(all_keys: Sequence[str], wanted: Sequence[str] | None, count:
 
 def iter_scenes(args: argparse.Namespace, source: Any) -> Iterator[tuple[str, HeteroData]]:
     """``(key, graph with targets)`` for the selected scenarios, from the raw files or the cache."""
+    from datamodules.errors import ScenarioSkipped
     from datamodules.graph import build_graph
     from datamodules.transforms import TargetBuilder
 
@@ -140,7 +141,10 @@ def iter_scenes(args: argparse.Namespace, source: Any) -> Iterator[tuple[str, He
             yield key, dataset[index[key]]
         return
     for key in _selected_keys(source.keys(), args.scenario, args.num_scenarios, str(source.split_dir)):
-        yield key, targets(build_graph(source.read(key)))
+        try:
+            yield key, targets(build_graph(source.read(key)))
+        except ScenarioSkipped as skipped:  # e.g. an INTERACTION case with no agent to predict
+            print(f"gamdtp plot: skipped {key}: {skipped}", file=sys.stderr)
 
 
 def _file_name(dataset: str, split: str, key: str) -> str:
@@ -175,11 +179,8 @@ def draw(args: argparse.Namespace) -> list[Path]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
-    require("matplotlib", "gamdtp plot")
-    import matplotlib
-
-    matplotlib.use("Agg")
     try:
+        require("matplotlib", "gamdtp plot").use("Agg")  # files only: no window
         written = draw(args)
     except (FileNotFoundError, KeyError, TypeError, ValueError, MissingExtraError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
