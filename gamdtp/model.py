@@ -176,6 +176,7 @@ class GAMDTPModule(ForecastingModule):
         lane_hops: int = 4,
         max_num_neighbors: int | None = None,
         mamba_kwargs: dict[str, Any] | None = None,
+        gam_residual: str = "paper",
         joint: bool | None = None,
         score_weight: float = 0.01,
         score_target_max: float | None = 1.0,
@@ -208,6 +209,7 @@ class GAMDTPModule(ForecastingModule):
                 lane_hops=lane_hops,
                 max_num_neighbors=max_num_neighbors,
                 mamba_kwargs=dict(mamba_kwargs or {}),
+                gam_residual=gam_residual,
             )
         )
         self.loss = GAMDTPLoss(

@@ -64,6 +64,8 @@ class GAMDTPConfig:
         lane_hops: predecessor/successor hops of the lane-lane graph.
         max_num_neighbors: optional cap of neighbours per query in the radius searches.
         mamba_kwargs: forwarded to every Mamba2 layer (``d_state``, ``head_dim``, ``expand``, ...).
+        gam_residual: ``"paper"`` (eq. 8 literally, which carries ``P`` twice) or ``"single"``
+            (one residual ``P``); see :class:`gamdtp.layers.GAMLayer`.
     """
 
     num_historical_steps: int = 20
@@ -83,6 +85,7 @@ class GAMDTPConfig:
     lane_hops: int = 4
     max_num_neighbors: int | None = None
     mamba_kwargs: dict[str, Any] = field(default_factory=dict)
+    gam_residual: str = "paper"
 
     def __post_init__(self) -> None:
         if self.fusion not in FUSIONS:
@@ -184,6 +187,7 @@ class GAMDTP(nn.Module):
             "agent_radius": c.agent_radius,
             "max_num_neighbors": c.max_num_neighbors,
             "mamba_kwargs": c.mamba_kwargs,
+            "gam_residual": c.gam_residual,
         }
         self.proposal = PredictionStage(**stage)
         self.refinement = PredictionStage(**stage)

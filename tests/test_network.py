@@ -351,3 +351,12 @@ def test_random_scenes_give_finite_outputs_and_gradients() -> None:
     assert torch.isfinite(out.refinement).all() and torch.isfinite(out.score).all()
     assert math.isfinite(loss.total.item()) and loss.num_pairs > 0
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_gam_residual_reaches_every_fused_layer() -> None:
+    from gamdtp.layers import GAMLayer
+
+    for residual in ("paper", "single"):
+        net = GAMDTP(hidden_dim=16, num_heads=2, num_rep=1, gam_residual=residual, mamba_kwargs={"d_state": 8, "head_dim": 8})
+        fused = [m for m in net.modules() if isinstance(m, GAMLayer) and m.fusion != "attention"]
+        assert fused and all(m.residual == residual for m in fused)

@@ -55,6 +55,7 @@ class GAMBackbone(nn.Module):
         dropout: float,
         num_mamba_layers: int,
         mamba_kwargs: dict[str, Any] | None = None,
+        residual: str = "paper",
     ) -> None:
         super().__init__()
 
@@ -67,6 +68,7 @@ class GAMBackbone(nn.Module):
                     dropout=dropout,
                     fusion=fusion,
                     mamba_kwargs=mamba_kwargs,
+                    residual=residual,
                 )
                 for _ in range(num_rep)
             )

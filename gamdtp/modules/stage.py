@@ -104,6 +104,7 @@ class PredictionStage(nn.Module):
         agent_radius: float,
         max_num_neighbors: int | None = None,
         mamba_kwargs: dict[str, Any] | None = None,
+        gam_residual: str = "paper",
     ) -> None:
         super().__init__()
         self.num_future_steps = num_future_steps
@@ -116,6 +117,7 @@ class PredictionStage(nn.Module):
             "dropout": dropout,
             "fusion": fusion,
             "mamba_kwargs": mamba_kwargs,
+            "residual": gam_residual,
         }
         self.history_gam = GAMLayer(hidden_dim, bipartite=True, **gam)
         self.lane_gam = GAMLayer(hidden_dim, bipartite=True, **gam)
@@ -124,7 +126,9 @@ class PredictionStage(nn.Module):
         self.agent_edge_encoder = RelativeEdgeEncoder(hidden_dim)
         self.historical_edge_encoder = RelativeEdgeEncoder(hidden_dim, extra_dim=1)
         self.mode_edge_encoder = RelativeEdgeEncoder(hidden_dim)
-        self.backbone = GAMBackbone(hidden_dim, num_heads, num_rep, fusion, dropout, num_mamba_layers, mamba_kwargs)
+        self.backbone = GAMBackbone(
+            hidden_dim, num_heads, num_rep, fusion, dropout, num_mamba_layers, mamba_kwargs, gam_residual
+        )
         self.trajectory_head = TwoLayerMLP(hidden_dim, hidden_dim, num_future_steps * 2)
 
     def forward(self, queries: Tensor, poses: QueryPoses, context: StageContext) -> tuple[Tensor, Tensor]:
