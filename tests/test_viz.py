@@ -28,6 +28,7 @@ from gamdtp.baselines import ConstantVelocity
 from gamdtp.model import GAMDTPModule
 from gamdtp.viz import mode_alphas, plot_scenario, plot_scenarios
 from gamdtp.viz.cli import build_parser, load_model, main
+from gamdtp.viz.plot import _lane_surfaces
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -107,6 +108,40 @@ def test_lane_polylines_are_rebuilt_from_the_pieces(seed: int):
         1 for i, (a, b) in enumerate(itertools.pairwise(offsets)) if b - a >= 2 and raw.polyline_side[i] == center
     )
     assert sum(len(c.get_segments()) for c in dashed) == num_centerlines
+
+
+def test_lane_surface_runs_along_the_left_boundary_and_back_along_the_right():
+    left_side, center_side, right_side = (POLYLINE_SIDES.index(s) for s in ("left", "center", "right"))
+    left = np.array([[0.0, 1.0], [5.0, 1.0], [10.0, 1.0]])
+    right_reversed = np.array([[10.0, -1.0], [0.0, -1.0]])
+    center = np.array([[0.0, 0.0], [10.0, 0.0]])
+    lines = [left, right_reversed, center, left + 5, left + 9]
+    (surface,) = _lane_surfaces(lines, [left_side, right_side, center_side, left_side, left_side], [0, 0, 0, 1, 1])
+    np.testing.assert_allclose(surface, [[0, 1], [5, 1], [10, 1], [10, -1], [0, -1]])
+
+
+def test_one_surface_per_lane_with_one_left_and_one_right_boundary(tmp_path: Path):
+    """On a generated Argoverse 2 scene (every lane has both boundaries) and on random scenes."""
+    write_av2_scenario(tmp_path / "val", seed=6, split="val", num_lanes_across=3)
+    source = make_source("av2", tmp_path, "val")
+    left_side, right_side = POLYLINE_SIDES.index("left"), POLYLINE_SIDES.index("right")
+    generated = source.read(source.keys()[0])
+    counts = []
+    for raw in [generated, random_raw(1), random_raw(4)]:
+        drawable = np.diff(raw.polyline_offsets) >= 2  # [P]
+        expected = sum(
+            1
+            for lane in range(len(raw.lane_ids))
+            if all(
+                np.count_nonzero(drawable & (raw.polyline_lane == lane) & (raw.polyline_side == side)) == 1
+                for side in (left_side, right_side)
+            )
+        )
+        ax = plot_scenario(_scene(raw), legend=False)
+        surfaces = [c for c in ax.collections if c.get_zorder() == 0.5]
+        assert sum(len(c.get_paths()) for c in surfaces) == expected
+        counts.append(expected)
+    assert counts[0] == len(generated.lane_ids) > 0
 
 
 @pytest.mark.parametrize("frame", ["world", "agent"])

@@ -3,7 +3,8 @@
 :func:`plot_scenario` draws, on one matplotlib ``Axes``:
 
 * the map: every lane polyline rebuilt from its ``lane_piece`` segments (boundaries as thin grey
-  lines, centerlines dashed; lanes hidden by lane occlusion fainter);
+  lines, centerlines dashed; lanes hidden by lane occlusion fainter), and the surface of every lane
+  with a left and a right boundary shaded light grey;
 * every agent's observed history (thin lines through its visible steps, a marker at the current
   step: an oriented box where length, width and heading are known, a heading arrow where only the
   heading is, a dot otherwise);
@@ -52,6 +53,7 @@ MODE_COLOR = "#9467bd"
 from the history colours, so a one-mode prediction never reads as history)."""
 LANE_COLOR = "#9a9a9a"
 CENTERLINE_COLOR = "#c4c4c4"
+SURFACE_COLOR = "#efefef"
 MIN_HALF_WIDTH = 25.0
 """Metres: the default window is at least 50 m wide and high."""
 MAX_ASPECT = 2.0
@@ -59,7 +61,7 @@ MAX_ASPECT = 2.0
 MIN_ALPHA = 0.2
 """Opacity of a mode with probability 0; the most likely mode of each agent is opaque."""
 
-_CENTER = POLYLINE_SIDES.index("center")
+_LEFT, _CENTER, _RIGHT = (POLYLINE_SIDES.index(side) for side in ("left", "center", "right"))
 _PURPOSE = "gamdtp.viz (plotting scenes)"
 
 
@@ -230,6 +232,25 @@ def _lane_polylines(data: HeteroData, view: _View) -> tuple[list[np.ndarray], li
     return lines, side[starts].tolist(), lane[starts].tolist()
 
 
+def _lane_surfaces(lines: list[np.ndarray], sides: list[int], lanes: list[int]) -> list[np.ndarray]:
+    """The area of every lane with exactly one left and one right boundary: the polygon along
+    the left boundary and back along the right one (turned to run the same way first)."""
+    boundaries: dict[int, dict[int, list[np.ndarray]]] = {}
+    for line, side, lane in zip(lines, sides, lanes):
+        if side != _CENTER and lane >= 0:
+            boundaries.setdefault(lane, {}).setdefault(side, []).append(line)
+    surfaces = []
+    for by_side in boundaries.values():
+        lefts, rights = by_side.get(_LEFT, []), by_side.get(_RIGHT, [])
+        if len(lefts) != 1 or len(rights) != 1:
+            continue
+        left, right = lefts[0], rights[0]
+        if np.linalg.norm(left[0] - right[0]) > np.linalg.norm(left[0] - right[-1]):
+            right = right[::-1]
+        surfaces.append(np.concatenate([left, right[::-1]]))
+    return surfaces
+
+
 def _draw_map(ax: Axes, data: HeteroData, view: _View, show_lane_ids: bool) -> None:
     collections = require("matplotlib.collections", _PURPOSE)
     lines, sides, lanes = _lane_polylines(data, view)
@@ -240,6 +261,12 @@ def _draw_map(ax: Axes, data: HeteroData, view: _View, show_lane_ids: bool) -> N
     groups: dict[tuple[bool, bool], list[np.ndarray]] = {}
     for line, side, lane in zip(lines, sides, lanes):
         groups.setdefault((side == _CENTER, bool(visible[lane]) if lane >= 0 else True), []).append(line)
+    surfaces = _lane_surfaces(lines, sides, lanes)
+    if surfaces:
+        ax.add_collection(
+            collections.PolyCollection(surfaces, facecolors=SURFACE_COLOR, edgecolors="none", zorder=0.5),
+            autolim=False,
+        )
     centerlines_only = all(side == _CENTER for side in sides)  # e.g. the Argoverse 1 derived map
     for (is_center, is_visible), group in groups.items():
         ax.add_collection(
