@@ -135,7 +135,7 @@ _PRELOAD = (
 
 
 def _init_worker(source: ScenarioSource, directory: Path, fingerprint: str) -> None:
-    torch.set_num_threads(1)
+    torch.set_num_threads(1)  # the workers share the cores; one thread each
     _worker_state.update(source=source, directory=directory, fingerprint=fingerprint)
 
 
@@ -166,7 +166,7 @@ def _convert(keys: Sequence[str]) -> list[_Result]:
             results.append(_Result(key, "ok", size=size))
     except Exception:  # a bug, not bad data: report it with the worker's traceback
         done = {result.key for result in results}
-        failed = next(key for key in keys if key not in done)
+        failed = next((key for key in keys if key not in done), keys[-1])
         results.append(_Result(failed, "failed", message=traceback.format_exc()))
     return results
 
@@ -183,8 +183,10 @@ def _tasks(source: ScenarioSource, keys: Iterable[str]) -> list[list[str]]:
 def _run(
     source: ScenarioSource, directory: Path, fingerprint: str, tasks: list[list[str]], num_workers: int, mp_context: str
 ) -> Iterator[list[_Result]]:
+    if not tasks:
+        return
     if num_workers <= 0:
-        _init_worker(source, directory, fingerprint)
+        _worker_state.update(source=source, directory=directory, fingerprint=fingerprint)
         try:
             for task in tasks:
                 yield _convert(task)
@@ -209,8 +211,8 @@ def _run(
                     pending.add(pool.submit(_convert, task))
     except BrokenProcessPool as error:
         raise RuntimeError(
-            f"a preprocessing worker died (killed, out of memory, or failed to start): {error}; "
-            "the scenarios written so far are complete, run again to resume"
+            f"a preprocessing worker died (killed, out of memory, or failed to start: see its error above): "
+            f"{error}; the scenarios written so far are complete, run again to resume"
         ) from error
     finally:
         for future in pending:
@@ -350,6 +352,11 @@ def build_cache(
     """
     if on_error not in ("raise", "skip"):
         raise ValueError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise RuntimeError(
+            "build_cache was called while a preprocessing worker imported the main script: put the script's "
+            "code under `if __name__ == '__main__':` (Python's rule for multiprocessing)"
+        )
     start = time.perf_counter()
     header = _header(source)
     directory = split_cache_dir(cache_dir, source)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import fcntl
+import multiprocessing
 import os
 import pickle
 import signal
@@ -185,6 +186,27 @@ def test_crafted_pickle_is_refused_naming_the_file(tmp_path: Path) -> None:
     dataset[0]  # the others still load
 
 
+def test_in_process_conversion_keeps_the_thread_count(tmp_path: Path) -> None:
+    threads = torch.get_num_threads()
+    build_cache(FakeSource(tmp_path, count=2), tmp_path / "cache", quiet=True)
+    assert torch.get_num_threads() == threads
+
+
+def test_resume_with_nothing_left_to_convert(tmp_path: Path) -> None:
+    source = FakeSource(tmp_path, count=3)
+    build_cache(source, tmp_path / "cache", quiet=True)
+    (split_cache_dir(tmp_path / "cache", source) / cache.MANIFEST_NAME).unlink()  # killed just before the end
+    report = build_cache(source, tmp_path / "cache", num_workers=2, quiet=True)
+    assert (report.reused, report.written) == (3, 0)
+    assert len(ScenarioDataset(None, source, None, cache_dir=tmp_path / "cache", build=False)) == 3
+
+
+def test_a_worker_importing_an_unguarded_script_is_told_why(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(multiprocessing.current_process(), "_inheriting", True, raising=False)
+    with pytest.raises(RuntimeError, match="if __name__ == '__main__'"):
+        build_cache(FakeSource(tmp_path, count=1), tmp_path / "cache", quiet=True)
+
+
 def test_parallel_equals_serial(tmp_path: Path) -> None:
     serial = ScenarioDataset(None, FakeSource(tmp_path, count=8), None, cache_dir=tmp_path / "a", quiet=True)
     parallel = ScenarioDataset(
@@ -256,7 +278,9 @@ def test_length_comes_from_the_manifest(tmp_path: Path, monkeypatch: pytest.Monk
 
 
 def test_missing_split_folder_says_what_to_fix(tmp_path: Path) -> None:
-    with pytest.raises(FileNotFoundError, match=r"av2 split 'train'.*does not exist.*check the dataset root and the split name"):
+    with pytest.raises(
+        FileNotFoundError, match=r"av2 split 'train'.*does not exist.*check the dataset root and the split name"
+    ):
         ScenarioDataset(tmp_path, "av2", "train", quiet=True)
     with pytest.raises(ValueError, match="unknown dataset 'waymo'"):
         ScenarioDataset(tmp_path, "waymo", "train")
