@@ -214,6 +214,30 @@ def test_agent_frame_of_an_agent_unseen_at_the_current_step_uses_its_last_observ
     assert last < h - 1
 
 
+@pytest.mark.parametrize("seed", [0, 2, 5])
+def test_default_window_holds_the_scored_agents_and_an_explicit_agent_zooms_in(seed: int):
+    data = _scene(random_raw(seed))
+    agent = data["agent"]
+    world = (agent.position.double() + data.origin.view(1, 1, 2)).numpy()  # [N, T, 2]
+    visible = agent.visible_mask.numpy()
+    trajectories, probabilities = _random_modes(data, 2, seed)
+    predicted_world = (trajectories.double() + data.origin.view(1, 1, 1, 2)).numpy()  # [N, K, F, 2]
+
+    def inside(ax, points: np.ndarray) -> bool:
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        return bool(((points[:, 0] >= x0) & (points[:, 0] <= x1) & (points[:, 1] >= y0) & (points[:, 1] <= y1)).all())
+
+    whole = plot_scenario(data, (trajectories, probabilities))
+    emphasised = (agent.focal_mask | agent.scored_mask).numpy()
+    assert inside(whole, world[emphasised][visible[emphasised]])
+    assert inside(whole, predicted_world[_predicted_rows(data)].reshape(-1, 2))
+    row = int(_predicted_rows(data)[-1])
+    zoomed = plot_scenario(data, (trajectories, probabilities), agent=row)
+    assert inside(zoomed, world[row][visible[row]]) and inside(zoomed, predicted_world[row].reshape(-1, 2))
+    width = np.diff(zoomed.get_xlim())[0]
+    assert 50.0 <= width <= np.diff(whole.get_xlim())[0] + 1e-9
+
+
 def test_predictions_record_draws_the_same_modes_as_the_forecast_tuple():
     scenes = [_scene(random_raw(seed)) for seed in (0, 3)]
     batch = Batch.from_data_list(scenes)

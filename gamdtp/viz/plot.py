@@ -473,21 +473,23 @@ def _draw_modes(ax: Axes, data: HeteroData, view: _View, modes: _Modes, annotate
 
 
 def _limits(
-    data: HeteroData, view: _View, agent: int, radius: float | None, modes: _Modes | None
+    data: HeteroData, view: _View, agent: int, radius: float | None, modes: _Modes | None, agent_only: bool
 ) -> tuple[tuple[float, float], tuple[float, float]]:
-    """A square window of ``radius`` around ``agent``, else a window fitted to the emphasised agents'
-    motion (and predictions), at most ``MAX_ASPECT`` times wider than high."""
+    """A square window of ``radius`` around ``agent``; else a window fitted to the observed motion
+    (history and future) and predictions of ``agent`` (``agent_only``) or of all the emphasised
+    agents, at least ``2 * MIN_HALF_WIDTH`` wide and high, at most ``MAX_ASPECT`` times wider than high."""
     store = data["agent"]
     position = view.points(store.position.double().cpu().numpy())  # [N, T, 2]
     if radius is not None:
         center = view.points(_anchor(data, agent)[0])  # [2]
         return (center[0] - radius, center[0] + radius), (center[1] - radius, center[1] + radius)
-    rows = np.flatnonzero(_emphasised(data))
+    rows = np.array([agent]) if agent_only else np.flatnonzero(_emphasised(data))
     if len(rows) == 0:
         rows = np.array([agent])
     points = [position[rows][store.visible_mask[rows].cpu().numpy()]]  # [P, 2]
-    if modes is not None and len(modes.agents):
-        points.append(view.points(modes.trajectories).reshape(-1, 2))
+    if modes is not None:
+        predicted = np.isin(modes.agents, rows)  # [A]
+        points.append(view.points(modes.trajectories[predicted]).reshape(-1, 2))
     cloud = np.concatenate(points)
     cloud = cloud[np.isfinite(cloud).all(-1)]
     if len(cloud) == 0:
@@ -589,8 +591,9 @@ def plot_scenario(
             current heading along +x).
         agent: the agent row whose frame, zoom and mode probabilities are used (default
             :func:`default_agent`: the focal agent, else the first scored one).
-        radius: half-width in metres of the window around ``agent`` (default: fitted to the focal
-            and scored agents' history, future and predictions, at least 25 m).
+        radius: half-width in metres of the window around ``agent``. Default: a window fitted to
+            the history, future and predictions of ``agent`` when it is given, else of all the
+            focal and scored agents (at least 50 m wide and high).
         show_lane_ids: write each lane's id at its middle point.
         title: the axes title (default: dataset, split and scenario id).
         legend: draw the legend.
@@ -604,6 +607,7 @@ def plot_scenario(
             raise ValueError("plot_scenario draws one scenario: use plot_scenarios(batch) for a batch")
         data = data.get_example(0)
     store = data["agent"]
+    explicit_agent = agent is not None
     agent = default_agent(data) if agent is None else int(agent)
     if not 0 <= agent < store.num_nodes:
         raise ValueError(
@@ -611,7 +615,7 @@ def plot_scenario(
         )
     view = _make_view(data, frame, agent)
     modes = _modes(data, prediction)
-    xlim, ylim = _limits(data, view, agent, radius, modes)
+    xlim, ylim = _limits(data, view, agent, radius, modes, agent_only=explicit_agent)
     own_figure = ax is None
     if ax is None:
         aspect = (ylim[1] - ylim[0]) / (xlim[1] - xlim[0])
