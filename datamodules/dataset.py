@@ -23,7 +23,6 @@ import itertools
 import logging
 import multiprocessing
 import os
-import shutil
 import sys
 import time
 import traceback
@@ -40,13 +39,13 @@ import torch
 from torch_geometric.data import Dataset
 
 from datamodules import cache
+from datamodules.errors import ScenarioReadError, ScenarioSkipped
+from datamodules.sources import ScenarioSource, check_key, make_source
 
 try:
     import fcntl
 except ImportError:  # not POSIX: no lock (one preprocessing run at a time is then the user's job)
     fcntl = None  # type: ignore[assignment]
-from datamodules.errors import ScenarioReadError, ScenarioSkipped
-from datamodules.sources import ScenarioSource, check_key, make_source
 
 log = logging.getLogger(__name__)
 
@@ -94,8 +93,9 @@ class PreprocessReport:
         lines = [
             f"{self.dataset} {self.split}: {self.total} scenarios, {self.written} written, "
             f"{self.reused} already cached, {len(self.skipped)} skipped -> {self.cache_dir}",
-            f"  {self.seconds:.1f} s, {self.scenarios_per_second:.2f} scenarios/s with {self.num_workers} "
-            f"worker(s), {self.bytes_written / max(self.written, 1) / 1024:.1f} KiB per written scenario",
+            f"  {self.seconds:.1f} s, {self.scenarios_per_second:.2f} scenarios/s "
+            + (f"with {self.num_workers} worker(s)" if self.num_workers > 0 else "in one process")
+            + f", {self.bytes_written / max(self.written, 1) / 1024:.1f} KiB per written scenario",
         ]
         if self.rebuilt_reason:
             lines.append(f"  rebuilt: {self.rebuilt_reason}")
@@ -277,10 +277,10 @@ def _prepare_folder(directory: Path, header: dict[str, Any], force: bool) -> str
             reason = _difference(old, header)
     if reason is not None:
         log.warning("cache %s is out of date (%s): rebuilding it", directory, reason)
-        shutil.rmtree(directory)
-        directory.mkdir(parents=True)
-    for entry in os.scandir(directory):
-        if cache.is_temporary(entry.name):  # left by an interrupted run
+    ours = (cache.HEADER_NAME, cache.MANIFEST_NAME)
+    for entry in os.scandir(directory):  # only the cache's own files: nothing else is ever deleted
+        outdated = reason is not None and (entry.name.endswith(cache.SUFFIX) or entry.name in ours)
+        if outdated or cache.is_temporary(entry.name):  # temporary files are left by interrupted runs
             os.unlink(entry.path)
     cache.write_json(directory / cache.HEADER_NAME, header)
     return reason
@@ -289,13 +289,18 @@ def _prepare_folder(directory: Path, header: dict[str, Any], force: bool) -> str
 def _difference(old: dict[str, Any], new: dict[str, Any]) -> str:
     """Words for what changed between two cache headers."""
     changes = []
+
+    def short(value: object) -> str:
+        text = repr(value)
+        return text if len(text) <= 60 else text[:57] + "..."
+
     for name in ("cache_version", "graph_layout", "dataset", "split"):
         if old.get(name) != new.get(name):
-            changes.append(f"{name} {old.get(name)!r} -> {new.get(name)!r}")
+            changes.append(f"{name} {short(old.get(name))} -> {short(new.get(name))}")
     old_options, new_options = old.get("options") or {}, new["options"]
     for name in sorted(set(old_options) | set(new_options)):
         if old_options.get(name) != new_options.get(name):
-            changes.append(f"option {name} {old_options.get(name)!r} -> {new_options.get(name)!r}")
+            changes.append(f"option {name} {short(old_options.get(name))} -> {short(new_options.get(name))}")
     return ", ".join(changes) or "fingerprint differs"
 
 

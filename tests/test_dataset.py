@@ -133,8 +133,10 @@ def test_options_change_invalidates_with_a_reason(tmp_path: Path) -> None:
     changed = FakeSource(tmp_path, count=3, variant=1, log_dir=tmp_path)
     with pytest.raises(CacheNotReadyError, match="option variant 0 -> 1"):
         ScenarioDataset(None, changed, None, cache_dir=tmp_path / "cache", build=False)
+    own_file = split_cache_dir(tmp_path / "cache", changed) / "notes.txt"
+    own_file.write_text("a user's file")
     report = build_cache(changed, tmp_path / "cache", quiet=True)
-    assert report.rebuilt_reason == "option variant 0 -> 1"
+    assert report.rebuilt_reason == "option variant 0 -> 1" and own_file.is_file()
     assert (report.reused, report.written) == (0, 3) and len(reads(tmp_path)) == 3
     assert build_cache(changed, tmp_path / "cache", quiet=True).reused == 3
 
