@@ -678,7 +678,7 @@ def simulate_scene(network: RoadNetwork, rng: np.random.Generator) -> Scene | No
     eligible = [i for i, t in enumerate(true_tracks) if i > 0 and t.object_type == "vehicle" and t.visible.all()]
     if not eligible:
         return None
-    weights = np.array([(0.5 + _focal_weight(true_tracks[i])) ** 2 for i in eligible])
+    weights = np.array([1.0 + _focal_weight(true_tracks[i]) for i in eligible])
     focal = int(rng.choice(eligible, p=weights / weights.sum()))
     others = [i for i in eligible if i != focal]
     scored = set(rng.choice(others, size=min(len(others), int(rng.integers(1, 5))), replace=False).tolist()) if others else set()
