@@ -1,0 +1,76 @@
+"""Scenario sources on small files in each raw format: keys, groups, options and map invalidation."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from synthetic_argoverse1 import demo_lanes, regular_timestamps, sequence_rows, write_derived_map, write_sequence_csv
+from synthetic_av2 import write_av2_scenario
+from synthetic_interaction import SyntheticTrack, write_case_csv, write_lanelet2_osm
+
+from datamodules.dataset import CacheNotReadyError, ScenarioDataset, build_cache
+from datamodules.errors import ScenarioReadError
+from datamodules.sources import SOURCES, check_key, make_source
+
+
+def test_av2_keys_are_the_scenario_folders(tmp_path: Path) -> None:
+    folders = [write_av2_scenario(tmp_path / "val", split="val", seed=seed, num_other_agents=1) for seed in (4, 2)]
+    (tmp_path / "val" / ".hidden").mkdir()
+    source = make_source("av2", tmp_path, "val")
+    assert source.keys() == sorted(folder.name for folder in folders)
+    raw = source.read(source.keys()[0])
+    assert raw.scenario_id == source.keys()[0] and raw.split == "val"
+    assert (raw.num_historical_steps, raw.num_future_steps) == (50, 60)
+
+
+def test_argoverse1_keys_sort_numerically_and_map_changes_invalidate(tmp_path: Path) -> None:
+    for name in ("10", "2", "1"):
+        write_sequence_csv(tmp_path / "train" / "data" / f"{name}.csv", sequence_rows(50), regular_timestamps(50))
+    map_path = write_derived_map(tmp_path / "map_derived", "PIT", demo_lanes())
+    source = make_source("argoverse1", tmp_path, "train")
+    assert source.keys() == ["1", "2", "10"] and source.path("2") == tmp_path / "train" / "data" / "2.csv"
+    dataset = ScenarioDataset(None, source, None, cache_dir=tmp_path / "cache", quiet=True)
+    assert [dataset[i].scenario_id for i in range(3)] == ["1", "2", "10"]
+    assert dataset[0]["agent"].position.shape[1] == 50
+
+    write_derived_map(tmp_path / "map_derived", "PIT", demo_lanes()[:-1])  # the map changed
+    assert map_path.is_file()
+    with pytest.raises(CacheNotReadyError, match="option map_files"):
+        ScenarioDataset(
+            None, make_source("argoverse1", tmp_path, "train"), None, cache_dir=tmp_path / "cache", build=False
+        )
+
+
+def test_interaction_case_files_one_group_per_file(tmp_path: Path) -> None:
+    write_lanelet2_osm(tmp_path / "maps" / "LOC.osm")
+    car = SyntheticTrack("1", "car", 1, 40, (1.0, 1.7), (5.0, 0.0))
+    write_case_csv(tmp_path / "val" / "LOC_val.csv", {3: [car], 1: [car]})
+    write_case_csv(tmp_path / "val" / "LOC2_val.csv", {7: [car]})
+    (tmp_path / "maps" / "LOC2.osm").write_bytes((tmp_path / "maps" / "LOC.osm").read_bytes())
+    source = make_source("interaction", tmp_path, "val")
+    assert source.keys() == ["LOC2_val-7", "LOC_val-1", "LOC_val-3"]
+    assert source.group("LOC_val-1") == source.group("LOC_val-3") != source.group("LOC2_val-7")
+    scenarios = dict(source.read_many(["LOC_val-3", "LOC_val-1"]))
+    assert [scenarios[key].case_id for key in ("LOC_val-1", "LOC_val-3")] == [1, 3]
+    assert source.read("LOC2_val-7").city == "LOC2"
+    with pytest.raises(ValueError, match="recordings only"):
+        make_source("interaction", tmp_path, "val", windows="train").keys()
+
+
+def test_interaction_missing_map_is_a_named_error_for_each_case(tmp_path: Path) -> None:
+    car = SyntheticTrack("1", "car", 1, 40, (1.0, 1.7), (5.0, 0.0))
+    write_case_csv(tmp_path / "train" / "NOMAP_train.csv", {1: [car], 2: [car]})
+    source = make_source("interaction", tmp_path, "train")
+    results = dict(source.read_many(source.keys()))
+    assert all(isinstance(error, ScenarioReadError) and "NOMAP.osm" in str(error) for error in results.values())
+    report = build_cache(source, tmp_path / "cache", on_error="skip", quiet=True)
+    assert len(report.skipped) == 2 and "NOMAP.osm" in report.skipped[0].path
+
+
+def test_every_dataset_has_a_source_and_keys_must_be_file_names() -> None:
+    assert sorted(SOURCES) == ["argoverse1", "av2", "interaction"]
+    assert check_key("DR_USA_f10") == "DR_USA_f10"
+    for bad in ("../x", "a/b", ".hidden", ""):
+        with pytest.raises(ValueError, match="not a safe file name"):
+            check_key(bad)
