@@ -328,6 +328,16 @@ def test_every_sample_scenario_converts(sample_data: Path, tmp_path: Path, datas
 
 
 @pytest.mark.sample_data
+def test_sample_parallel_equals_serial(sample_data: Path, tmp_path: Path) -> None:
+    root = sample_data / "argoverse1"
+    serial = ScenarioDataset(root, "argoverse1", "train", cache_dir=tmp_path / "a", quiet=True)
+    parallel = ScenarioDataset(root, "argoverse1", "train", cache_dir=tmp_path / "b", num_workers=2, quiet=True)
+    assert parallel.keys == serial.keys and len(serial) == len(_expected_keys(sample_data, "argoverse1", "train"))
+    for index in range(len(serial)):
+        _assert_equal_dicts(graph_to_dict(parallel[index]), graph_to_dict(serial[index]), serial.keys[index])
+
+
+@pytest.mark.sample_data
 def test_sample_recording_windows(sample_data: Path, tmp_path: Path) -> None:
     """Windows of the raw recording: their number follows from its frame range and the stride."""
     folder = sample_data / "interaction" / "recorded_trackfiles"
