@@ -129,7 +129,10 @@ class GAMLayer(nn.Module):
     Shapes:
         - **input:** ``x`` ``[N_dst, D]``; ``edge_index`` ``[2, E]`` (row 0 source, row 1 destination
           index); ``sequences`` ``[S, L]`` int64 or ``None``; ``edge_attr`` ``[E, edge_dim]``;
-          ``x_src`` ``[N_src, src_dim]``; ``mamba_state`` ``(conv [S, C, d_conv], ssm [S, H, P, N])``.
+          ``x_src`` ``[N_src, src_dim]``; ``mamba_state`` ``(conv [S, C, d_conv], ssm [S, H, P, N])``;
+          ``group_size`` / ``grouped_source``: edges shared by groups of destination (and source)
+          nodes, see :class:`~gamdtp.layers.GraphAttention` (``edge_index`` and ``edge_attr`` at
+          group level).
         - **output:** ``[N_dst, D]``, and the Mamba2 caches of the ``S`` rows when
           ``return_mamba_state``.
     """
@@ -200,6 +203,8 @@ class GAMLayer(nn.Module):
         x_src: Tensor | None = None,
         mamba_state: Mamba2State | None = None,
         return_mamba_state: bool = False,
+        group_size: int = 1,
+        grouped_source: bool = False,
     ) -> Tensor | tuple[Tensor, Mamba2State]:
         """Fuse graph attention and Mamba2 for the destination nodes ``x``; see the class docstring."""
         if self.bipartite and x_src is None:
@@ -214,7 +219,7 @@ class GAMLayer(nn.Module):
             norm_src = self.norm_src if self.bipartite else self.norm
             source = h if x_src is None else norm_src(x_src)  # [N_src, D_src]
             edges = None if edge_attr is None else self.norm_edge(edge_attr)  # [E, edge_dim] LN(E)
-            p_attention = x + self.attention((source, h), edge_index, edges)  # [N, D] eq. 6
+            p_attention = x + self.attention((source, h), edge_index, edges, group_size, grouped_source)  # [N, D] eq. 6
         if self.mamba is not None:
             mixed, state = self._mamba_along(h, sequences, mamba_state, return_mamba_state)  # [N, D]
             p_mamba = x + mixed  # eq. 5

@@ -27,6 +27,14 @@ class GraphAttention(MessagePassing):
         \mathrm{out}_i = W_o \, \big\Vert_{h=1}^{H} \sum_{j \in \mathcal{N}(i)}
             \operatorname{dropout}(\alpha_{ij}^h) \, v_{ij}^h
 
+    Edges shared by groups of destinations (``group_size = G > 1``): the destinations come in
+    consecutive groups of ``G`` nodes (node ``g * G + m`` is member ``m`` of group ``g``, e.g. the
+    ``K`` mode queries of one agent-step pair) and ``edge_index`` row 1 indexes *groups*: an edge
+    ``j -> g`` with features :math:`e` stands for the ``G`` edges ``j -> g * G + m`` with the same
+    :math:`e`, and, with ``grouped_source``, sources in groups too (``j * G + m -> g * G + m``, same
+    member ``m``). The result is exactly that of the ``G``-times larger edge set, but edge features
+    are normalised and projected once per group edge instead of once per member.
+
     Edge features enter keys and values as in HPNet's attention layer. The softmax runs over the
     incoming edges of each destination only (``torch_geometric.utils.softmax``); no self-loops are
     added, so a destination attends to itself only if ``edge_index`` holds the edge ``i -> i``. A
@@ -52,6 +60,8 @@ class GraphAttention(MessagePassing):
         - **input:** node features ``x`` ``[N, D]`` or a bipartite pair ``(x_src [N_src, D_src],
           x_dst [N_dst, D])``; ``edge_index`` ``[2, E]`` int64 with row 0 the source index and row 1
           the destination index (PyG's ``source_to_target`` flow); ``edge_attr`` ``[E, edge_dim]``.
+          With ``group_size = G``: ``N_dst`` divisible by ``G``, ``edge_index`` row 1 in
+          ``[0, N_dst / G)`` (and row 0 in ``[0, N_src / G)`` with ``grouped_source``).
         - **output:** ``[N_dst, D]`` (``[N, D]`` when ``x`` is a single tensor).
     """
 
@@ -98,6 +108,8 @@ class GraphAttention(MessagePassing):
         x: Tensor | tuple[Tensor, Tensor],
         edge_index: Tensor,
         edge_attr: Tensor | None = None,
+        group_size: int = 1,
+        grouped_source: bool = False,
     ) -> Tensor:
         """Attend from every destination over its incoming edges; see the class docstring."""
         x_src, x_dst = (x, x) if isinstance(x, Tensor) else x
@@ -108,13 +120,17 @@ class GraphAttention(MessagePassing):
             )
         if edge_index.dim() != 2 or edge_index.size(0) != 2:
             raise ValueError(f"edge_index must have shape [2, E], got {list(edge_index.shape)}")
-        shape = (-1, self.num_heads, self.head_dim)
-        q = self.to_q(x_dst).view(shape)  # [N_dst, H, C]
-        k = self.to_k(x_src).view(shape)  # [N_src, H, C]
-        v = self.to_v(x_src).view(shape)  # [N_src, H, C]
+        groups = [("x_dst", x_dst)] + ([("x_src", x_src)] if grouped_source else [])
+        for name, nodes in groups:
+            if group_size < 1 or nodes.size(0) % group_size:
+                raise ValueError(f"{name} has {nodes.size(0)} nodes, not a multiple of group_size={group_size}")
+        src_group = group_size if grouped_source else 1
+        q = self.to_q(x_dst).view(-1, group_size, self.num_heads, self.head_dim)  # [N_dst / G, G, H, C]
+        k = self.to_k(x_src).view(-1, src_group, self.num_heads, self.head_dim)  # [N_src / G', G', H, C]
+        v = self.to_v(x_src).view(-1, src_group, self.num_heads, self.head_dim)  # [N_src / G', G', H, C]
         out = self.propagate(
-            edge_index, q=q, k=k, v=v, edge_attr=edge_attr, size=(x_src.size(0), x_dst.size(0))
-        )  # [N_dst, H, C]
+            edge_index, q=q, k=k, v=v, edge_attr=edge_attr, size=(k.size(0), q.size(0))
+        )  # [N_dst / G, G, H, C]
         return self.to_out(out.reshape(-1, self.hidden_dim))  # [N_dst, D]
 
     def message(
@@ -128,13 +144,13 @@ class GraphAttention(MessagePassing):
         size_i: int | None,
     ) -> Tensor:
         if edge_attr is not None:
-            shape = (-1, self.num_heads, self.head_dim)
-            k_j = k_j + self.to_k_edge(edge_attr).view(shape)  # [E, H, C]
-            v_j = v_j + self.to_v_edge(edge_attr).view(shape)  # [E, H, C]
-        score = (q_i * k_j).sum(dim=-1) / math.sqrt(self.head_dim)  # [E, H]
-        alpha = softmax(score, index, ptr, size_i)  # [E, H]
-        alpha = F.dropout(alpha, p=self.dropout, training=self.training)  # [E, H]
-        return v_j * alpha.unsqueeze(-1)  # [E, H, C]
+            shape = (-1, 1, self.num_heads, self.head_dim)
+            k_j = k_j + self.to_k_edge(edge_attr).view(shape)  # [E, G', H, C], shared by the G members
+            v_j = v_j + self.to_v_edge(edge_attr).view(shape)  # [E, G', H, C]
+        score = (q_i * k_j).sum(dim=-1) / math.sqrt(self.head_dim)  # [E, G, H]
+        alpha = softmax(score, index, ptr, size_i)  # [E, G, H]
+        alpha = F.dropout(alpha, p=self.dropout, training=self.training)  # [E, G, H]
+        return v_j * alpha.unsqueeze(-1)  # [E, G, H, C]
 
     def __repr__(self) -> str:
         return (

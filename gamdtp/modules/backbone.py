@@ -29,11 +29,29 @@ from gamdtp.modules.mamba_block import MambaBlock
 
 @dataclass
 class Relation:
-    """One edge family of the backbone: edges ``[2, E]``, their embeddings ``[E, D]``, a Mamba order."""
+    """One edge family of the backbone: edges ``[2, E]``, their embeddings ``[E, D]``, a Mamba order.
+
+    With ``group_size = K > 1`` the edges are shared by the ``K`` mode queries of each pair (row 1
+    indexes pairs, and row 0 too when ``grouped_source``); see :class:`~gamdtp.layers.GraphAttention`.
+    """
 
     edge_index: Tensor
     edge_attr: Tensor
     sequences: Tensor
+    group_size: int = 1
+    grouped_source: bool = False
+
+    def attend(self, layer: GAMLayer, x: Tensor, **kwargs: Any) -> Tensor:
+        """``layer(x)`` over this relation (``kwargs``: further :class:`GAMLayer` arguments)."""
+        return layer(
+            x,
+            self.edge_index,
+            sequences=self.sequences,
+            edge_attr=self.edge_attr,
+            group_size=self.group_size,
+            grouped_source=self.grouped_source,
+            **kwargs,
+        )
 
 
 @dataclass
@@ -82,5 +100,5 @@ class GAMBackbone(nn.Module):
         """``x [Q, D]`` query embeddings -> ``[Q, D]``."""
         for agent, historical, mode in zip(self.agent_layers, self.historical_layers, self.mode_layers):
             for layer, rel in ((agent, graphs.agent), (historical, graphs.historical), (mode, graphs.mode)):
-                x = layer(x, rel.edge_index, sequences=rel.sequences, edge_attr=rel.edge_attr)  # [Q, D]
+                x = rel.attend(layer, x)  # [Q, D]
         return self.mamba_block(x, graphs.historical.sequences)  # [Q, D]

@@ -145,19 +145,17 @@ class PredictionStage(nn.Module):
             ctx.state_position[src], ctx.state_heading[src], poses.position[dst], poses.heading[dst]
         )
         delta_t = (ctx.state_time[src] - rows.from_pairs(ctx.state_time)[dst]).unsqueeze(-1)  # [E, 1]
-        history, history_attr = rows.lift(history, self.history_edge_encoder(geometry, delta_t), source_is_row=False)
+        history = rows.relation(
+            history, self.history_edge_encoder(geometry, delta_t), ctx.temporal_sequences, source_is_row=False
+        )
         lanes = grouped_radius(
             ctx.lane_position, ctx.lane_scene, poses.position, rows.scene, self.lane_radius, self.max_num_neighbors
         )  # [2, E]
         src, dst = lanes
         geometry = relative_pose(ctx.lane_position[src], ctx.lane_heading[src], poses.position[dst], poses.heading[dst])
-        lanes, lane_attr = rows.lift(lanes, self.lane_edge_encoder(geometry), source_is_row=False)
-        x_history = self.history_gam(
-            queries, history, sequences=ctx.temporal_sequences, edge_attr=history_attr, x_src=ctx.state_embedding
-        )  # [Q, D]
-        x_lane = self.lane_gam(
-            queries, lanes, sequences=ctx.temporal_sequences, edge_attr=lane_attr, x_src=ctx.lane_embedding
-        )  # [Q, D]
+        lanes = rows.relation(lanes, self.lane_edge_encoder(geometry), ctx.temporal_sequences, source_is_row=False)
+        x_history = history.attend(self.history_gam, queries, x_src=ctx.state_embedding)  # [Q, D]
+        x_lane = lanes.attend(self.lane_gam, queries, x_src=ctx.lane_embedding)  # [Q, D]
         return x_history + x_lane
 
     def _backbone_graphs(self, poses: QueryPoses, ctx: StageContext) -> BackboneGraphs:
@@ -168,7 +166,7 @@ class PredictionStage(nn.Module):
             src, dst = edge_index
             geometry = relative_pose(poses.position[src], poses.heading[src], poses.position[dst], poses.heading[dst])
             extra = (time[src] - time[dst]).unsqueeze(-1) if timed else None  # [E, 1]
-            return Relation(*rows.lift(edge_index, encoder(geometry, extra)), sequences)
+            return rows.relation(edge_index, encoder(geometry, extra), sequences)
 
         agent = grouped_radius_graph(poses.position, rows.group, self.agent_radius, self.max_num_neighbors)  # [2, E]
         historical = rows.from_pair_edges(ctx.historical_edges)  # [2, E]
@@ -184,8 +182,8 @@ class PredictionStage(nn.Module):
 
 
 class _Rows:
-    """Per-row (pair or query, see :class:`QueryPoses`) scene, group and time, and the lift of
-    row-level edges to query-level edges."""
+    """Per-row (pair or query, see :class:`QueryPoses`) scene, group and time, and the query-level
+    :class:`Relation` of row-level edges."""
 
     def __init__(self, poses: QueryPoses, layout: QueryLayout) -> None:
         self.shared = poses.shared_over_modes
@@ -210,8 +208,10 @@ class _Rows:
         """Pair-level edges ``[2, E]`` at row level (expanded over the modes when rows are queries)."""
         return edge_index if self.shared else expand_over_modes(edge_index, self.k, source_is_row)
 
-    def lift(self, edge_index: Tensor, edge_attr: Tensor, source_is_row: bool = True) -> tuple[Tensor, Tensor]:
-        """Row-level edges and attributes -> query-level (repeated over the modes when shared)."""
+    def relation(self, edge_index: Tensor, edge_attr: Tensor, sequences: Tensor, source_is_row: bool = True) -> Relation:
+        """Row-level edges and attributes as a relation between queries: when rows are pairs, the
+        edges are shared by the ``K`` mode queries of each pair (``group_size = K``), which gives
+        the same attention as repeating them over the modes at a ``K``-th of the edge work."""
         if not self.shared:
-            return edge_index, edge_attr
-        return expand_over_modes(edge_index, self.k, source_is_row), edge_attr.repeat_interleave(self.k, dim=0)
+            return Relation(edge_index, edge_attr, sequences)
+        return Relation(edge_index, edge_attr, sequences, group_size=self.k, grouped_source=source_is_row)

@@ -1,0 +1,148 @@
+"""GAMDTP against the attention-only configuration (``fusion="attention"``, the HPNet backbone).
+
+Both networks are built from the same seed and run on the same batches in this one process, round
+robin, so the ratios are meaningful on a loaded machine even where absolute times are not. For each
+configuration and batch: a **training step** (forward, GAMDTP loss, backward, AdamW step) and an
+**inference** forward (``eval``, ``torch.no_grad``); the time is the minimum over the repeats and
+the peak memory the resident high-water mark above the resident size before the call
+(:func:`benchmarks.common.peak_memory_mib`). ``--profile`` prints the top operators of one GAMDTP
+training step (``torch.autograd.profiler``) and the modules that call ``aten::mul``.
+
+Scenes: the real samples of ``--dataset`` when ``GAMDTP_SAMPLE_DATA`` is set, generated Argoverse 2
+scenes otherwise.
+
+Usage::
+
+    GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset av1
+    python benchmarks/bench_model.py --quick            # generated scenes, small model, 2 repeats
+    python benchmarks/bench_model.py --quick --profile
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import batches, min_time_ms, peak_memory_mib, scenarios  # noqa: E402
+from gamdtp.losses import GAMDTPLoss  # noqa: E402
+from gamdtp.network import GAMDTP, GAMDTPConfig  # noqa: E402
+
+FULL = {"hidden_dim": 128, "num_heads": 8, "num_modes": 6, "num_rep": 2}
+QUICK = {
+    "hidden_dim": 32,
+    "num_heads": 4,
+    "num_modes": 6,
+    "num_rep": 1,
+    "history_window": 10,
+    "prediction_window": 10,
+    "mamba_kwargs": {"d_state": 16, "head_dim": 16},
+}
+
+
+def build(fusion: str, config: dict[str, Any], h: int, f: int, seed: int) -> tuple[GAMDTP, torch.optim.Optimizer]:
+    torch.manual_seed(seed)
+    window = min(h, config.get("history_window", h))
+    net = GAMDTP(
+        GAMDTPConfig(
+            **{**config, "history_window": window, "prediction_window": min(h, config.get("prediction_window", h))},
+            num_historical_steps=h,
+            num_future_steps=f,
+            fusion=fusion,
+        )
+    )
+    return net, torch.optim.AdamW(net.parameters(), lr=1e-4)
+
+
+def train_step(net: GAMDTP, optimizer: torch.optim.Optimizer, loss_fn: GAMDTPLoss, batch) -> float:
+    net.train()
+    agent = batch["agent"]
+    out = net(batch)
+    loss = loss_fn(out, agent.target, agent.target_mask, agent.predict_mask, agent.batch).total
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return float(loss)
+
+
+def inference(net: GAMDTP, batch) -> None:
+    net.eval()
+    with torch.no_grad():
+        net(batch)
+
+
+def profile(net: GAMDTP, optimizer: torch.optim.Optimizer, loss_fn: GAMDTPLoss, batch, top: int) -> None:
+    from torch.autograd import profiler
+
+    train_step(net, optimizer, loss_fn, batch)
+    with profiler.profile(with_stack=True) as prof:
+        train_step(net, optimizer, loss_fn, batch)
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=top))
+    callers: dict[str, float] = defaultdict(float)
+    for event in prof.function_events:
+        if event.name in ("aten::mul", "aten::mul_"):
+            frames = [s for s in event.stack if "/gamdtp/" in s or "/torch_geometric/" in s]
+            callers[frames[0] if frames else "<outside gamdtp>"] += event.self_cpu_time_total / 1e3
+    print("aten::mul self time by innermost gamdtp / PyG caller (ms):")
+    for caller, ms in sorted(callers.items(), key=lambda item: -item[1])[:top]:
+        print(f"  {ms:9.1f}  {caller}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", default="av1", choices=["av1", "av2", "interaction"])
+    parser.add_argument("--scenes", type=int, default=4)
+    parser.add_argument("--batch-size", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--quick", action="store_true", help="small model, 2 scenes, 2 repeats")
+    parser.add_argument("--profile", action="store_true", help="print an operator profile of one GAMDTP step")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    config = QUICK if args.quick else FULL
+    count, repeats = (2, 2) if args.quick else (args.scenes, args.repeats)
+    raws, source = scenarios(args.dataset, count)
+    h, f = raws[0].num_historical_steps, raws[0].num_future_steps
+    data = batches(raws, args.batch_size)
+    num_scenes = len(raws)
+    print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, {args.threads} thread(s)")
+    print(f"scenes: {num_scenes} {source}, H={h}, F={f}, batch size {args.batch_size}; model {config}")
+    loss_fn = GAMDTPLoss(joint=raws[0].dataset == "interaction")
+    models = {fusion: build(fusion, config, h, f, seed=0) for fusion in ("gate", "attention")}
+    if args.profile:
+        profile(*models["gate"], loss_fn, data[0], top=25)
+        return 0
+    for fusion, (net, optimizer) in models.items():  # warm-up (allocator, lazy inits)
+        train_step(net, optimizer, loss_fn, data[0])
+        inference(net, data[0])
+    time_ms: dict[tuple[str, str], float] = defaultdict(float)
+    memory: dict[tuple[str, str], float] = defaultdict(float)
+    for batch in data:
+        for fusion, (net, optimizer) in models.items():
+            time_ms[fusion, "train"] += min_time_ms(lambda: train_step(net, optimizer, loss_fn, batch), repeats)
+            time_ms[fusion, "infer"] += min_time_ms(lambda: inference(net, batch), repeats)
+            memory[fusion, "train"] = max(memory[fusion, "train"], peak_memory_mib(lambda: train_step(net, optimizer, loss_fn, batch)))
+            memory[fusion, "infer"] = max(memory[fusion, "infer"], peak_memory_mib(lambda: inference(net, batch)))
+    params = {fusion: sum(p.numel() for p in net.parameters()) for fusion, (net, _) in models.items()}
+    print(f"parameters: gate {params['gate']:,}, attention {params['attention']:,}")
+    print(f"{'mode':<6} {'config':<10} {'scenes/s':>9} {'peak MiB':>9}")
+    for mode in ("train", "infer"):
+        for fusion in models:
+            print(f"{mode:<6} {fusion:<10} {1e3 * num_scenes / time_ms[fusion, mode]:9.2f} {memory[fusion, mode]:9.1f}")
+    for mode in ("train", "infer"):
+        t = time_ms["gate", mode] / time_ms["attention", mode]
+        m = memory["gate", mode] / max(memory["attention", mode], 1e-9)
+        verdict = "ok" if t <= 1.5 else "ABOVE the 1.5x target"
+        print(f"{mode}: GAMDTP / attention-only time {t:.2f}x ({verdict}), peak memory {m:.2f}x")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

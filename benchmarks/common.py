@@ -1,0 +1,116 @@
+"""Shared helpers of the model benchmarks: scenes, peak-memory measurement, min-of-rounds timing.
+
+Peak memory on CPU: the kernel's resident-set high-water mark. Before each measured call the mark is
+reset (``echo 5 > /proc/self/clear_refs``, Linux) and the resident size read (``VmRSS``); after the
+call the peak is ``VmHWM - VmRSS_before``, i.e. the most memory the call held at once above what was
+resident before (tensors, autograd buffers and allocator overhead; pages the allocator keeps cached
+from an earlier call are not counted again, so every case is warmed up first).
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import re
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from torch_geometric.data import Batch
+
+from datamodules.graph import build_graph
+from datamodules.scenario import RawScenario
+from datamodules.transforms import TargetBuilder
+
+_STATUS = Path("/proc/self/status")
+_CLEAR_REFS = Path("/proc/self/clear_refs")
+
+
+def _status_kib(key: str) -> int:
+    match = re.search(rf"^{key}:\s+(\d+)", _STATUS.read_text(), flags=re.MULTILINE)
+    if match is None:
+        raise RuntimeError(f"{_STATUS} has no {key} line")
+    return int(match.group(1))
+
+
+def peak_memory_available() -> bool:
+    try:
+        _CLEAR_REFS.write_text("5")
+        _status_kib("VmHWM")
+    except OSError:
+        return False
+    return True
+
+
+def peak_memory_mib(fn: Callable[[], object]) -> float:
+    """Peak resident memory (MiB) that ``fn()`` adds above the current resident size (NaN where the
+    kernel does not expose the high-water mark)."""
+    gc.collect()
+    if not peak_memory_available():
+        fn()
+        return float("nan")
+    before = _status_kib("VmRSS")
+    fn()
+    return (_status_kib("VmHWM") - before) / 1024.0
+
+
+def min_time_ms(fn: Callable[[], object], repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, 1e3 * (time.perf_counter() - start))
+    return best
+
+
+def sample_scenarios(root: Path, dataset: str, limit: int) -> list[RawScenario]:
+    """Up to ``limit`` real scenarios of ``dataset`` ("av1", "av2", "interaction") under ``root``."""
+    if dataset == "av1":
+        from datamodules.readers.argoverse1 import read_argoverse1_scenario
+
+        files = sorted((root / "argoverse1" / "train" / "data").glob("*.csv"))
+        files += sorted((root / "argoverse1" / "val" / "data").glob("*.csv"))
+        return [read_argoverse1_scenario(path, split="train") for path in files[:limit]]
+    if dataset == "av2":
+        from datamodules.readers.av2 import read_av2_scenario
+
+        folders = sorted((root / "av2" / "train").iterdir()) + sorted((root / "av2" / "val").iterdir())
+        return [read_av2_scenario(path, split="train") for path in folders[:limit]]
+    if dataset == "interaction":
+        from datamodules.readers.interaction import read_interaction_cases
+
+        scenes: list[RawScenario] = []
+        for path in sorted((root / "interaction" / "train").glob("*_train.csv")):
+            scenes += read_interaction_cases(path)
+            if len(scenes) >= limit:
+                break
+        return scenes[:limit]
+    raise ValueError(f"unknown dataset {dataset!r} (av1, av2, interaction)")
+
+
+def synthetic_scenarios(count: int, seed: int = 0) -> list[RawScenario]:
+    """``count`` generated Argoverse 2 scenes (written in the raw format and read back)."""
+    from datamodules.readers.av2 import read_av2_scenario
+    from datamodules.synthetic import write_synthetic_av2_scenario
+
+    with tempfile.TemporaryDirectory() as tmp:
+        return [read_av2_scenario(write_synthetic_av2_scenario(tmp, seed + i), split="train") for i in range(count)]
+
+
+def scenarios(dataset: str, count: int) -> tuple[list[RawScenario], str]:
+    """Real samples when ``GAMDTP_SAMPLE_DATA`` is set, generated AV2 scenes otherwise."""
+    root = os.environ.get("GAMDTP_SAMPLE_DATA")
+    if root:
+        return sample_scenarios(Path(root), dataset, count), f"real {dataset} samples from {root}"
+    return synthetic_scenarios(count), "generated Argoverse 2 scenes (datamodules.synthetic)"
+
+
+def batches(raws: list[RawScenario], batch_size: int) -> list[Batch]:
+    graphs = [TargetBuilder(2)(build_graph(raw)) for raw in raws]  # predictions need 2 visible steps (HPNet)
+    return [Batch.from_data_list(graphs[i : i + batch_size]) for i in range(0, len(graphs), batch_size)]
+
+
+def set_threads(threads: int) -> None:
+    torch.set_num_threads(threads)
