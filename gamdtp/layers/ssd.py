@@ -153,7 +153,7 @@ def ssd_scan(
     C = C.to(cdtype).transpose(1, 2)  # [b, G, L, N]
     state = None
     if initial_state is not None:
-        state = initial_state.to(cdtype).reshape(batch, groups, rep * head_dim, d_state)  # [b, G, R·P, N]
+        state = initial_state.to(cdtype).reshape(batch, groups, rep, head_dim, d_state)  # [b, G, R, P, N]
 
     cutoff = _log_decay_cutoff(cdtype)
     causal = torch.ones(chunk_size, chunk_size, dtype=torch.bool, device=x.device).tril()  # [Q, Q]
@@ -169,25 +169,22 @@ def ssd_scan(
         s = a_c.cumsum(-1)  # s_l = Σ_{k≤l} a_k, [b, G, R, q]
         # 1. diagonal block: Y = (exp(seg) ∘ C Bᵀ) X̃ with seg_ls = s_l − s_s (l ≥ s), −inf above the diagonal
         seg = s.unsqueeze(-1) - s.unsqueeze(-2)  # [b, G, R, q, q]
-        seg = seg.masked_fill(~causal[:q, :q] | (seg < cutoff), float("-inf"))
+        decay = seg.masked_fill_(~causal[:q, :q] | (seg < cutoff), float("-inf")).exp_()  # in place: autograd-safe
         scores = C_c @ B_c.transpose(-1, -2)  # C_l · B_s, [b, G, q, q]
-        y = (seg.exp() * scores.unsqueeze(2)) @ x_c  # [b, G, R, q, P]
+        y = (decay * scores.unsqueeze(2)) @ x_c  # [b, G, R, q, P]
         if state is not None:
-            # 2. state to output: y_l += exp(s_l) · h_{t0−1} C_l
-            y_off = (state @ C_c.transpose(-1, -2)).view(batch, groups, rep, head_dim, q)  # [b, G, R, P, q]
-            y = y + y_off.transpose(-1, -2) * _flushed_exp(s, cutoff).unsqueeze(-1)  # [b, G, R, q, P]
+            # 2. state to output: y_l += h_{t0−1} (exp(s_l) C_l)
+            C_w = C_c.unsqueeze(2) * _flushed_exp(s, cutoff).unsqueeze(-1)  # [b, G, R, q, N]
+            y = y + C_w @ state.transpose(-1, -2)  # [b, G, R, q, P]
         ys.append(y.permute(0, 3, 1, 2, 4))  # [b, q, G, R, P]
         if index < len(chunks) - 1 or return_final_state:
             # 3. chunk state: h_end = exp(s_last) h_{t0−1} + Σ_s exp(s_last − s_s) x̃_s B_sᵀ
-            decay_to_end = _flushed_exp(s[..., -1:] - s, cutoff)  # [b, G, R, q]
-            x_w = (x_c * decay_to_end.unsqueeze(-1)).transpose(-1, -2).reshape(batch, groups, rep * head_dim, q)
-            chunk_state = x_w @ B_c  # [b, G, R·P, N]
+            B_w = B_c.unsqueeze(2) * _flushed_exp(s[..., -1:] - s, cutoff).unsqueeze(-1)  # [b, G, R, q, N]
+            chunk_state = x_c.transpose(-1, -2) @ B_w  # Σ_s x̃_s (exp(s_last − s_s) B_s)ᵀ, [b, G, R, P, N]
             if state is None:
                 state = chunk_state
             else:
-                carry = _flushed_exp(s[..., -1], cutoff)[..., None, None]  # exp(s_last), [b, G, R, 1, 1]
-                state = (state.reshape(batch, groups, rep, head_dim, d_state) * carry).reshape_as(chunk_state)
-                state = state + chunk_state
+                state = state * _flushed_exp(s[..., -1], cutoff)[..., None, None] + chunk_state  # [b, G, R, P, N]
 
     if ys:
         y = torch.cat(ys, dim=1).view(batch, length, heads, head_dim)  # [b, L, H, P]
@@ -198,7 +195,7 @@ def ssd_scan(
     final_state = None
     if return_final_state:
         if state is None:
-            state = x_dt.new_zeros(batch, groups, rep * head_dim, d_state)
+            state = x_dt.new_zeros(batch, groups, rep, head_dim, d_state)
         final_state = state.reshape(batch, heads, head_dim, d_state).to(cdtype)  # [b, H, P, N] (bf16 under autocast)
     return y.to(x.dtype), final_state
 
