@@ -1,0 +1,52 @@
+# GAMDTP trained on CPU on the raw EP0 intersection recording (INTERACTION
+# recorded_trackfiles/DR_USA_Intersection_EP0), cut into 40-frame cases (10 observed + 30 future)
+# every `window_stride` frames and split in time: no training window shares a frame with a
+# validation window (see datamodules.readers.interaction.split_windows_in_time).
+#   gamdtp fit --config configs/interaction_ep0_cpu.yaml --data.root /path/to/interaction
+#   gamdtp predict --config configs/interaction_ep0_cpu.yaml --data.root ... --ckpt_path <ckpt>
+# (predict writes the INTERACTION submission for root/test_multi-agent/*_obs.csv)
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_epochs: 1000
+  max_time: "00:00:30:00"
+  log_every_n_steps: 10
+  default_root_dir: runs/interaction_ep0_cpu
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args: {monitor: val_minJointFDE, mode: min, save_top_k: 1, save_last: true}
+model:
+  class_path: gamdtp.model.GAMDTPModule
+  init_args:
+    hidden_dim: 64
+    num_heads: 4
+    num_rep: 1
+    dropout: 0.1
+    lane_radius: 30.0
+    agent_radius: 30.0
+    history_window: 10
+    prediction_window: 10
+    lr: 1.0e-3
+    warmup_epochs: 1
+    max_epochs: 30
+    mamba_kwargs: {d_state: 16, head_dim: 16}
+data:
+  root: data/interaction
+  dataset: interaction
+  train_split: recorded_trackfiles
+  val_split: recorded_trackfiles
+  test_split: null
+  predict_split: test_multi-agent
+  num_historical_steps: 10
+  num_future_steps: 30
+  train_batch_size: 4
+  val_batch_size: 8
+  num_workers: 0
+  num_visible_steps: 3
+  flip_p: 0.5
+  lane_occlusion_ratio: 0.0
+  source_options: {window_stride: 10}
+  split_options:
+    train: {windows: train}
+    val: {windows: val}
