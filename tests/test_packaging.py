@@ -40,3 +40,13 @@ def test_missing_extra_names_the_extra() -> None:
         assert "pip install 'gamdtp[gamdtp_no_such_module]'" in str(error)
     else:
         raise AssertionError("require() did not raise")
+
+
+def test_readme_python_examples_run() -> None:
+    blocks = re.findall(r"```python\n(.+?)\n```", (ROOT / "README.md").read_text(), flags=re.S)
+    assert blocks, "the README has no Python example"
+    for block in blocks:
+        namespace: dict[str, object] = {}
+        exec(compile(block, "README.md", "exec"), namespace)  # noqa: S102 - our own documentation
+    out = namespace["out"]
+    assert tuple(out.shape) == (100, 64)  # type: ignore[attr-defined]
