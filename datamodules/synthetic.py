@@ -128,7 +128,7 @@ class RoadNetwork:
 
     def entry_lanes(self) -> list[int]:
         """Lanes where traffic enters the map: the outermost inbound segments."""
-        return [i for i, lane in self.lanes.items() if lane.inbound and not lane.predecessors]
+        return sorted(i for i, lane in self.lanes.items() if lane.inbound and not lane.predecessors)
 
 
 def _arc_length(points: np.ndarray) -> np.ndarray:
@@ -192,68 +192,53 @@ def _marks(index: int, count: int) -> tuple[str, str]:
     return ("DOUBLE_SOLID_YELLOW" if index == 0 else "DASHED_WHITE", "SOLID_WHITE" if index == count - 1 else "DASHED_WHITE")
 
 
-def make_road_network(rng: np.random.Generator) -> RoadNetwork:
-    """A random signalised 4-way intersection with curved arms (see the module docstring)."""
-    lanes: dict[int, Lane] = {}
-    next_id = int(rng.integers(100_000_000, 400_000_000))
-    arm_heading = np.arange(4) * (np.pi / 2) + rng.uniform(-0.15, 0.15, size=4)
-    arm_lanes = rng.choice([1, 2], size=4, p=[0.35, 0.65])
-    ends: dict[tuple[int, str, int], tuple[int, float]] = {}  # (arm, "in"/"out", lane) -> (lane id, heading there)
-    references, crossings, areas = [], [], []
-    for arm in range(4):
-        sections = _arm_sections(rng, float(arm_heading[arm]))
-        count = int(arm_lanes[arm])
-        references.append(np.concatenate([points[:-1] for points, _ in sections] + [sections[-1][0][-1:]]))
-        ids = np.arange(next_id, next_id + 2 * count * len(sections)).reshape(len(sections), 2, count)
-        next_id += ids.size
-        for q, (points, headings) in enumerate(sections):
-            normal = _left_normal(headings)  # [P, 2]
+_Ends = dict[tuple[int, str, int], tuple[int, float]]
+"""(arm, "in" / "out", lane index) -> (lane id, driving heading) of the lanes at the intersection."""
+
+
+def _add_arm(lanes: dict[int, Lane], ends: _Ends, arm: int, sections: list, count: int, next_id: int) -> int:
+    """Add the lane segments of one arm (``count`` lanes per direction); returns the next free id.
+
+    Outbound lanes (away from the intersection) lie right of the reference line, inbound lanes
+    left of it, driving against it; lane 0 of each direction is next to the centre line.
+    """
+    ids = np.arange(next_id, next_id + 2 * count * len(sections)).reshape(len(sections), 2, count)
+    for q, (points, headings) in enumerate(sections):
+        normal = _left_normal(headings)  # [P, 2]
+        for d, (direction, sign) in enumerate((("out", 1), ("in", -1))):
+            chain = ids[:, d]  # [Q, count]
             for j in range(count):
+                offset = -sign * (j + 0.5) * LANE_WIDTH
+                centre, left, right = (points + (offset + shift) * normal for shift in (0.0, 0.5 * LANE_WIDTH, -0.5 * LANE_WIDTH))
+                if direction == "in":  # driving against the reference: reversed, left <-> right
+                    centre, left, right = centre[::-1], right[::-1], left[::-1]
                 left_mark, right_mark = _marks(j, count)
-                out_offset, in_offset = -(j + 0.5) * LANE_WIDTH, (j + 0.5) * LANE_WIDTH
-                at = lambda offset: points + offset * normal  # noqa: E731 - a local offset-curve helper
-                for direction, offset, sign in (("out", out_offset, 1), ("in", in_offset, -1)):
-                    lane_id = int(ids[q, 0 if direction == "out" else 1, j])
-                    polyline = [at(offset), at(offset + 0.5 * LANE_WIDTH), at(offset - 0.5 * LANE_WIDTH)]
-                    if direction == "in":  # driving against the reference: reversed, left <-> right
-                        polyline = [polyline[0][::-1], polyline[2][::-1], polyline[1][::-1]]
-                    chain = ids[:, 0 if direction == "out" else 1, j]
-                    lanes[lane_id] = Lane(
-                        id=lane_id,
-                        centerline=polyline[0],
-                        left=polyline[1],
-                        right=polyline[2],
-                        is_intersection=False,
-                        left_mark=left_mark,
-                        right_mark=right_mark,
-                        left_neighbor=int(ids[q, 0 if direction == "out" else 1, j - 1]) if j > 0 else None,
-                        right_neighbor=int(ids[q, 0 if direction == "out" else 1, j + 1]) if j < count - 1 else None,
-                        predecessors=[int(chain[q - sign])] if 0 <= q - sign < len(sections) else [],
-                        successors=[int(chain[q + sign])] if 0 <= q + sign < len(sections) else [],
-                        arm=arm,
-                        inbound=direction == "in",
-                        stop_line=direction == "in" and q == 0,
-                    )
-                    if q == 0:
-                        ends[(arm, direction, j)] = (lane_id, float(headings[0]) + (np.pi if direction == "in" else 0.0))
-        points, headings = sections[0]
-        half = count * LANE_WIDTH
-        normal = _left_normal(headings[:1])[0]
-        back = -np.array([np.cos(headings[0]), np.sin(headings[0])])
-        edge = np.stack([points[0] - half * normal, points[0] + half * normal]) + 1.0 * back
-        crossings.append((edge, edge + 3.0 * back))
-        reference = references[-1]
-        outer = _left_normal(_tangent(reference))
-        areas.append(np.concatenate([reference - half * outer, (reference + half * outer)[::-1]]))
-    corners = []
-    for arm in range(4):
-        points, headings = references[arm][:1], _tangent(references[arm][:3])[:1]
-        half = int(arm_lanes[arm]) * LANE_WIDTH
-        normal = _left_normal(headings)[0]
-        corners.extend([points[0] - half * normal, points[0] + half * normal])
-    areas.append(np.array(corners))
-    for a in range(4):
-        for b in range(4):
+                lane_id = int(chain[q, j])
+                lanes[lane_id] = Lane(
+                    id=lane_id,
+                    centerline=centre,
+                    left=left,
+                    right=right,
+                    is_intersection=False,
+                    left_mark=left_mark,
+                    right_mark=right_mark,
+                    left_neighbor=int(chain[q, j - 1]) if j > 0 else None,
+                    right_neighbor=int(chain[q, j + 1]) if j < count - 1 else None,
+                    predecessors=[int(chain[q - sign, j])] if 0 <= q - sign < len(sections) else [],
+                    successors=[int(chain[q + sign, j])] if 0 <= q + sign < len(sections) else [],
+                    arm=arm,
+                    inbound=direction == "in",
+                    stop_line=direction == "in" and q == 0,
+                )
+                if q == 0:
+                    ends[(arm, direction, j)] = (lane_id, float(headings[0]) + (np.pi if direction == "in" else 0.0))
+    return next_id + ids.size
+
+
+def _add_connectors(lanes: dict[int, Lane], ends: _Ends, arm_heading: np.ndarray, arm_lanes: np.ndarray, next_id: int) -> None:
+    """Intersection lanes from every inbound lane to the outbound lanes it may turn into."""
+    for a in range(len(arm_heading)):
+        for b in range(len(arm_heading)):
             if a == b:
                 continue
             change = np.arctan2(np.sin(arm_heading[b] - arm_heading[a] - np.pi), np.cos(arm_heading[b] - arm_heading[a] - np.pi))
@@ -266,10 +251,8 @@ def make_road_network(rng: np.random.Generator) -> RoadNetwork:
             for ja, jb, turn in pairs:
                 (source_id, h0), (target_id, h1) = ends[(a, "in", ja)], ends[(b, "out", jb)]
                 source, target = lanes[source_id], lanes[target_id]
-                lane_id = next_id
-                next_id += 1
-                lanes[lane_id] = Lane(
-                    id=lane_id,
+                lanes[next_id] = Lane(
+                    id=next_id,
                     centerline=_bezier(source.centerline[-1], h0, target.centerline[0], h1),
                     left=_bezier(source.left[-1], h0, target.left[0], h1),
                     right=_bezier(source.right[-1], h0, target.right[0], h1),
@@ -280,8 +263,39 @@ def make_road_network(rng: np.random.Generator) -> RoadNetwork:
                     successors=[target.id],
                     turn=turn,
                 )
-                source.successors.append(lane_id)
-                target.predecessors.append(lane_id)
+                source.successors.append(next_id)
+                target.predecessors.append(next_id)
+                next_id += 1
+
+
+def _road_edges(reference: np.ndarray, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """The right and left road edges ``[P, 2]`` of an arm with ``count`` lanes per direction."""
+    normal = _left_normal(_tangent(reference))  # [P, 2]
+    half = count * LANE_WIDTH
+    return reference - half * normal, reference + half * normal
+
+
+def make_road_network(rng: np.random.Generator) -> RoadNetwork:
+    """A random signalised 4-way intersection with curved arms (see the module docstring)."""
+    lanes: dict[int, Lane] = {}
+    ends: _Ends = {}
+    next_id = int(rng.integers(100_000_000, 400_000_000))
+    arm_heading = np.arange(4) * (np.pi / 2) + rng.uniform(-0.15, 0.15, size=4)
+    arm_lanes = rng.choice([1, 2], size=4, p=[0.35, 0.65])
+    references, crossings, areas, corners = [], [], [], []
+    for arm in range(4):
+        sections = _arm_sections(rng, float(arm_heading[arm]))
+        next_id = _add_arm(lanes, ends, arm, sections, int(arm_lanes[arm]), next_id)
+        reference = np.concatenate([points[:-1] for points, _ in sections] + [sections[-1][0][-1:]])
+        references.append(reference)
+        right, left = _road_edges(reference, int(arm_lanes[arm]))
+        areas.append(np.concatenate([right, left[::-1]]))
+        corners.extend([right[0], left[0]])
+        back = -np.array([np.cos(arm_heading[arm]), np.sin(arm_heading[arm])])  # towards the centre
+        edge = np.stack([right[0], left[0]]) + 1.0 * back  # a 3 m wide crosswalk 1 m inside the intersection
+        crossings.append((edge, edge + 3.0 * back))
+    areas.append(np.array(corners))
+    _add_connectors(lanes, ends, arm_heading, arm_lanes, next_id)
     return RoadNetwork(lanes, crossings, areas, arm_heading, arm_lanes, references)
 
 
