@@ -69,7 +69,7 @@ def train_step(net: GAMDTP, optimizer: torch.optim.Optimizer, loss_fn: GAMDTPLos
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()
-    return float(loss)
+    return float(loss.detach())
 
 
 def inference(net: GAMDTP, batch) -> None:

@@ -3,12 +3,16 @@
 Peak memory on CPU: the kernel's resident-set high-water mark. Before each measured call the mark is
 reset (``echo 5 > /proc/self/clear_refs``, Linux) and the resident size read (``VmRSS``); after the
 call the peak is ``VmHWM - VmRSS_before``, i.e. the most memory the call held at once above what was
-resident before (tensors, autograd buffers and allocator overhead; pages the allocator keeps cached
-from an earlier call are not counted again, so every case is warmed up first).
+resident before (tensors, autograd buffers and allocator overhead). So that freed memory really
+leaves the process between calls (and is counted again by the next call), glibc's dynamic mmap
+threshold is pinned at 64 KiB (``mallopt``: every larger block is its own mapping, unmapped when
+freed) and ``malloc_trim(0)`` runs before each measurement.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import gc
 import os
 import re
@@ -25,6 +29,21 @@ from datamodules.scenario import RawScenario
 from datamodules.transforms import TargetBuilder
 
 _STATUS = Path("/proc/self/status")
+_M_MMAP_THRESHOLD = -3
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name) if name else None
+        if libc is not None:
+            libc.mallopt(_M_MMAP_THRESHOLD, 64 * 1024)
+        return libc
+    except (OSError, AttributeError):
+        return None
+
+
+_LIBC = _libc()
 _CLEAR_REFS = Path("/proc/self/clear_refs")
 
 
@@ -48,6 +67,8 @@ def peak_memory_mib(fn: Callable[[], object]) -> float:
     """Peak resident memory (MiB) that ``fn()`` adds above the current resident size (NaN where the
     kernel does not expose the high-water mark)."""
     gc.collect()
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)
     if not peak_memory_available():
         fn()
         return float("nan")

@@ -38,6 +38,7 @@ from gamdtp.modules.embeddings import AgentEncoder, agent_motion_features, frame
 from gamdtp.modules.geometry import rotate, to_global, to_local, wrap_angle
 from gamdtp.modules.heads import ProbabilityHead, ProposalEmbedding, anchor_frame
 from gamdtp.modules.map_encoder import MapEncoder
+from gamdtp.modules.memory import StreamMemory
 from gamdtp.modules.quality import QualityScore
 from gamdtp.modules.stage import PredictionStage, QueryPoses, StageContext
 from gamdtp.prediction import Predictions
@@ -202,29 +203,52 @@ class GAMDTP(nn.Module):
     def forward(self, data: HeteroData) -> GAMDTPOutput:
         ctx = self.encode(data)
         layout = ctx.layout
-        frame_position = layout.expand(ctx.state_position)  # [Q, 2]
-        frame_heading = layout.expand(ctx.state_heading)  # [Q]
-        queries = self.mode_tokens.weight.repeat(layout.num_pairs, 1)  # [Q, D]
-        proposal_embedding, proposal = self.proposal(
-            queries, QueryPoses(ctx.state_position, ctx.state_heading, shared_over_modes=True), ctx
-        )  # [Q, D], [Q, F, 2]
-        refinement_embedding, refinement = self._refine(proposal.detach(), frame_position, frame_heading, ctx)
-        score = None
-        if self.quality_score is not None:
-            score = self.quality_score(proposal_embedding.detach(), ctx.temporal_sequences)  # [Q]
+        proposal, refinement, logits, score = self.decode(ctx)
         dense = partial(_to_dense, layout=layout)
         return GAMDTPOutput(
-            proposal=dense(to_global(proposal, frame_position, frame_heading)),
-            refinement=dense(to_global(refinement, frame_position, frame_heading)),
-            logits=dense(self.probability_head(refinement_embedding)),
+            proposal=dense(proposal),
+            refinement=dense(refinement),
+            logits=dense(logits),
             score=None if score is None else dense(score),
             valid_mask=layout.pair_index >= 0,
-            frame_position=_pairs_to_dense(ctx.state_position, layout),
-            frame_heading=_pairs_to_dense(ctx.state_heading, layout),
+            frame_position=_pairs_to_dense(ctx.pair_position, layout),
+            frame_heading=_pairs_to_dense(ctx.pair_heading, layout),
+        )
+
+    def decode(
+        self, ctx: StageContext, memory: StreamMemory | None = None
+    ) -> tuple[Tensor, Tensor, Tensor, Tensor | None]:
+        """Both stages and the heads on the queries of ``ctx``: proposal and refinement ``[Q, F, 2]``
+        in the origin frame, logits ``[Q]`` and the quality score ``[Q]`` (or None). ``memory``:
+        streaming inference of one frame (:mod:`gamdtp.streaming`)."""
+        layout = ctx.layout
+        frame_position = layout.expand(ctx.pair_position)  # [Q, 2]
+        frame_heading = layout.expand(ctx.pair_heading)  # [Q]
+        queries = self.mode_tokens.weight.repeat(layout.num_pairs, 1)  # [Q, D]
+        scoped = (lambda name: None) if memory is None else memory.scoped
+        proposal_embedding, proposal = self.proposal(
+            queries, QueryPoses(ctx.pair_position, ctx.pair_heading, shared_over_modes=True), ctx, scoped("proposal")
+        )  # [Q, D], [Q, F, 2]
+        refinement_embedding, refinement = self._refine(
+            proposal.detach(), frame_position, frame_heading, ctx, scoped("refinement")
+        )
+        score = None
+        if self.quality_score is not None:
+            score = self.quality_score(proposal_embedding.detach(), ctx.temporal_sequences, memory)  # [Q]
+        return (
+            to_global(proposal, frame_position, frame_heading),
+            to_global(refinement, frame_position, frame_heading),
+            self.probability_head(refinement_embedding),
+            score,
         )
 
     def _refine(
-        self, proposal: Tensor, frame_position: Tensor, frame_heading: Tensor, ctx: StageContext
+        self,
+        proposal: Tensor,
+        frame_position: Tensor,
+        frame_heading: Tensor,
+        ctx: StageContext,
+        memory: StreamMemory | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Refinement in the anchor frame; returns embeddings ``[Q, D]`` and trajectories ``[Q, F, 2]``
         in the query (agent) frame, = proposal + offset."""
@@ -235,7 +259,7 @@ class GAMDTP(nn.Module):
             wrap_angle(frame_heading + anchor_heading),
             shared_over_modes=False,
         )
-        embedding, offset = self.refinement(self.proposal_embedding(in_anchor), poses, ctx)  # [Q, D], [Q, F, 2]
+        embedding, offset = self.refinement(self.proposal_embedding(in_anchor), poses, ctx, memory)  # [Q, D], [Q, F, 2]
         return embedding, to_global(in_anchor + offset, anchor_position, anchor_heading)
 
     def encode(self, data: HeteroData) -> StageContext:
@@ -249,6 +273,32 @@ class GAMDTP(nn.Module):
         scene = _agent_batch(data)
         layout = QueryLayout.from_visibility(agent.visible_mask[:, :h], scene, c.num_modes, _num_scenes(data))
         n, t = layout.agent, layout.step
+        embedding, position, heading = self.encode_states(agent, n, t)  # [P, D], [P, 2], [P]
+        time = data.timestamps.view(layout.num_scenes, -1)[layout.scene, t]  # [P]
+        lane_embedding, lane_position, lane_heading, lane_scene = self.encode_map(data)
+        return StageContext(
+            layout=layout,
+            pair_position=position,
+            pair_heading=heading,
+            pair_time=time,
+            state_embedding=embedding,
+            state_position=position,
+            state_heading=heading,
+            state_time=time,
+            lane_embedding=lane_embedding,
+            lane_position=lane_position,
+            lane_heading=lane_heading,
+            lane_scene=lane_scene,
+            history_edges=temporal_pair_edges(layout, 0, c.history_window),
+            historical_edges=temporal_pair_edges(layout, 1, c.prediction_window),
+            temporal_sequences=temporal_sequences(layout),
+            agent_sequences=agent_sequences(layout, distance_rank(layout, position, agent.focal_mask[n])),
+            mode_sequences=mode_sequences(layout),
+        )
+
+    def encode_states(self, agent: Any, n: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Eq. 3 for the agent states ``(n [P], t [P])`` of an ``agent`` store (any object with its
+        ``[N, T]`` attributes): embeddings ``[P, D]``, positions ``[P, 2]`` and frame headings ``[P]``."""
         position, velocity = agent.position[n, t], agent.velocity[n, t]  # [P, 2], [P, 2]
         velocity_known = _mask(agent, "velocity_mask")[n, t]  # [P]
         heading = frame_heading(
@@ -256,27 +306,18 @@ class GAMDTP(nn.Module):
         )  # [P]
         motion = agent_motion_features(
             velocity, heading, velocity_known, agent.length[n], agent.width[n], agent.size_mask[n]
-        )  # [P, 6]
+        )  # [P, 7]
+        return self.agent_encoder(motion, agent.type[n]), position, heading
+
+    def encode_map(self, data: HeteroData) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Eq. 4 and the map encoder: embeddings ``[M', D]``, positions, headings and scenes of the
+        visible lanes."""
         lane = data["lane"]
-        device = agent.position.device
+        device = lane.position.device
         lane_keep = lane.get("visible_mask", torch.ones(lane.num_nodes, dtype=torch.bool, device=device))  # [M]
         lane_scene = lane.get("batch", torch.zeros(lane.num_nodes, dtype=torch.long, device=device))  # [M]
-        return StageContext(
-            layout=layout,
-            state_embedding=self.agent_encoder(motion, agent.type[n]),
-            state_position=position,
-            state_heading=heading,
-            state_time=data.timestamps.view(layout.num_scenes, -1)[layout.scene, t],
-            lane_embedding=self.map_encoder(data)[lane_keep],
-            lane_position=lane.position[lane_keep],
-            lane_heading=lane.heading[lane_keep],
-            lane_scene=lane_scene[lane_keep],
-            history_edges=temporal_pair_edges(layout, 0, c.history_window),
-            historical_edges=temporal_pair_edges(layout, 1, c.prediction_window),
-            temporal_sequences=temporal_sequences(layout),
-            agent_sequences=agent_sequences(layout, distance_rank(layout, position, agent.focal_mask[n])),
-            mode_sequences=mode_sequences(layout),
-        )
+        embedding = self.map_encoder(data)[lane_keep]  # [M', D]
+        return embedding, lane.position[lane_keep], lane.heading[lane_keep], lane_scene[lane_keep]
 
 
 def _num_scenes(data: HeteroData) -> int:

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 
 from gamdtp.layers.gam import GAMLayer
 from gamdtp.modules.mamba_block import MambaBlock
+from gamdtp.modules.memory import StreamMemory
 
 
 @dataclass
@@ -41,9 +42,15 @@ class Relation:
     group_size: int = 1
     grouped_source: bool = False
 
-    def attend(self, layer: GAMLayer, x: Tensor, **kwargs: Any) -> Tensor:
-        """``layer(x)`` over this relation (``kwargs``: further :class:`GAMLayer` arguments)."""
-        return layer(
+    def attend(
+        self, layer: GAMLayer, x: Tensor, memory: StreamMemory | None = None, key: str = "", **kwargs: Any
+    ) -> Tensor:
+        """``layer(x)`` over this relation (``kwargs``: further :class:`GAMLayer` arguments). With a
+        streaming ``memory``, the layer's Mamba branch continues from the cached states of ``key``."""
+        if memory is not None and layer.mamba is not None:
+            kwargs["mamba_state"] = memory.mamba_state(key, layer.mamba, x)
+            kwargs["return_mamba_state"] = True
+        out = layer(
             x,
             self.edge_index,
             sequences=self.sequences,
@@ -52,6 +59,10 @@ class Relation:
             grouped_source=self.grouped_source,
             **kwargs,
         )
+        if kwargs.get("return_mamba_state"):
+            out, state = out
+            memory.set_mamba_state(key, state)
+        return out
 
 
 @dataclass
@@ -96,9 +107,18 @@ class GAMBackbone(nn.Module):
         self.mode_layers = layers()
         self.mamba_block = MambaBlock(hidden_dim, num_mamba_layers, mamba_kwargs)
 
-    def forward(self, x: Tensor, graphs: BackboneGraphs) -> Tensor:
-        """``x [Q, D]`` query embeddings -> ``[Q, D]``."""
-        for agent, historical, mode in zip(self.agent_layers, self.historical_layers, self.mode_layers):
-            for layer, rel in ((agent, graphs.agent), (historical, graphs.historical), (mode, graphs.mode)):
-                x = rel.attend(layer, x)  # [Q, D]
-        return self.mamba_block(x, graphs.historical.sequences)  # [Q, D]
+    def forward(self, x: Tensor, graphs: BackboneGraphs, memory: StreamMemory | None = None) -> Tensor:
+        """``x [Q, D]`` query embeddings -> ``[Q, D]``.
+
+        Streaming (``memory``, one frame): the historical layers read the cached inputs of the
+        earlier frames as their sources (``graphs.historical`` indexes those followed by ``x``) and
+        every Mamba2 along time continues from its cached states.
+        """
+        layers = zip(self.agent_layers, self.historical_layers, self.mode_layers)
+        for i, (agent, historical, mode) in enumerate(layers):
+            x = graphs.agent.attend(agent, x)  # [Q, D]
+            key = f"historical.{i}"
+            x_src = None if memory is None else memory.with_history(key, x)  # [Q_earlier + Q, D]
+            x = graphs.historical.attend(historical, x, memory, key, x_src=x_src)  # [Q, D]
+            x = graphs.mode.attend(mode, x)  # [Q, D]
+        return self.mamba_block(x, graphs.historical.sequences, memory)  # [Q, D]

@@ -8,6 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from gamdtp.layers.mamba2 import Mamba2
+from gamdtp.modules.memory import StreamMemory, run_mamba_streaming
 
 
 def run_along_sequences(layer: nn.Module, x: Tensor, sequences: Tensor) -> Tensor:
@@ -38,7 +39,11 @@ class MambaBlock(nn.Module):
         self.norms = nn.ModuleList(nn.LayerNorm(hidden_dim) for _ in range(num_layers))
         self.layers = nn.ModuleList(Mamba2(hidden_dim, **(mamba_kwargs or {})) for _ in range(num_layers))
 
-    def forward(self, x: Tensor, sequences: Tensor) -> Tensor:
-        for norm, layer in zip(self.norms, self.layers):
-            x = x + run_along_sequences(layer, norm(x), sequences)  # [Q, D]
+    def forward(self, x: Tensor, sequences: Tensor, memory: StreamMemory | None = None) -> Tensor:
+        """With a streaming ``memory`` (one frame), each layer takes one step from its cached states."""
+        for i, (norm, layer) in enumerate(zip(self.norms, self.layers)):
+            if memory is None:
+                x = x + run_along_sequences(layer, norm(x), sequences)  # [Q, D]
+            else:
+                x = x + run_mamba_streaming(layer, norm(x), memory, f"mamba_block.{i}")  # [Q, D]
         return x

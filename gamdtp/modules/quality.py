@@ -44,6 +44,7 @@ from torch_geometric.utils import to_dense_batch
 from gamdtp.layers.mamba2 import Mamba2
 from gamdtp.modules.embeddings import TwoLayerMLP
 from gamdtp.modules.mamba_block import run_along_sequences
+from gamdtp.modules.memory import StreamMemory, run_mamba_streaming
 
 
 def running_max_over_agents(values: Tensor, valid: Tensor, batch: Tensor) -> Tensor:
@@ -84,6 +85,10 @@ class QualityScore(nn.Module):
         self.mamba = Mamba2(hidden_dim, **(mamba_kwargs or {}))
         self.mlp = TwoLayerMLP(hidden_dim, hidden_dim, 1)
 
-    def forward(self, x: Tensor, sequences: Tensor) -> Tensor:
-        x = x + run_along_sequences(self.mamba, self.norm(x), sequences)  # [Q, D]
+    def forward(self, x: Tensor, sequences: Tensor, memory: StreamMemory | None = None) -> Tensor:
+        """With a streaming ``memory`` (one frame), the Mamba2 layer steps from its cached states."""
+        if memory is None:
+            x = x + run_along_sequences(self.mamba, self.norm(x), sequences)  # [Q, D]
+        else:
+            x = x + run_mamba_streaming(self.mamba, self.norm(x), memory, "quality")  # [Q, D]
         return self.mlp(x).squeeze(-1)  # [Q]

@@ -39,6 +39,7 @@ from gamdtp.modules.edges import (
 )
 from gamdtp.modules.embeddings import RelativeEdgeEncoder, TwoLayerMLP
 from gamdtp.modules.geometry import relative_pose
+from gamdtp.modules.memory import StreamMemory
 
 
 @dataclass
@@ -49,16 +50,20 @@ class StageContext:
     """
 
     layout: QueryLayout
-    state_embedding: Tensor  # [P, D]
-    state_position: Tensor  # [P, 2]
-    state_heading: Tensor  # [P]
-    state_time: Tensor  # [P] seconds
+    pair_position: Tensor  # [P, 2] the agent's position at the pair's step
+    pair_heading: Tensor  # [P]
+    pair_time: Tensor  # [P] seconds
+    state_embedding: Tensor  # [S, D] agent states the history edges read (the pairs, S = P, in a full pass)
+    state_position: Tensor  # [S, 2]
+    state_heading: Tensor  # [S]
+    state_time: Tensor  # [S] seconds
     lane_embedding: Tensor  # [M', D] (visible lanes only)
     lane_position: Tensor  # [M', 2]
     lane_heading: Tensor  # [M']
     lane_scene: Tensor  # [M']
-    history_edges: Tensor  # [2, E] pair-level state (n, t') -> pair (n, t), 0 <= t - t' <= W_h
-    historical_edges: Tensor  # [2, E] pair-level (n, t') -> (n, t), 0 < t - t' <= W_p
+    history_edges: Tensor  # [2, E] state (n, t') -> pair (n, t), 0 <= t - t' <= W_h
+    historical_edges: Tensor  # [2, E] pair-level (n, t') -> (n, t), 0 < t - t' <= W_p (streaming: the
+    # source indexes the pairs of the cached earlier frames, oldest first, then the current pairs)
     temporal_sequences: Tensor  # [S, L] queries along time per (n, k)
     agent_sequences: Tensor  # [S, L] queries along agents per (scene, t, k)
     mode_sequences: Tensor  # [P, K]
@@ -131,20 +136,26 @@ class PredictionStage(nn.Module):
         )
         self.trajectory_head = TwoLayerMLP(hidden_dim, hidden_dim, num_future_steps * 2)
 
-    def forward(self, queries: Tensor, poses: QueryPoses, context: StageContext) -> tuple[Tensor, Tensor]:
-        """``queries [Q, D]`` -> (embeddings ``[Q, D]``, trajectories ``[Q, F, 2]`` in each query's frame)."""
-        x = self._encode_context(queries, poses, context)  # [Q, D]
-        x = self.backbone(x, self._backbone_graphs(poses, context))  # [Q, D]
+    def forward(
+        self, queries: Tensor, poses: QueryPoses, context: StageContext, memory: StreamMemory | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """``queries [Q, D]`` -> (embeddings ``[Q, D]``, trajectories ``[Q, F, 2]`` in each query's frame).
+
+        ``memory``: streaming inference of one frame (see :mod:`gamdtp.modules.memory`)."""
+        x = self._encode_context(queries, poses, context, memory)  # [Q, D]
+        x = self.backbone(x, self._backbone_graphs(poses, context, memory), memory)  # [Q, D]
         return x, self.trajectory_head(x).view(-1, self.num_future_steps, 2)
 
-    def _encode_context(self, queries: Tensor, poses: QueryPoses, ctx: StageContext) -> Tensor:
+    def _encode_context(
+        self, queries: Tensor, poses: QueryPoses, ctx: StageContext, memory: StreamMemory | None
+    ) -> Tensor:
         rows = _Rows(poses, ctx.layout)
         history = rows.from_pair_edges(ctx.history_edges, source_is_row=False)  # [2, E]
         src, dst = history
         geometry = relative_pose(
             ctx.state_position[src], ctx.state_heading[src], poses.position[dst], poses.heading[dst]
         )
-        delta_t = (ctx.state_time[src] - rows.from_pairs(ctx.state_time)[dst]).unsqueeze(-1)  # [E, 1]
+        delta_t = (ctx.state_time[src] - rows.from_pairs(ctx.pair_time)[dst]).unsqueeze(-1)  # [E, 1]
         history = rows.relation(
             history, self.history_edge_encoder(geometry, delta_t), ctx.temporal_sequences, source_is_row=False
         )
@@ -154,18 +165,24 @@ class PredictionStage(nn.Module):
         src, dst = lanes
         geometry = relative_pose(ctx.lane_position[src], ctx.lane_heading[src], poses.position[dst], poses.heading[dst])
         lanes = rows.relation(lanes, self.lane_edge_encoder(geometry), ctx.temporal_sequences, source_is_row=False)
-        x_history = history.attend(self.history_gam, queries, x_src=ctx.state_embedding)  # [Q, D]
-        x_lane = lanes.attend(self.lane_gam, queries, x_src=ctx.lane_embedding)  # [Q, D]
+        x_history = history.attend(self.history_gam, queries, memory, "history", x_src=ctx.state_embedding)  # [Q, D]
+        x_lane = lanes.attend(self.lane_gam, queries, memory, "lane", x_src=ctx.lane_embedding)  # [Q, D]
         return x_history + x_lane
 
-    def _backbone_graphs(self, poses: QueryPoses, ctx: StageContext) -> BackboneGraphs:
+    def _backbone_graphs(self, poses: QueryPoses, ctx: StageContext, memory: StreamMemory | None) -> BackboneGraphs:
         rows, layout = _Rows(poses, ctx.layout), ctx.layout
-        time = rows.from_pairs(ctx.state_time)  # [R]
+        time = rows.from_pairs(ctx.pair_time)  # [R]
+        same = (poses.position, poses.heading, time)
+        earlier = same  # rows the historical edges read: these rows, or (streaming) the cached ones first
+        if memory is not None:
+            earlier = tuple(memory.with_history(f"rows.{i}", value) for i, value in enumerate(same))
 
-        def relation(edge_index: Tensor, encoder: RelativeEdgeEncoder, sequences: Tensor, timed: bool) -> Relation:
+        def relation(
+            edge_index: Tensor, encoder: RelativeEdgeEncoder, sequences: Tensor, source: tuple[Tensor, ...], timed: bool
+        ) -> Relation:
             src, dst = edge_index
-            geometry = relative_pose(poses.position[src], poses.heading[src], poses.position[dst], poses.heading[dst])
-            extra = (time[src] - time[dst]).unsqueeze(-1) if timed else None  # [E, 1]
+            geometry = relative_pose(source[0][src], source[1][src], poses.position[dst], poses.heading[dst])
+            extra = (source[2][src] - time[dst]).unsqueeze(-1) if timed else None  # [E, 1]
             return rows.relation(edge_index, encoder(geometry, extra), sequences)
 
         agent = grouped_radius_graph(poses.position, rows.group, self.agent_radius, self.max_num_neighbors)  # [2, E]
@@ -175,8 +192,8 @@ class PredictionStage(nn.Module):
         mode_position, mode_heading = rows.to_queries(poses.position), rows.to_queries(poses.heading)  # [Q, 2], [Q]
         geometry = relative_pose(mode_position[src], mode_heading[src], mode_position[dst], mode_heading[dst])
         return BackboneGraphs(
-            agent=relation(agent, self.agent_edge_encoder, ctx.agent_sequences, False),
-            historical=relation(historical, self.historical_edge_encoder, ctx.temporal_sequences, True),
+            agent=relation(agent, self.agent_edge_encoder, ctx.agent_sequences, same, False),
+            historical=relation(historical, self.historical_edge_encoder, ctx.temporal_sequences, earlier, True),
             mode=Relation(modes, self.mode_edge_encoder(geometry), ctx.mode_sequences),
         )
 
