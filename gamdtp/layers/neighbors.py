@@ -15,9 +15,13 @@ Euclidean distance, computed as ``((x_j - y_i) ** 2).sum()``, is **strictly** be
 (points with a NaN coordinate are never neighbours). With ``max_num_neighbors=k`` each target keeps
 its ``k`` nearest neighbours; ties in distance are broken by the smaller source index.
 
-Memory scales with the number of candidate pairs of a graph, never with the whole batch: candidate
-pairs ``(x_j, y_i)`` are enumerated only inside each graph and in blocks of at most
-``pair_block_size`` pairs (one target's candidates are never split). When ``pyg-lib`` provides a
+Candidates: a radius search (``r > 0``, 1 to 3 coordinates) bins the sources into a uniform grid of
+cells of side ``r`` (per graph) and a target's candidates are the sources of its own and the
+adjacent cells (``3^F`` cells), so time and memory grow with the number of edges (about ``9 / pi``
+candidates per edge for evenly spread points in 2-D), not with the product of the set sizes. A
+k-nearest search (or a radius search the grid cannot hold) enumerates all same-graph pairs. Either
+way candidates come in blocks of at most ``pair_block_size`` pairs (one target's candidates are
+never split). When ``pyg-lib`` provides a
 working ``torch_geometric.nn.radius``, :func:`radius` and :func:`radius_graph` use it to find
 candidates (it does not materialise the pairs) and then apply the exact rule above, so both
 backends return the same edges.
@@ -154,9 +158,13 @@ def _neighbors(
     x_sorted, y_sorted = x[order_x], y[order_y]  # [N, F], [M, F]
     batch_y_sorted = batch_y[order_y]  # [M]
 
+    candidate_blocks = None
     if r is not None and pyg_radius_available():
         candidate_blocks = [_pyg_candidates(x_sorted, y_sorted, batch_x[order_x], batch_y_sorted, r, count_x)]
-    else:
+    elif r is not None:
+        candidate_blocks = _grid_candidates(x_sorted, y_sorted, batch_x[order_x], batch_y_sorted, r, pair_block_size)
+        sorted_inputs = sorted_inputs and candidate_blocks is None  # grid candidates are not in source order
+    if candidate_blocks is None:
         candidate_blocks = _block_candidates(count_x[batch_y_sorted], ptr_x[batch_y_sorted], pair_block_size)
 
     edges = []
@@ -243,6 +251,63 @@ def _block_candidates(
         blocks.append((src, tgt))
         pairs_before = int(cumulative[stop - 1])
         start = stop
+    return blocks
+
+
+def _grid_candidates(
+    x: Tensor, y: Tensor, batch_x: Tensor, batch_y: Tensor, r: float, pair_block_size: int
+) -> list[tuple[Tensor, Tensor]] | None:
+    """Candidate pairs (sorted positions) from a grid of cells of side ``r``: the sources in the cell
+    of each target and in the adjacent cells, same graph only. ``None`` where the grid does not apply
+    (``r == 0``, more than 3 coordinates, or cell keys that would overflow int64)."""
+    dims = x.size(1)
+    if not r > 0 or not 1 <= dims <= 3:
+        return None
+    finite_x, finite_y = torch.isfinite(x).all(dim=-1), torch.isfinite(y).all(dim=-1)  # [N], [M]
+    if not bool(finite_x.any()) or not bool(finite_y.any()):
+        return [(x.new_zeros(0, dtype=torch.long), x.new_zeros(0, dtype=torch.long))]
+    with torch.no_grad():
+        cell_x = torch.floor(torch.where(finite_x[:, None], x, 0.0) / r).long()  # [N, F]
+        cell_y = torch.floor(torch.where(finite_y[:, None], y, 0.0) / r).long()  # [M, F]
+    low = torch.minimum(cell_x[finite_x].min(dim=0).values, cell_y[finite_y].min(dim=0).values) - 1  # [F]
+    high = torch.maximum(cell_x[finite_x].max(dim=0).values, cell_y[finite_y].max(dim=0).values) + 1  # [F]
+    span = (high - low + 1).tolist()
+    num_graphs = int(torch.maximum(batch_x.max(), batch_y.max())) + 1
+    stride = [1]
+    for size in span[:-1]:
+        stride.append(stride[-1] * size)
+    if stride[-1] * span[-1] * num_graphs >= 2**62:
+        return None
+    stride_t = torch.tensor(stride, device=x.device)  # [F]
+    cells = stride[-1] * span[-1]
+
+    def key(cell: Tensor, batch: Tensor) -> Tensor:
+        return batch * cells + ((cell - low) * stride_t).sum(dim=-1)
+
+    source_key = torch.where(finite_x, key(cell_x, batch_x), -1)  # [N], non-finite sources never match
+    source_order = torch.argsort(source_key, stable=True)  # [N]
+    sorted_key = source_key[source_order]  # [N]
+    offsets = torch.cartesian_prod(*[torch.arange(-1, 2, device=x.device)] * dims).view(-1, dims)  # [3^F, F]
+    target_key = key(cell_y[:, None] + offsets, batch_y[:, None])  # [M, 3^F]
+    start = torch.searchsorted(sorted_key, target_key)  # [M, 3^F]
+    count = (torch.searchsorted(sorted_key, target_key, right=True) - start) * finite_y[:, None]  # [M, 3^F]
+    per_target = count.sum(dim=1)  # [M]
+    cumulative = torch.cumsum(per_target, 0)  # [M]
+    blocks = []
+    first = 0
+    while first < y.size(0):
+        budget = (int(cumulative[first - 1]) if first else 0) + pair_block_size
+        stop = min(max(int(torch.searchsorted(cumulative, budget, right=True)), first + 1), y.size(0))
+        block_count = count[first:stop].reshape(-1)  # [T * 3^F]
+        block_start = start[first:stop].reshape(-1)  # [T * 3^F]
+        cell_of_pair = torch.repeat_interleave(torch.arange(block_count.numel(), device=x.device), block_count)
+        rank = torch.arange(cell_of_pair.numel(), device=x.device) - (torch.cumsum(block_count, 0) - block_count)[
+            cell_of_pair
+        ]  # [P] position inside the cell's run of sources
+        src = source_order[block_start[cell_of_pair] + rank]  # [P]
+        tgt = first + torch.div(cell_of_pair, offsets.size(0), rounding_mode="floor")  # [P]
+        blocks.append((src, tgt))
+        first = stop
     return blocks
 
 
