@@ -582,7 +582,12 @@ def _driver(
     )
 
 
-def _drivers(network: RoadNetwork, rng: np.random.Generator) -> list[_Driver]:
+def _count(rng: np.random.Generator, low: int, high: int, traffic: float) -> int:
+    """A random count in ``[low, high)`` scaled by ``traffic`` (at least ``low`` scaled, rounded)."""
+    return int(round(rng.integers(low, high) * traffic))
+
+
+def _drivers(network: RoadNetwork, rng: np.random.Generator, traffic: float) -> list[_Driver]:
     """The AV first, then vehicles on the roads, vehicles entering later, and cyclists."""
     entries = network.entry_lanes()
     arm_lanes = sorted(i for i, lane in network.lanes.items() if lane.arm >= 0)
@@ -590,7 +595,7 @@ def _drivers(network: RoadNetwork, rng: np.random.Generator) -> list[_Driver]:
     av = _driver(network, rng, int(rng.choice(entries)), kind="vehicle", spawn_step=0, start=rng.uniform(0.0, 8.0))
     av.speed = rng.uniform(7.0, 10.0)
     drivers, starts = [av], [av.route.points[0]]
-    for _ in range(int(rng.integers(9, 17))):
+    for _ in range(max(1, _count(rng, 9, 17, traffic))):
         lane_id = int(rng.choice([i for i in arm_lanes if network.lanes[i].inbound] if rng.random() < 0.7 else arm_lanes))
         driver = _driver(network, rng, lane_id, kind="vehicle", spawn_step=0)
         position, _ = _along(driver.route, np.array(driver.s))
@@ -598,10 +603,10 @@ def _drivers(network: RoadNetwork, rng: np.random.Generator) -> list[_Driver]:
             continue
         drivers.append(driver)
         starts.append(position)
-    for _ in range(int(rng.integers(2, 6))):
+    for _ in range(_count(rng, 2, 6, traffic)):
         spawn = int(rng.integers(1, _WARMUP_STEPS + NUM_STEPS - 20))
         drivers.append(_driver(network, rng, int(rng.choice(entries)), kind="vehicle", spawn_step=spawn, start=0.0))
-    for _ in range(int(rng.integers(0, 3))):
+    for _ in range(_count(rng, 0, 3, traffic)):
         drivers.append(_driver(network, rng, int(rng.choice(outer)), kind="cyclist", spawn_step=0))
     return drivers
 
@@ -671,10 +676,13 @@ def _focal_weight(track: Track) -> float:
     return float(np.linalg.norm(track.position[-1] - extrapolated))
 
 
-def simulate_scene(network: RoadNetwork, rng: np.random.Generator) -> Scene | None:
-    """Simulate agents on ``network``; ``None`` when no vehicle qualifies as the focal track."""
-    drivers = _drivers(network, rng)
-    walkers = [_pedestrian(network, rng) for _ in range(int(rng.integers(2, 6)))]
+def simulate_scene(network: RoadNetwork, rng: np.random.Generator, traffic: float = 1.0) -> Scene | None:
+    """Simulate agents on ``network``; ``None`` when no vehicle qualifies as the focal track.
+
+    ``traffic`` scales the numbers of vehicles, cyclists and pedestrians (1: about 10-25 agents).
+    """
+    drivers = _drivers(network, rng, traffic)
+    walkers = [_pedestrian(network, rng) for _ in range(_count(rng, 2, 6, traffic))]
     s, v, active = _simulate_drivers(drivers, np.array([w[0] for w in walkers]).reshape(-1, _WARMUP_STEPS + NUM_STEPS, 2), rng)
     true_tracks = []
     for i, driver in enumerate(drivers):
@@ -710,11 +718,11 @@ def simulate_scene(network: RoadNetwork, rng: np.random.Generator) -> Scene | No
     return Scene(network, tracks, focal, true_tracks)
 
 
-def generate_scene(seed: int | np.random.SeedSequence) -> Scene:
+def generate_scene(seed: int | np.random.SeedSequence, traffic: float = 1.0) -> Scene:
     """A scene (road network + agents) in the local frame, deterministic from ``seed``."""
     rng = np.random.default_rng(seed)
     for _ in range(100):
-        scene = simulate_scene(make_road_network(rng), rng)
+        scene = simulate_scene(make_road_network(rng), rng, traffic)
         if scene is not None:
             return scene
     raise RuntimeError(f"no scene with a focal vehicle after 100 attempts (seed {seed})")
@@ -820,7 +828,12 @@ def scenario_table(
 
 
 def write_synthetic_av2_scenario(
-    directory: str | Path, seed: int | np.random.SeedSequence, *, test: bool = False, scenario_id: str | None = None
+    directory: str | Path,
+    seed: int | np.random.SeedSequence,
+    *,
+    test: bool = False,
+    scenario_id: str | None = None,
+    traffic: float = 1.0,
 ) -> Path:
     """Generate one scene from ``seed`` and write its scenario folder under ``directory``.
 
@@ -831,12 +844,15 @@ def write_synthetic_av2_scenario(
     """
     sequence = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
     layout_rng, scene_seed = np.random.default_rng(sequence.spawn(1)[0]), sequence.spawn(1)[0]
-    scenario_id = scenario_id or str(uuid.UUID(bytes=layout_rng.bytes(16), version=4))
+    generated_id = uuid.UUID(bytes=layout_rng.bytes(16), version=4)
+    if traffic != 1.0:  # other agents, so another id (caches are keyed by scenario id)
+        generated_id = uuid.uuid5(generated_id, f"traffic={traffic!r}")
+    scenario_id = scenario_id or str(generated_id)
     frame = WorldFrame(float(layout_rng.uniform(-np.pi, np.pi)), layout_rng.uniform(-3000.0, 5000.0, size=2))
     city = str(layout_rng.choice(CITIES))
     start_ns = int(315_964_000_000_000_000 + layout_rng.integers(0, 10**15))
     elevation = round(float(layout_rng.uniform(0.0, 250.0)), 2)
-    scene = generate_scene(scene_seed)
+    scene = generate_scene(scene_seed, traffic)
     folder = Path(directory) / scenario_id
     folder.mkdir(parents=True, exist_ok=True)
     parquet = folder / f"scenario_{scenario_id}.parquet"
@@ -853,11 +869,14 @@ def scenario_seed(seed: int, split: str, index: int) -> np.random.SeedSequence:
     return np.random.SeedSequence([int(seed), zlib.crc32(split.encode()), int(index)])
 
 
-def write_synthetic_av2_split(root: str | Path, split: str, num_scenarios: int, seed: int = 0) -> list[Path]:
+def write_synthetic_av2_split(
+    root: str | Path, split: str, num_scenarios: int, seed: int = 0, *, traffic: float = 1.0
+) -> list[Path]:
     """Write ``num_scenarios`` scenario folders to ``<root>/<split>/``, like the real dataset layout.
 
-    The ``test`` split holds only the observed steps. The same ``(seed, split, index)`` always gives
-    the same scenario, so a partially written split is completed by running again.
+    The ``test`` split holds only the observed steps. The same ``(seed, split, index, traffic)``
+    always gives the same scenario, so a partially written split is completed by running again.
+    ``traffic`` scales the numbers of agents (1: about 10-25 per scene; the demo uses fewer to train faster).
 
     Returns:
         The scenario folders, in generation order.
@@ -867,6 +886,6 @@ def write_synthetic_av2_split(root: str | Path, split: str, num_scenarios: int, 
     split_dir = Path(root) / split
     split_dir.mkdir(parents=True, exist_ok=True)
     return [
-        write_synthetic_av2_scenario(split_dir, scenario_seed(seed, split, index), test=split == "test")
+        write_synthetic_av2_scenario(split_dir, scenario_seed(seed, split, index), test=split == "test", traffic=traffic)
         for index in range(num_scenarios)
     ]

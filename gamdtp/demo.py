@@ -88,6 +88,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--num-val", type=int, default=16, help="held-out evaluation scenes (default 16)")
     parser.add_argument("--output", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the generated scenes and of training")
+    parser.add_argument(
+        "--traffic", type=float, default=0.5, help="agents per generated scene, relative to the generator's default (default 0.5)"
+    )
     parser.add_argument("--hidden-dim", type=int, default=32, help="GAMDTP hidden size (default 32)")
     parser.add_argument(
         "--threads", type=int, default=0, help="CPU threads for torch (default 0: torch's default; 1 is fastest on a busy machine)"
@@ -141,7 +144,7 @@ def prepare_scenes(args: argparse.Namespace, clock: _Clock) -> tuple[Path, str, 
                 shutil.rmtree(stale)
         for split, count in (("train", args.num_train), ("val", args.num_val)):
             clock.say(f"generating {count} synthetic Argoverse 2 {split} scenes -> {data_root / split}")
-            counts[split] = len(write_synthetic_av2_split(data_root, split, count, seed=args.seed))
+            counts[split] = len(write_synthetic_av2_split(data_root, split, count, seed=args.seed, traffic=args.traffic))
         return data_root, "synthetic Argoverse 2 scenes", counts
     real = _real_root(args.data_root)
     for split, count in (("train", args.num_train), ("val", args.num_val)):

@@ -264,3 +264,10 @@ def test_constant_velocity_error_is_clearly_non_zero(scenarios: list[RawScenario
     noise_floor = (T - H) * synthetic.DT * synthetic.VELOCITY_NOISE * np.sqrt(2)
     assert np.mean(errors) > 10 * noise_floor
     assert turned > 0 and braked > 0
+
+
+def test_traffic_scales_the_number_of_agents() -> None:
+    light = [len(synthetic.generate_scene(seed, traffic=0.4).tracks) for seed in range(4)]
+    normal = [len(synthetic.generate_scene(seed).tracks) for seed in range(4)]
+    assert np.mean(light) < 0.75 * np.mean(normal)
+    assert min(light) >= 2  # the AV and the focal vehicle at least
