@@ -135,3 +135,63 @@ def batches(raws: list[RawScenario], batch_size: int) -> list[Batch]:
 
 def set_threads(threads: int) -> None:
     torch.set_num_threads(threads)
+
+
+def uniform_scene(
+    num_agents: int, num_lanes: int, num_steps: int, side: float, num_future_steps: int = 10, seed: int = 0
+) -> RawScenario:
+    """A square scene of side ``side`` metres with agents driving straight from uniform random
+    starts (all visible at every step) and straight 20 m lanes (each the successor of the next),
+    for scaling measurements at a chosen density."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    steps = num_steps + num_future_steps
+    yaw = rng.uniform(-np.pi, np.pi, num_agents)  # [N]
+    velocity = np.stack([np.cos(yaw), np.sin(yaw)], -1) * rng.uniform(1, 10, (num_agents, 1))  # [N, 2]
+    start = rng.uniform(0, side, (num_agents, 2))  # [N, 2]
+    position = start[:, None] + velocity[:, None] * 0.1 * np.arange(steps)[None, :, None]  # [N, T, 2]
+    lane_yaw = rng.uniform(-np.pi, np.pi, num_lanes)
+    unit = np.stack([np.cos(lane_yaw), np.sin(lane_yaw)], -1)  # [M, 2]
+    center = rng.uniform(0, side, (num_lanes, 1, 2)) + np.linspace(0, 20, 5)[None, :, None] * unit[:, None]  # [M, 5, 2]
+    normal = np.stack([-unit[:, 1], unit[:, 0]], -1)[:, None]  # [M, 1, 2]
+    ring = np.arange(num_lanes)
+    successor = np.stack([ring, (ring + 1) % num_lanes])  # [2, M]
+    empty = np.zeros((2, 0), dtype=np.int64)
+    return RawScenario(
+        dataset="av2",
+        split="train",
+        scenario_id=f"uniform-{num_agents}-{num_lanes}-{num_steps}",
+        city="synthetic",
+        num_historical_steps=num_steps,
+        num_future_steps=num_future_steps,
+        timestamps=np.arange(steps) * 0.1,
+        agent_track_ids=[str(i) for i in range(num_agents)],
+        agent_ids=np.arange(num_agents, dtype=np.int64),
+        agent_position=position,
+        agent_heading=np.repeat(yaw[:, None], steps, 1),
+        agent_velocity=np.repeat(velocity[:, None], steps, 1),
+        agent_visible=np.ones((num_agents, steps), dtype=bool),
+        agent_type=np.zeros(num_agents, dtype=np.int64),
+        agent_category=np.full(num_agents, 2),
+        agent_length=np.full(num_agents, 4.5),
+        agent_width=np.full(num_agents, 2.0),
+        focal_index=0,
+        av_index=-1,
+        agent_scored=np.ones(num_agents, dtype=bool),
+        lane_ids=np.arange(num_lanes, dtype=np.int64),
+        lane_centerline_offsets=np.arange(num_lanes + 1, dtype=np.int64) * 5,
+        lane_centerline_points=center.reshape(-1, 2),
+        lane_type=np.zeros(num_lanes, dtype=np.int64),
+        lane_is_intersection=np.zeros(num_lanes, dtype=np.int64),
+        lane_turn_direction=np.zeros(num_lanes, dtype=np.int64),
+        lane_traffic_control=np.zeros(num_lanes, dtype=np.int64),
+        polyline_offsets=np.arange(2 * num_lanes + 1, dtype=np.int64) * 5,
+        polyline_points=np.concatenate([center + 1.8 * normal, center - 1.8 * normal], 1).reshape(-1, 2),
+        polyline_lane=np.repeat(ring, 2),
+        polyline_side=np.tile([0, 2], num_lanes),
+        lane_left=empty,
+        lane_right=empty,
+        lane_predecessor=successor[::-1].copy(),
+        lane_successor=successor,
+    )
