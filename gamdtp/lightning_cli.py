@@ -76,11 +76,8 @@ class GAMDTPCLI(LightningCLI):
                 print(f"wrote {result.path} ({result.num_scenarios} scenarios)")
 
 
-def run(command: str, argv: Sequence[str]) -> GAMDTPCLI:
-    """Run one Lightning sub-command (``fit`` ...) with the remaining command-line arguments."""
+def _cli(args: list[str] | None, run: bool) -> GAMDTPCLI:
     set_parsing_settings(omegaconf_absolute_to_relative_paths=True)
-    args = [command, *argv]
-    from_command_line = sys.argv[1:] == args  # `gamdtp <command> ...`: let the CLI read sys.argv itself
     return GAMDTPCLI(
         ForecastingModule,
         GAMDTPDataModule,
@@ -88,8 +85,22 @@ def run(command: str, argv: Sequence[str]) -> GAMDTPCLI:
         parser_kwargs={"parser_mode": "omegaconf+"},
         save_config_kwargs={"overwrite": True},
         trainer_defaults={"default_root_dir": "runs", "callbacks": [RichProgressBar()]},
-        args=None if from_command_line else args,
+        args=args,
+        run=run,
     )
+
+
+def run(command: str, argv: Sequence[str]) -> GAMDTPCLI:
+    """Run one Lightning sub-command (``fit`` ...) with the remaining command-line arguments."""
+    args = [command, *argv]
+    from_command_line = sys.argv[1:] == args  # `gamdtp <command> ...`: let the CLI read sys.argv itself
+    return _cli(None if from_command_line else args, run=True)
+
+
+def build(argv: Sequence[str]) -> GAMDTPCLI:
+    """The CLI's ``model``, ``datamodule`` and ``trainer`` from config arguments, without running
+    anything (notebooks, scripts): ``build(["--config", "configs/av2.yaml", "--data.root", root])``."""
+    return _cli(list(argv), run=False)
 
 
 def _main(command: str, argv: Sequence[str] | None) -> int:
