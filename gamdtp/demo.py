@@ -17,7 +17,9 @@ elapsed seconds:
 5. with matplotlib installed, draw a few validation scenes with the predicted modes into
    ``<output>/predictions.png``.
 
-The Argoverse 2 reader needs the ``av2`` extra: ``pip install -e '.[av2]'``.
+The Argoverse 2 reader needs the ``av2`` extra and the plot matplotlib: ``pip install -e '.[av2,viz]'``.
+Training uses one CPU thread by default (``--threads``): this small model gains little from more,
+and on a machine that is busy with other work extra threads make each step many times slower.
 """
 
 from __future__ import annotations
@@ -93,7 +95,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--hidden-dim", type=int, default=32, help="GAMDTP hidden size (default 32)")
     parser.add_argument(
-        "--threads", type=int, default=0, help="CPU threads for torch (default 0: torch's default; 1 is fastest on a busy machine)"
+        "--threads",
+        type=int,
+        default=1,
+        help="CPU threads for torch (default 1: the small model gains little from more, and on a busy machine "
+        "extra threads make it many times slower; 0 keeps torch's default)",
     )
     return parser
 
@@ -145,14 +151,14 @@ def prepare_scenes(args: argparse.Namespace, clock: _Clock) -> tuple[Path, str, 
         for split, count in (("train", args.num_train), ("val", args.num_val)):
             clock.say(f"generating {count} synthetic Argoverse 2 {split} scenes -> {data_root / split}")
             counts[split] = len(write_synthetic_av2_split(data_root, split, count, seed=args.seed, traffic=args.traffic))
-        return data_root, "synthetic Argoverse 2 scenes", counts
+        return data_root, "synthetic, Argoverse 2 format", counts
     real = _real_root(args.data_root)
     for split, count in (("train", args.num_train), ("val", args.num_val)):
         counts[split] = _link_subset(real / split, data_root / split, count)
         clock.say(f"using {counts[split]} real Argoverse 2 {split} scenes of {real / split}")
         if counts[split] == 0:
             raise SystemExit(f"gamdtp demo: {real / split} holds no scenario folder")
-    return data_root, f"Argoverse 2 scenes of {real}", counts
+    return data_root, f"Argoverse 2, {real}", counts
 
 
 # ------------------------------------------------------------------------------------------
@@ -247,13 +253,14 @@ def train_and_evaluate(args: argparse.Namespace, data_root: Path, clock: _Clock)
     checkpoint = args.output / "gamdtp_demo.ckpt"
     trainer.save_checkpoint(checkpoint, weights_only=True)
     clock.say(
-        f"trained {trainer.global_step} steps ({trainer.current_epoch} full epochs) in {train_seconds:.1f} s -> {checkpoint}"
+        f"trained {_plural(trainer.global_step, 'step')} ({trainer.global_step / max(sizes['train'], 1):.1f} epochs) "
+        f"in {train_seconds:.1f} s -> {checkpoint}"
     )
 
     evaluator = _trainer(logger=False, enable_checkpointing=False, callbacks=_progress_bar())
     rows: dict[str, dict[str, float]] = {}
     for name, module in (("GAMDTP", model), ("ConstantVelocity", ConstantVelocity(dataset="av2"))):
-        clock.say(f"evaluating {name} on {sizes['val']} held-out scenes")
+        clock.say(f"evaluating {name} on {_plural(sizes['val'], 'held-out scene')}")
         rows[name] = _metrics(evaluator.validate(module, datamodule=datamodule, verbose=False))
     return {
         "train_scenes": sizes["train"],
@@ -336,6 +343,10 @@ def _plot_scenes(scenes: Sequence[Any], predictions: Sequence[tuple[torch.Tensor
     return figure
 
 
+def _plural(count: int, noun: str) -> str:
+    return f"{count} {noun}{'' if count == 1 else 's'}"
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """The whole demo; returns the report written to ``results.json``."""
     clock = _Clock()
@@ -348,8 +359,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     report = train_and_evaluate(args, data_root, clock)
     model, datamodule = report.pop("model"), report.pop("datamodule")
     table = format_table(report["results"])
-    print(f"\nfocal-agent metrics on {report['val_scenes']} held-out {source} (K = 6), after {report['train_seconds']} s "
-          f"({report['train_steps']} steps) of CPU training on {report['train_scenes']} scenes:\n\n{table}\n", flush=True)
+    print(
+        f"\nfocal-agent metrics (K = 6) on {_plural(report['val_scenes'], 'held-out scene')} ({source}), after "
+        f"{report['train_seconds']} s ({_plural(report['train_steps'], 'step')}) of CPU training on "
+        f"{_plural(report['train_scenes'], 'scene')}:\n\n{table}\n",
+        flush=True,
+    )
     plot = _plot(model, datamodule, args.output / "predictions.png", clock)
     report.update(
         data=source,
