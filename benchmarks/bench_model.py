@@ -24,6 +24,7 @@ import argparse
 import platform
 import sys
 from collections import defaultdict
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -126,10 +127,13 @@ def main(argv: list[str] | None = None) -> int:
     memory: dict[tuple[str, str], float] = defaultdict(float)
     for batch in data:
         for fusion, (net, optimizer) in models.items():
-            time_ms[fusion, "train"] += min_time_ms(lambda: train_step(net, optimizer, loss_fn, batch), repeats)
-            time_ms[fusion, "infer"] += min_time_ms(lambda: inference(net, batch), repeats)
-            memory[fusion, "train"] = max(memory[fusion, "train"], peak_memory_mib(lambda: train_step(net, optimizer, loss_fn, batch)))
-            memory[fusion, "infer"] = max(memory[fusion, "infer"], peak_memory_mib(lambda: inference(net, batch)))
+            cases = {
+                "train": partial(train_step, net, optimizer, loss_fn, batch),
+                "infer": partial(inference, net, batch),
+            }
+            for mode, case in cases.items():
+                time_ms[fusion, mode] += min_time_ms(case, repeats)
+                memory[fusion, mode] = max(memory[fusion, mode], peak_memory_mib(case))
     params = {fusion: sum(p.numel() for p in net.parameters()) for fusion, (net, _) in models.items()}
     print(f"parameters: gate {params['gate']:,}, attention {params['attention']:,}")
     print(f"{'mode':<6} {'config':<10} {'scenes/s':>9} {'peak MiB':>9}")

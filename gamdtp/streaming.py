@@ -40,7 +40,12 @@ import torch
 from torch import Tensor
 from torch_geometric.data import HeteroData
 
-from gamdtp.modules.edges import QueryLayout, agent_sequences, distance_rank, mode_sequences
+from gamdtp.modules.edges import (
+    QueryLayout,
+    agent_sequences,
+    distance_rank,
+    mode_sequences,
+)
 from gamdtp.modules.memory import StreamMemory
 from gamdtp.modules.stage import StageContext
 from gamdtp.network import GAMDTP
