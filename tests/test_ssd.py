@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -232,3 +235,14 @@ def test_bad_shapes_raise_clear_errors(change: dict[str, object], message: str) 
     arguments: dict[str, object] = {**make_inputs(2, 5, 1, dtype=torch.float32), **change}
     with pytest.raises(ValueError, match=message):
         ssd_scan(**arguments)  # type: ignore[arg-type]
+
+
+def test_benchmark_script_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_ssd.py"
+    spec = importlib.util.spec_from_file_location("bench_ssd", path)
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    assert bench.main(["--nseq", "2", "--lengths", "3", "--repeats", "1", "--chunk-size", "2"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 3 |")]
+    assert len(rows) == 2  # one row in the wall-clock table, one in the CPU-time table

@@ -36,8 +36,8 @@ def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
 
 
 def _log_decay_cutoff(dtype: torch.dtype) -> float:
-    """Log-decays below this are flushed to a decay of exactly 0: ``exp`` of them would be within a factor
-    e^10 of the smallest normal number, and denormal arithmetic is an order of magnitude slower on CPUs."""
+    """The smallest log-decay kept: ``exp`` of anything lower would be within a factor e^10 of the smallest
+    normal number, and products of it would fall into the denormal range (slow on CPUs)."""
     return math.log(torch.finfo(dtype).tiny) + 10.0  # fp32: -77.3, fp64: -698.4
 
 
@@ -107,11 +107,13 @@ def ssd_scan(
        + \sum_s e^{s_{\mathrm{last}} - s_s}\, \tilde{\mathbf{x}}_s \mathbf{B}_s^\top`.
 
     The segment sums are differences of cumulative sums *within one chunk* (bounded by :math:`Q` steps), computed
-    in at least fp32, and the upper triangle is set to :math:`-\infty` **before** ``exp``, so that large
-    :math:`|\Delta A|` can neither overflow nor produce ``0 * inf = NaN`` gradients; decays below
-    :math:`e^{-77}` (fp32; :math:`e^{-698}` in fp64) are flushed to exactly 0, which keeps the products out of
-    the slow denormal range. The last chunk may be shorter than ``chunk_size`` (no padding). The final state is
-    only computed when asked for.
+    in at least fp32. Before ``exp`` they are clamped to :math:`[\log\epsilon, 0]` (as the fused kernels do), and
+    the upper triangle is zeroed in :math:`\mathbf{C}\mathbf{B}^\top` instead, so large :math:`|\Delta A|` can
+    neither overflow nor produce ``0 * inf = NaN`` gradients. :math:`\log\epsilon` is :math:`-77` in fp32
+    (:math:`-698` in fp64): a decay below :math:`\epsilon \approx 3 \cdot 10^{-34}` counts as :math:`\epsilon`
+    in the diagonal blocks and as 0 elsewhere, which keeps the products out of the denormal range, where CPU
+    arithmetic is an order of magnitude slower. The last chunk may be shorter than ``chunk_size`` (no padding).
+    The final state is only computed when asked for.
 
     Masking: at a step with ``mask == False``, :math:`\Delta_t` is set to 0, i.e. :math:`e^{\Delta_t A} = 1` and
     no input is added, so the state is carried unchanged, and the output there is set to exactly 0. Hence a
@@ -167,10 +169,10 @@ def ssd_scan(
     for index, (x_c, a_c, B_c, C_c) in enumerate(chunks):  # [b, G, R, q, P], [b, G, R, q], [b, G, q, N] x 2
         q = x_c.shape[3]
         s = a_c.cumsum(-1)  # s_l = Σ_{k≤l} a_k, [b, G, R, q]
-        # 1. diagonal block: Y = (exp(seg) ∘ C Bᵀ) X̃ with seg_ls = s_l − s_s (l ≥ s), −inf above the diagonal
+        # 1. diagonal block: Y = (exp(seg) ∘ C Bᵀ) X̃ with seg_ls = s_l − s_s, and C Bᵀ zero above the diagonal
         seg = s.unsqueeze(-1) - s.unsqueeze(-2)  # [b, G, R, q, q]
-        decay = seg.masked_fill_(~causal[:q, :q] | (seg < cutoff), float("-inf")).exp_()  # in place: autograd-safe
-        scores = C_c @ B_c.transpose(-1, -2)  # C_l · B_s, [b, G, q, q]
+        decay = seg.clamp_(cutoff, 0.0).exp_()  # ≤ 1 everywhere; the upper triangle is zeroed through the scores
+        scores = (C_c @ B_c.transpose(-1, -2)).masked_fill_(~causal[:q, :q], 0.0)  # C_l · B_s (l ≥ s), [b, G, q, q]
         y = (decay * scores.unsqueeze(2)) @ x_c  # [b, G, R, q, P]
         if state is not None:
             # 2. state to output: y_l += h_{t0−1} (exp(s_l) C_l)
