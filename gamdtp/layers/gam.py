@@ -257,7 +257,11 @@ class GAMLayer(nn.Module):
         covered[members] = True
         singles = torch.nonzero(~covered).flatten()  # [N - N_seq]
         index, values = [], []
-        if members.numel() or return_state:
+        if state is not None and return_state and sequences.size(1) == 1 and bool(valid.all()):
+            y, state = self.mamba.step(h[members], state)  # one streaming step per row: [S, D]
+            index.append(members)
+            values.append(y)
+        elif members.numel() or return_state:
             y = self.mamba(h[sequences.clamp(min=0)], mask=valid, initial_state=state, return_state=return_state)
             if return_state:
                 y, state = y

@@ -79,6 +79,6 @@ class StreamMemory:
 
 def run_mamba_streaming(layer: nn.Module, x: Tensor, memory: StreamMemory, key: str) -> Tensor:
     """One step of a Mamba2 ``layer`` for the current queries ``x [Q_t, D]`` from their cached states."""
-    y, state = layer(x.unsqueeze(1), initial_state=memory.mamba_state(key, layer, x), return_state=True)
+    y, state = layer.step(x, memory.mamba_state(key, layer, x))  # [Q_t, D]
     memory.set_mamba_state(key, state)
-    return y.squeeze(1)  # [Q_t, D]
+    return y
