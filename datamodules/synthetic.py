@@ -153,7 +153,9 @@ def _piece(start: np.ndarray, heading: float, length: float, curvature: float) -
     if abs(curvature) < 1e-9:
         points = start + u[:, None] * np.array([np.cos(heading), np.sin(heading)])
     else:
-        points = start + np.stack([np.sin(theta) - np.sin(heading), np.cos(heading) - np.cos(theta)], axis=-1) / curvature
+        points = (
+            start + np.stack([np.sin(theta) - np.sin(heading), np.cos(heading) - np.cos(theta)], axis=-1) / curvature
+        )
     return points, theta
 
 
@@ -189,7 +191,10 @@ def _bezier(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float) -> np.ndarray:
 
 def _marks(index: int, count: int) -> tuple[str, str]:
     """Left and right mark of lane ``index`` (0 = next to the centre line) of ``count`` lanes."""
-    return ("DOUBLE_SOLID_YELLOW" if index == 0 else "DASHED_WHITE", "SOLID_WHITE" if index == count - 1 else "DASHED_WHITE")
+    return (
+        "DOUBLE_SOLID_YELLOW" if index == 0 else "DASHED_WHITE",
+        "SOLID_WHITE" if index == count - 1 else "DASHED_WHITE",
+    )
 
 
 _Ends = dict[tuple[int, str, int], tuple[int, float]]
@@ -209,7 +214,9 @@ def _add_arm(lanes: dict[int, Lane], ends: _Ends, arm: int, sections: list, coun
             chain = ids[:, d]  # [Q, count]
             for j in range(count):
                 offset = -sign * (j + 0.5) * LANE_WIDTH
-                centre, left, right = (points + (offset + shift) * normal for shift in (0.0, 0.5 * LANE_WIDTH, -0.5 * LANE_WIDTH))
+                centre, left, right = (
+                    points + (offset + shift) * normal for shift in (0.0, 0.5 * LANE_WIDTH, -0.5 * LANE_WIDTH)
+                )
                 if direction == "in":  # driving against the reference: reversed, left <-> right
                     centre, left, right = centre[::-1], right[::-1], left[::-1]
                 left_mark, right_mark = _marks(j, count)
@@ -235,13 +242,17 @@ def _add_arm(lanes: dict[int, Lane], ends: _Ends, arm: int, sections: list, coun
     return next_id + ids.size
 
 
-def _add_connectors(lanes: dict[int, Lane], ends: _Ends, arm_heading: np.ndarray, arm_lanes: np.ndarray, next_id: int) -> None:
+def _add_connectors(
+    lanes: dict[int, Lane], ends: _Ends, arm_heading: np.ndarray, arm_lanes: np.ndarray, next_id: int
+) -> None:
     """Intersection lanes from every inbound lane to the outbound lanes it may turn into."""
     for a in range(len(arm_heading)):
         for b in range(len(arm_heading)):
             if a == b:
                 continue
-            change = np.arctan2(np.sin(arm_heading[b] - arm_heading[a] - np.pi), np.cos(arm_heading[b] - arm_heading[a] - np.pi))
+            change = np.arctan2(
+                np.sin(arm_heading[b] - arm_heading[a] - np.pi), np.cos(arm_heading[b] - arm_heading[a] - np.pi)
+            )
             if abs(change) < np.pi / 4:
                 pairs = [(j, j, "straight") for j in range(min(arm_lanes[a], arm_lanes[b]))]
             elif change > 0:
@@ -389,9 +400,13 @@ def make_route(network: RoadNetwork, start: int, rng: np.random.Generator, lane_
         rng.shuffle(candidates)
         for k, side, neighbour in candidates:
             run = [i for i in chain[k:] if network.lanes[i].arm >= 0]
-            run = run[: next((n for n, i in enumerate(run) if network.lanes[i].arm != network.lanes[chain[k]].arm), len(run))]
+            run = run[
+                : next((n for n, i in enumerate(run) if network.lanes[i].arm != network.lanes[chain[k]].arm), len(run))
+            ]
             a_points = _resample(_concat(network, chain[: k + len(run)]))
-            begin = float(_arc_length(_concat(network, chain[: k + 1]))[-1] - _arc_length(network.lanes[chain[k]].centerline)[-1])
+            begin = float(
+                _arc_length(_concat(network, chain[: k + 1]))[-1] - _arc_length(network.lanes[chain[k]].centerline)[-1]
+            )
             begin += rng.uniform(0.0, 10.0)
             duration = rng.uniform(25.0, 40.0)
             if begin + duration > (len(a_points) - 1) * _STEP - 5.0:
@@ -441,7 +456,9 @@ class _Driver:
     v: float
 
 
-def _signal_green(step: np.ndarray, arm: np.ndarray, order: np.ndarray, green: float, clearance: float, offset: float) -> np.ndarray:
+def _signal_green(
+    step: np.ndarray, arm: np.ndarray, order: np.ndarray, green: float, clearance: float, offset: float
+) -> np.ndarray:
     """Whether the signal of ``arm`` is green at simulation ``step`` (one phase per arm, in ``order``)."""
     period = green + clearance
     tau = (step * DT + offset) % (len(order) * period)
@@ -449,7 +466,9 @@ def _signal_green(step: np.ndarray, arm: np.ndarray, order: np.ndarray, green: f
     return (order[phase] == arm) & (tau % period < green)
 
 
-def _idm_accel(v: np.ndarray, desired: np.ndarray, gap: np.ndarray, closing: np.ndarray, drivers: list[_Driver]) -> np.ndarray:
+def _idm_accel(
+    v: np.ndarray, desired: np.ndarray, gap: np.ndarray, closing: np.ndarray, drivers: list[_Driver]
+) -> np.ndarray:
     """Intelligent driver model acceleration ``[N]``."""
     a = np.array([d.max_accel for d in drivers])
     b = np.array([d.comfort_decel for d in drivers])
@@ -512,7 +531,9 @@ def _simulate_drivers(
         closest = squared[rows[:, None], nearest, rows[None, :]]  # [N, N]
         path_heading = heading[rows[:, None], index[:, None] + 2 * nearest]  # [N, N]
         aligned = np.cos(direction[None, :] - path_heading) > 0.5  # [N, N]
-        blocking = active[None, :] & active[:, None] & (closest < 2.2**2) & aligned & (nearest > 0) & ~np.eye(n, dtype=bool)
+        blocking = (
+            active[None, :] & active[:, None] & (closest < 2.2**2) & aligned & (nearest > 0) & ~np.eye(n, dtype=bool)
+        )
         gap = np.where(blocking, nearest * 2 * _STEP - (lengths[:, None] + lengths[None, :]) / 2, np.inf)  # [N, N]
         leader = np.argmin(gap, axis=1)
         free_gap = gap[rows, leader]
@@ -561,7 +582,13 @@ def _along(route: Route, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _driver(
-    network: RoadNetwork, rng: np.random.Generator, lane_id: int, *, kind: str, spawn_step: int, start: float | None = None
+    network: RoadNetwork,
+    rng: np.random.Generator,
+    lane_id: int,
+    *,
+    kind: str,
+    spawn_step: int,
+    start: float | None = None,
 ) -> _Driver:
     cyclist = kind == "cyclist"
     route = make_route(network, lane_id, rng, lane_change=not cyclist and rng.random() < 0.35)
@@ -584,7 +611,7 @@ def _driver(
 
 def _count(rng: np.random.Generator, low: int, high: int, traffic: float) -> int:
     """A random count in ``[low, high)`` scaled by ``traffic`` (at least ``low`` scaled, rounded)."""
-    return int(round(rng.integers(low, high) * traffic))
+    return round(int(rng.integers(low, high)) * traffic)
 
 
 def _drivers(network: RoadNetwork, rng: np.random.Generator, traffic: float) -> list[_Driver]:
@@ -596,7 +623,9 @@ def _drivers(network: RoadNetwork, rng: np.random.Generator, traffic: float) -> 
     av.speed = rng.uniform(7.0, 10.0)
     drivers, starts = [av], [av.route.points[0]]
     for _ in range(max(1, _count(rng, 9, 17, traffic))):
-        lane_id = int(rng.choice([i for i in arm_lanes if network.lanes[i].inbound] if rng.random() < 0.7 else arm_lanes))
+        lane_id = int(
+            rng.choice([i for i in arm_lanes if network.lanes[i].inbound] if rng.random() < 0.7 else arm_lanes)
+        )
         driver = _driver(network, rng, lane_id, kind="vehicle", spawn_step=0)
         position, _ = _along(driver.route, np.array(driver.s))
         if min(np.linalg.norm(position - other) for other in starts) < 12.0:
@@ -644,7 +673,9 @@ def _pedestrian(network: RoadNetwork, rng: np.random.Generator) -> tuple[np.ndar
     return position, direction, velocity
 
 
-def _measure(rng: np.random.Generator, position: np.ndarray, heading: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _measure(
+    rng: np.random.Generator, position: np.ndarray, heading: np.ndarray, velocity: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Add tracking error and noise to true states ``[T, 2]``, ``[T]``, ``[T, 2]``."""
     rho = 0.95
     drift = np.zeros_like(position)
@@ -683,7 +714,9 @@ def simulate_scene(network: RoadNetwork, rng: np.random.Generator, traffic: floa
     """
     drivers = _drivers(network, rng, traffic)
     walkers = [_pedestrian(network, rng) for _ in range(_count(rng, 2, 6, traffic))]
-    s, v, active = _simulate_drivers(drivers, np.array([w[0] for w in walkers]).reshape(-1, _WARMUP_STEPS + NUM_STEPS, 2), rng)
+    s, v, active = _simulate_drivers(
+        drivers, np.array([w[0] for w in walkers]).reshape(-1, _WARMUP_STEPS + NUM_STEPS, 2), rng
+    )
     true_tracks = []
     for i, driver in enumerate(drivers):
         position, heading = _along(driver.route, s[i])
@@ -692,7 +725,9 @@ def simulate_scene(network: RoadNetwork, rng: np.random.Generator, traffic: floa
     for position, heading, velocity in walkers:
         observed = slice(_WARMUP_STEPS, None)
         true_tracks.append(
-            Track("pedestrian", position[observed], heading[observed], velocity[observed], np.ones(NUM_STEPS, dtype=bool))
+            Track(
+                "pedestrian", position[observed], heading[observed], velocity[observed], np.ones(NUM_STEPS, dtype=bool)
+            )
         )
     true_tracks = [track for track in true_tracks if track.visible.any()]
     if not true_tracks[0].visible.all():
@@ -703,7 +738,11 @@ def simulate_scene(network: RoadNetwork, rng: np.random.Generator, traffic: floa
     weights = np.array([1.0 + _focal_weight(true_tracks[i]) for i in eligible])
     focal = int(rng.choice(eligible, p=weights / weights.sum()))
     others = [i for i in eligible if i != focal]
-    scored = set(rng.choice(others, size=min(len(others), int(rng.integers(1, 5))), replace=False).tolist()) if others else set()
+    scored = (
+        set(rng.choice(others, size=min(len(others), int(rng.integers(1, 5))), replace=False).tolist())
+        if others
+        else set()
+    )
     first_id = int(rng.integers(10_000, 900_000))
     tracks = []
     for i, true in enumerate(true_tracks):
@@ -886,6 +925,8 @@ def write_synthetic_av2_split(
     split_dir = Path(root) / split
     split_dir.mkdir(parents=True, exist_ok=True)
     return [
-        write_synthetic_av2_scenario(split_dir, scenario_seed(seed, split, index), test=split == "test", traffic=traffic)
+        write_synthetic_av2_scenario(
+            split_dir, scenario_seed(seed, split, index), test=split == "test", traffic=traffic
+        )
         for index in range(num_scenarios)
     ]

@@ -91,7 +91,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--output", type=Path, default=Path("runs/demo"), help="output folder (default runs/demo)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the generated scenes and of training")
     parser.add_argument(
-        "--traffic", type=float, default=0.5, help="agents per generated scene, relative to the generator's default (default 0.5)"
+        "--traffic",
+        type=float,
+        default=0.5,
+        help="agents per generated scene, relative to the generator's default (default 0.5)",
     )
     parser.add_argument("--hidden-dim", type=int, default=32, help="GAMDTP hidden size (default 32)")
     parser.add_argument(
@@ -120,7 +123,9 @@ def _real_root(value: str) -> Path:
         root = root / "av2"
     for split in ("train", "val"):
         if not (root / split).is_dir():
-            raise SystemExit(f"gamdtp demo: {root / split} does not exist (expected an Argoverse 2 root with train/ and val/)")
+            raise SystemExit(
+                f"gamdtp demo: {root / split} does not exist (expected an Argoverse 2 root with train/ and val/)"
+            )
     return root
 
 
@@ -150,7 +155,9 @@ def prepare_scenes(args: argparse.Namespace, clock: _Clock) -> tuple[Path, str, 
                 shutil.rmtree(stale)
         for split, count in (("train", args.num_train), ("val", args.num_val)):
             clock.say(f"generating {count} synthetic Argoverse 2 {split} scenes -> {data_root / split}")
-            counts[split] = len(write_synthetic_av2_split(data_root, split, count, seed=args.seed, traffic=args.traffic))
+            counts[split] = len(
+                write_synthetic_av2_split(data_root, split, count, seed=args.seed, traffic=args.traffic)
+            )
         return data_root, "synthetic, Argoverse 2 format", counts
     real = _real_root(args.data_root)
     for split, count in (("train", args.num_train), ("val", args.num_val)):
@@ -237,7 +244,9 @@ def train_and_evaluate(args: argparse.Namespace, data_root: Path, clock: _Clock)
         max_epochs=1000,  # the budget ends training long before: the rate stays near lr
     )
     parameters = sum(p.numel() for p in model.parameters())
-    clock.say(f"training GAMDTP ({parameters:,} parameters, hidden_dim {args.hidden_dim}) on the CPU for {args.time_budget:g} s")
+    clock.say(
+        f"training GAMDTP ({parameters:,} parameters, hidden_dim {args.hidden_dim}) on the CPU for {args.time_budget:g} s"
+    )
     trainer = _trainer(
         max_time={"seconds": max(1.0, args.time_budget)},
         max_epochs=10_000,  # the time budget stops training

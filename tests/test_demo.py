@@ -59,16 +59,23 @@ def test_demo_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
 
 
 def test_format_table_aligns_every_metric() -> None:
-    rows = {"GAMDTP": {"minADE": 1.0, "minFDE": 2.5, "MR": 0.25, "brier_minFDE": 3.125}, "CV": dict.fromkeys(("minADE", "minFDE", "MR", "brier_minFDE"), 9.0)}
+    rows = {
+        "GAMDTP": {"minADE": 1.0, "minFDE": 2.5, "MR": 0.25, "brier_minFDE": 3.125},
+        "CV": dict.fromkeys(("minADE", "minFDE", "MR", "brier_minFDE"), 9.0),
+    }
     lines = demo.format_table(rows).splitlines()
     assert [title in lines[0] for _, title in demo.METRICS] == [True] * len(demo.METRICS)
     assert lines[2].split() == ["GAMDTP", "1.000", "2.500", "0.250", "3.125"]
     assert len({len(line) for line in lines}) == 1
 
 
-def test_missing_av2_names_the_extra(monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_missing_av2_names_the_extra(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     def missing(module: str, purpose: str) -> None:
-        raise MissingExtraError(f"{purpose} needs the optional dependency 'av2': install it with `pip install 'gamdtp[av2]'`")
+        raise MissingExtraError(
+            f"{purpose} needs the optional dependency 'av2': install it with `pip install 'gamdtp[av2]'`"
+        )
 
     monkeypatch.setattr(demo, "require", missing)
     assert demo.main(["--output", str(tmp_path)]) == 2

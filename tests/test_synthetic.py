@@ -87,7 +87,7 @@ def test_layout_schema_and_av2_loading(root: Path, scenarios: list[RawScenario])
 
 def test_av2_loader_agrees(root: Path) -> None:
     serialization = pytest.importorskip("av2.datasets.motion_forecasting.scenario_serialization")
-    folder = sorted((root / "train").iterdir())[0]
+    folder = min((root / "train").iterdir())
     scenario = serialization.load_argoverse_scenario_parquet(folder / f"scenario_{folder.name}.parquet")
     table = pq.read_table(folder / f"scenario_{folder.name}.parquet").to_pandas()
     assert len(scenario.tracks) == table["track_id"].nunique()
@@ -120,7 +120,7 @@ def test_deterministic_and_splits_differ(tmp_path: Path) -> None:
 
 
 def test_lanes_connect_and_neighbours_share_boundaries(root: Path) -> None:
-    folder = sorted((root / "train").iterdir())[0]
+    folder = min((root / "train").iterdir())
     lanes = map_api.ArgoverseStaticMap.from_json(folder / f"log_map_archive_{folder.name}.json").vector_lane_segments
     joins = 0
     for lane in lanes.values():
@@ -128,7 +128,9 @@ def test_lanes_connect_and_neighbours_share_boundaries(root: Path) -> None:
             successor = lanes[successor_id]
             assert lane.id in successor.predecessors
             for side in ("left_lane_boundary", "right_lane_boundary"):
-                np.testing.assert_allclose(getattr(lane, side).xyz[-1, :2], getattr(successor, side).xyz[0, :2], atol=2e-3)
+                np.testing.assert_allclose(
+                    getattr(lane, side).xyz[-1, :2], getattr(successor, side).xyz[0, :2], atol=2e-3
+                )
             joins += 1
         for side, other_side in (("left", "right"), ("right", "left")):
             neighbour_id = getattr(lane, f"{side}_neighbor_id")
@@ -223,7 +225,9 @@ def test_speeds_and_accelerations_are_realistic(scenes: list[synthetic.Scene]) -
 
 def test_measurements_agree_with_motion(scenarios: list[RawScenario]) -> None:
     """Heading, velocity and position columns agree within the declared noise levels."""
-    drift_step = synthetic.TRACKING_DRIFT * np.sqrt(2 * (1 - 0.95**2))  # tracking error change over 2 steps (upper bound)
+    drift_step = synthetic.TRACKING_DRIFT * np.sqrt(
+        2 * (1 - 0.95**2)
+    )  # tracking error change over 2 steps (upper bound)
     normalised, velocity_error = [], []
     for raw in scenarios:
         for n in _moving_tracks(raw):
@@ -235,13 +239,17 @@ def test_measurements_agree_with_motion(scenarios: list[RawScenario]) -> None:
             moving = inner & (speed > 2.0)
             angle = np.arctan2(displacement[:, 1], displacement[:, 0]) - raw.agent_heading[n, 1:-1]
             angle = np.abs(np.arctan2(np.sin(angle), np.cos(angle)))
-            expected = np.sqrt(synthetic.HEADING_NOISE**2 + (2 * synthetic.POSITION_NOISE**2 + drift_step**2) / length**2)
+            expected = np.sqrt(
+                synthetic.HEADING_NOISE**2 + (2 * synthetic.POSITION_NOISE**2 + drift_step**2) / length**2
+            )
             normalised.append((angle / expected)[moving])
             velocity_error.append(np.abs(length / (2 * synthetic.DT) - speed)[moving])
     normalised = np.concatenate(normalised)
     assert len(normalised) > 1000
     assert np.median(normalised) < 1.0 and np.percentile(normalised, 99.9) < 6.0
-    noise = np.sqrt(2 * synthetic.VELOCITY_NOISE**2 + (2 * synthetic.POSITION_NOISE**2 + drift_step**2) / (2 * synthetic.DT) ** 2)
+    noise = np.sqrt(
+        2 * synthetic.VELOCITY_NOISE**2 + (2 * synthetic.POSITION_NOISE**2 + drift_step**2) / (2 * synthetic.DT) ** 2
+    )
     # speed along a 2-step chord of a curve or with acceleration differs by much less than the noise
     assert np.median(np.concatenate(velocity_error)) < 2 * noise
 
