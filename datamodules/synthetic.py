@@ -20,8 +20,12 @@ The scene (built in a local frame, then rotated and moved to a random place of a
   turns and curves), braking to a stop at red lights (one green phase per arm), accelerating
   away on green, and lane changes along smooth lateral S-curves. Acceleration changes with a
   bounded jerk, speeds stay within 0-15 m/s. Vehicles entering the map appear later; those that
-  leave it disappear.
-* **Pedestrians** walk along the sidewalks or wait and cross at the crosswalks.
+  leave it disappear. ``traffic`` scales the numbers of agents.
+* **Pedestrians** walk along the sidewalks or wait and cross at the crosswalks; vehicles stop for
+  a pedestrian on (or about to be on) their path.
+* Not modelled: yielding between crossing movements (the one-arm-at-a-time signal phases keep
+  them apart, except for vehicles still clearing the intersection), bike / bus lanes (every lane
+  is ``VEHICLE``), other junction shapes (T-junctions, roundabouts).
 * **Measurements**: positions get a slowly varying tracking error plus white noise
   (:data:`POSITION_NOISE`), headings and velocities small white noise (:data:`HEADING_NOISE`,
   :data:`VELOCITY_NOISE`), like a tracker's output.
