@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 __all__ = ["ssd_scan", "ssd_scan_reference", "ssd_step"]
@@ -107,13 +108,12 @@ def ssd_scan(
        + \sum_s e^{s_{\mathrm{last}} - s_s}\, \tilde{\mathbf{x}}_s \mathbf{B}_s^\top`.
 
     The segment sums are differences of cumulative sums *within one chunk* (bounded by :math:`Q` steps), computed
-    in at least fp32. Before ``exp`` they are clamped to :math:`[\log\epsilon, 0]` (as the fused kernels do), and
-    the upper triangle is zeroed in :math:`\mathbf{C}\mathbf{B}^\top` instead, so large :math:`|\Delta A|` can
-    neither overflow nor produce ``0 * inf = NaN`` gradients. :math:`\log\epsilon` is :math:`-77` in fp32
-    (:math:`-698` in fp64): a decay below :math:`\epsilon \approx 3 \cdot 10^{-34}` counts as :math:`\epsilon`
-    in the diagonal blocks and as 0 elsewhere, which keeps the products out of the denormal range, where CPU
-    arithmetic is an order of magnitude slower. The last chunk may be shorter than ``chunk_size`` (no padding).
-    The final state is only computed when asked for.
+    in at least fp32. Before ``exp`` they are clamped to at most 0 (as the fused kernels do; the upper triangle is
+    zeroed in :math:`\mathbf{C}\mathbf{B}^\top` instead), so large :math:`|\Delta A|` can neither overflow nor
+    produce ``0 * inf = NaN`` gradients. Log-decays below :math:`\log\epsilon` (:math:`-77` in fp32, :math:`-698`
+    in fp64, i.e. decays :math:`< 3 \cdot 10^{-34}`) are set to :math:`-\infty`, a decay of exactly 0: this keeps
+    the products out of the denormal range, where CPU arithmetic is several times slower. The last chunk may be
+    shorter than ``chunk_size`` (no padding). The final state is only computed when asked for.
 
     Masking: at a step with ``mask == False``, :math:`\Delta_t` is set to 0, i.e. :math:`e^{\Delta_t A} = 1` and
     no input is added, so the state is carried unchanged, and the output there is set to exactly 0. Hence a
@@ -171,7 +171,8 @@ def ssd_scan(
         s = a_c.cumsum(-1)  # s_l = Σ_{k≤l} a_k, [b, G, R, q]
         # 1. diagonal block: Y = (exp(seg) ∘ C Bᵀ) X̃ with seg_ls = s_l − s_s, and C Bᵀ zero above the diagonal
         seg = s.unsqueeze(-1) - s.unsqueeze(-2)  # [b, G, R, q, q]
-        decay = seg.clamp_(cutoff, 0.0).exp_()  # ≤ 1 everywhere; the upper triangle is zeroed through the scores
+        seg = F.threshold_(seg.clamp_(max=0.0), cutoff, float("-inf"))  # ≤ 0 (no overflow), −inf below the cutoff
+        decay = seg.exp_()  # the upper triangle is zeroed through the scores
         scores = (C_c @ B_c.transpose(-1, -2)).masked_fill_(~causal[:q, :q], 0.0)  # C_l · B_s (l ≥ s), [b, G, q, q]
         y = (decay * scores.unsqueeze(2)) @ x_c  # [b, G, R, q, P]
         if state is not None:
