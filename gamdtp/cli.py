@@ -12,6 +12,7 @@ traceback instead. Config files are read with a safe YAML loader: ``!!python/...
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import importlib
 import os
@@ -161,7 +162,7 @@ def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
 
     if isinstance(error, UserError):
         return error
-    if isinstance(error, _ParseError):
+    if isinstance(error, (_ParseError, argparse.ArgumentError)):  # the latter from parsers with exit_on_error=False
         return UserError(_parse_error_message(str(error)))
     if isinstance(error, pickle.UnpicklingError):
         ckpt = _option_values(argv, ("--ckpt_path",))
