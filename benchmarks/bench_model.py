@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.profile:
         profile(*models["gate"], loss_fn, data[0], top=25)
         return 0
-    for fusion, (net, optimizer) in models.items():  # warm-up (allocator, lazy inits)
+    for net, optimizer in models.values():  # warm-up (allocator, lazy inits)
         train_step(net, optimizer, loss_fn, data[0])
         inference(net, data[0])
     time_ms: dict[tuple[str, str], float] = defaultdict(float)
@@ -133,6 +133,13 @@ def main(argv: list[str] | None = None) -> int:
             }
             for mode, case in cases.items():
                 time_ms[fusion, mode] += min_time_ms(case, repeats)
+    for batch in data:  # memory after all timings (see benchmarks.common.peak_memory_mib)
+        for fusion, (net, optimizer) in models.items():
+            cases = {
+                "train": partial(train_step, net, optimizer, loss_fn, batch),
+                "infer": partial(inference, net, batch),
+            }
+            for mode, case in cases.items():
                 memory[fusion, mode] = max(memory[fusion, mode], peak_memory_mib(case))
     params = {fusion: sum(p.numel() for p in net.parameters()) for fusion, (net, _) in models.items()}
     print(f"parameters: gate {params['gate']:,}, attention {params['attention']:,}")

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -53,7 +54,7 @@ def count_edges(net: GAMDTP) -> list[int]:
     return counts
 
 
-def measure(agents: int, lanes: int, steps: int, side: float, repeats: int) -> tuple[float, float, int]:
+def setup(agents: int, lanes: int, steps: int, side: float):  # noqa: ANN201
     torch.manual_seed(0)
     net = GAMDTP(
         GAMDTPConfig(
@@ -61,14 +62,20 @@ def measure(agents: int, lanes: int, steps: int, side: float, repeats: int) -> t
         )
     )
     optimizer = torch.optim.AdamW(net.parameters(), lr=1e-4)
-    loss_fn = GAMDTPLoss()
     batch = batches([uniform_scene(agents, lanes, steps, side)], 1)[0]
-    counts = count_edges(net)
-    train_step(net, optimizer, loss_fn, batch)  # warm-up, and the edge count
-    edges = sum(counts)
-    time_ms = min_time_ms(lambda: train_step(net, optimizer, loss_fn, batch), repeats)
-    memory = peak_memory_mib(lambda: train_step(net, optimizer, loss_fn, batch))
-    return time_ms, memory, edges
+    return partial(train_step, net, optimizer, GAMDTPLoss(), batch), count_edges(net)
+
+
+def measure_time(agents: int, lanes: int, steps: int, side: float, repeats: int) -> tuple[float, int]:
+    step, counts = setup(agents, lanes, steps, side)
+    step()  # warm-up, and the edge count
+    return min_time_ms(step, repeats), sum(counts)
+
+
+def measure_memory(agents: int, lanes: int, steps: int, side: float) -> float:
+    step, _ = setup(agents, lanes, steps, side)
+    step()
+    return peak_memory_mib(step)
 
 
 def slope(sizes: list[int], values: list[float]) -> float:
@@ -79,16 +86,19 @@ def slope(sizes: list[int], values: list[float]) -> float:
     return float(np.polyfit(x, y, 1)[0])
 
 
-def sweep(name: str, sizes: list[int], scene, repeats: int) -> None:  # noqa: ANN001
+def sweep(name: str, sizes: list[int], scene, repeats: int) -> list[tuple[float, int]]:  # noqa: ANN001
+    """Training-step times and edge counts of every size (all timings run before any memory
+    measurement, see :func:`benchmarks.common.peak_memory_mib`)."""
+    return [measure_time(*scene(size), repeats) for size in sizes]
+
+
+def report(name: str, sizes: list[int], timed: list[tuple[float, int]], memory: list[float]) -> None:
     print(f"\n{name} sweep")
     print(f"{name:>8} {'edges':>10} {'train ms':>10} {'peak MiB':>9}")
-    rows = []
-    for size in sizes:
-        agents, lanes, steps, side = scene(size)
-        rows.append(measure(agents, lanes, steps, side, repeats))
-        print(f"{size:>8} {rows[-1][2]:>10} {rows[-1][0]:>10.1f} {rows[-1][1]:>9.1f}")
-    times, memory, edges = ([row[i] for row in rows] for i in range(3))
-    e_time, e_memory, e_edges = slope(sizes, times), slope(sizes, memory), slope(sizes, edges)
+    for size, (time_ms, edges), mib in zip(sizes, timed, memory):
+        print(f"{size:>8} {edges:>10} {time_ms:>10.1f} {mib:>9.1f}")
+    e_time, e_memory = slope(sizes, [t for t, _ in timed]), slope(sizes, memory)
+    e_edges = slope(sizes, [e for _, e in timed])
     print(
         f"growth exponent in {name}: time {e_time:.2f}, memory {e_memory:.2f}, edges {e_edges:.2f} "
         f"(time / edges {e_time / e_edges:.2f}, memory / edges {e_memory / e_edges:.2f})"
@@ -106,9 +116,14 @@ def main(argv: list[str] | None = None) -> int:
     lanes = [50, 100, 200, 400] if args.quick else [50, 100, 250, 500, 1000]
     steps = [10, 20, 30] if args.quick else [10, 20, 30, 50]
     print(f"torch {torch.__version__}, {args.threads} thread(s); model {MODEL}, F=10, training steps")
-    sweep("agents", agents, lambda n: (n, n, 10, math.sqrt(n * AREA_PER_AGENT)), args.repeats)
-    sweep("lanes", lanes, lambda m: (50, m, 10, math.sqrt(50 * AREA_PER_AGENT)), args.repeats)
-    sweep("steps", steps, lambda h: (30, 30, h, math.sqrt(30 * AREA_PER_AGENT)), args.repeats)
+    sweeps = {
+        "agents": (agents, lambda n: (n, n, 10, math.sqrt(n * AREA_PER_AGENT))),
+        "lanes": (lanes, lambda m: (50, m, 10, math.sqrt(50 * AREA_PER_AGENT))),
+        "steps": (steps, lambda h: (30, 30, h, math.sqrt(30 * AREA_PER_AGENT))),
+    }
+    timed = {name: sweep(name, sizes, scene, args.repeats) for name, (sizes, scene) in sweeps.items()}
+    for name, (sizes, scene) in sweeps.items():
+        report(name, sizes, timed[name], [measure_memory(*scene(size)) for size in sizes])
     return 0
 
 

@@ -6,13 +6,15 @@ call the peak is ``VmHWM - VmRSS_before``, i.e. the most memory the call held at
 resident before (tensors, autograd buffers and allocator overhead). So that freed memory really
 leaves the process between calls (and is counted again by the next call), glibc's dynamic mmap
 threshold is pinned at 64 KiB (``mallopt``: every larger block is its own mapping, unmapped when
-freed) and ``malloc_trim(0)`` runs before each measurement.
+freed) and ``malloc_trim(0)`` runs before each measurement; the pinning starts with the first
+memory measurement, so benchmarks time everything first.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import gc
 import os
 import re
@@ -32,7 +34,11 @@ _STATUS = Path("/proc/self/status")
 _M_MMAP_THRESHOLD = -3
 
 
+@functools.cache
 def _libc() -> ctypes.CDLL | None:
+    """glibc with the mmap threshold pinned, on the first memory measurement (not before: a pinned
+    threshold makes every large allocation a fresh mapping, which slows allocation-heavy code down,
+    so all timings of a benchmark run before its memory measurements)."""
     name = ctypes.util.find_library("c")
     try:
         libc = ctypes.CDLL(name) if name else None
@@ -41,9 +47,6 @@ def _libc() -> ctypes.CDLL | None:
         return libc
     except (OSError, AttributeError):
         return None
-
-
-_LIBC = _libc()
 _CLEAR_REFS = Path("/proc/self/clear_refs")
 
 
@@ -67,8 +70,9 @@ def peak_memory_mib(fn: Callable[[], object]) -> float:
     """Peak resident memory (MiB) that ``fn()`` adds above the current resident size (NaN where the
     kernel does not expose the high-water mark)."""
     gc.collect()
-    if _LIBC is not None:
-        _LIBC.malloc_trim(0)
+    libc = _libc()
+    if libc is not None:
+        libc.malloc_trim(0)
     if not peak_memory_available():
         fn()
         return float("nan")
