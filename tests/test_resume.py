@@ -17,9 +17,10 @@ number of batches of the split again instead of the batches after the checkpoint
 documents the lost position. Lightning checkpoints also hold no RNG state, so with dropout or
 augmentation a resumed run is a different (equally valid) random draw, not the same run.
 
-Preprocessing: ``gamdtp preprocess`` is SIGKILLed while it writes the cache: no manifest, every
-visible cache file loads, and the rerun converts only the missing scenarios (the finished files
-keep their inode and modification time).
+Preprocessing: ``gamdtp preprocess`` (in this process, or with two worker processes) is killed
+with its whole process group while it writes the cache: no manifest, every visible cache file loads,
+and the rerun converts only the missing scenarios (the finished files keep their inode and
+modification time) and leaves no temporary file.
 """
 
 from __future__ import annotations
@@ -256,13 +257,13 @@ def test_ckpt_path_last_resumes_the_killed_run(runs: Runs, killed_run: Path) -> 
 # ------------------------------------------------------------------------------------------
 # preprocessing
 
-NUM_SCENES = 40
+NUM_SCENES = 24
 
 
-def _preprocess_command(root: Path, cache: Path) -> list[str]:
+def _preprocess_command(root: Path, cache: Path, num_workers: int) -> list[str]:
     return [
         sys.executable, "-m", "gamdtp", "preprocess", "--dataset", "av2", "--root", str(root), "--split", "train",
-        "--cache-dir", str(cache), "--num-workers", "0", "--quiet",
+        "--cache-dir", str(cache), "--num-workers", str(num_workers), "--quiet",
         "--num-historical-steps", "8", "--num-future-steps", "8",
     ]  # fmt: skip
 
@@ -276,7 +277,9 @@ def _scenario_files(folder: Path) -> dict[str, tuple[int, int]]:
     }
 
 
-def test_killed_preprocessing_leaves_no_partial_file_and_resumes(tmp_path: Path) -> None:
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_killed_preprocessing_leaves_no_partial_file_and_resumes(num_workers: int, tmp_path: Path) -> None:
+    """The whole process group is killed (as a cluster scheduler does), workers included."""
     from datamodules.cache import load_scenario, read_json
     from datamodules.dataset import ScenarioDataset
 
@@ -284,11 +287,14 @@ def test_killed_preprocessing_leaves_no_partial_file_and_resumes(tmp_path: Path)
     for i in range(NUM_SCENES):
         write_av2_scenario(root / "train", scenario_id=f"s{i:03d}", seed=i, num_other_agents=1, num_lanes_across=1, num_segments_along=1)
     folder = cache / "av2_train"
-    process = subprocess.Popen(_preprocess_command(root, cache), stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env())
+    process = subprocess.Popen(
+        _preprocess_command(root, cache, num_workers),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(), start_new_session=True,
+    )  # fmt: skip
     deadline = time.monotonic() + TIMEOUT
     while time.monotonic() < deadline and process.poll() is None:
         if folder.is_dir() and len(_scenario_files(folder)) >= 3:
-            process.send_signal(signal.SIGKILL)
+            os.killpg(process.pid, signal.SIGKILL)
             break
         time.sleep(0.002)
     stdout, stderr = process.communicate(timeout=TIMEOUT)
@@ -302,7 +308,11 @@ def test_killed_preprocessing_leaves_no_partial_file_and_resumes(tmp_path: Path)
     for name in finished:  # every visible file is complete and of this cache build
         assert load_scenario(folder / name, header["fingerprint"])["scenario_id"] == name[: -len(".pt")]
 
-    result = subprocess.run(_preprocess_command(root, cache), capture_output=True, text=True, env=_env(), timeout=TIMEOUT)
+    time.sleep(0.5)  # nothing of the killed run may still be writing
+    assert _scenario_files(folder) == finished
+    result = subprocess.run(
+        _preprocess_command(root, cache, num_workers), capture_output=True, text=True, env=_env(), timeout=TIMEOUT
+    )
     assert result.returncode == 0, result.stderr
     counts = re.search(r"(\d+) scenarios, (\d+) written, (\d+) already cached, (\d+) skipped", result.stdout)
     assert counts, result.stdout
