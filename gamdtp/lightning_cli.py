@@ -23,7 +23,7 @@ from typing import Any
 
 from jsonargparse import set_parsing_settings
 from lightning.pytorch import Trainer
-from lightning.pytorch.callbacks import RichProgressBar
+from lightning.pytorch.callbacks import ProgressBar, RichProgressBar
 from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
@@ -46,7 +46,24 @@ class GAMDTPCLI(LightningCLI):
     def _instantiate_trainer(self, config: dict[str, Any], callbacks: list[Any]) -> Trainer:
         if config.get("logger") in (None, True):  # default: CSV files under default_root_dir (no extra dependency)
             config["logger"] = CSVLogger(save_dir=config.get("default_root_dir") or "runs")
+        given = config.get("callbacks") or []
+        given = given if isinstance(given, list) else [given]
+        if config.get("enable_progress_bar") is not False and not any(isinstance(c, ProgressBar) for c in given):
+            callbacks = [*callbacks, RichProgressBar()]  # a default that `enable_progress_bar: false` turns off
         return super()._instantiate_trainer(config, callbacks)
+
+    def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
+        """Checkpoints load with ``weights_only=True`` only; ``ckpt_path: last`` finds the newest
+        ``last.ckpt`` of every earlier run under ``trainer.default_root_dir`` (each run logs into a new
+        ``version_N`` folder, the only one Lightning would search)."""
+        kwargs = super()._prepare_subcommand_kwargs(subcommand)
+        if "weights_only" in kwargs:
+            kwargs["weights_only"] = True
+        if kwargs.get("ckpt_path") == "last":
+            found = latest_last_checkpoint(self.trainer.default_root_dir)
+            if found is not None:
+                kwargs["ckpt_path"] = str(found)
+        return kwargs
 
     def before_predict(self) -> None:
         from gamdtp.submission import (
@@ -76,6 +93,12 @@ class GAMDTPCLI(LightningCLI):
                 print(f"wrote {result.path} ({result.num_scenarios} scenarios)")
 
 
+def latest_last_checkpoint(root: str | Path) -> Path | None:
+    """The most recently written ``last*.ckpt`` anywhere under ``root``, or ``None``."""
+    found = [path for path in Path(root).glob("**/last*.ckpt") if path.is_file()]
+    return max(found, key=lambda path: path.stat().st_mtime_ns, default=None)
+
+
 def _cli(args: list[str] | None, run: bool) -> GAMDTPCLI:
     set_parsing_settings(omegaconf_absolute_to_relative_paths=True)
     return GAMDTPCLI(
@@ -84,7 +107,7 @@ def _cli(args: list[str] | None, run: bool) -> GAMDTPCLI:
         subclass_mode_model=True,
         parser_kwargs={"parser_mode": "omegaconf+"},
         save_config_kwargs={"overwrite": True},
-        trainer_defaults={"default_root_dir": "runs", "callbacks": [RichProgressBar()]},
+        trainer_defaults={"default_root_dir": "runs"},
         args=args,
         run=run,
     )

@@ -7,15 +7,12 @@ step ``KILL_STEP``, in the middle of an epoch, right after ``ModelCheckpoint(eve
 wrote that step's checkpoint. ``gamdtp fit --ckpt_path <checkpoint>`` then resumes it, and its final
 weights, optimizer state and logged validation metric must equal those of an uninterrupted run.
 
-What a mid-epoch resume cannot restore today: Lightning restores the loop counters, but the
-DataLoader of :class:`~datamodules.datamodule.GAMDTPDataModule` has no ``state_dict`` /
-``load_state_dict``, so the resumed epoch starts a fresh iterator and trains the *first* remaining
-number of batches of the split again instead of the batches after the checkpoint (Lightning warns
-"your dataloader is not resumable"). The training scenes here are therefore copies of one scene
-(only the scenario id differs), so that the weights test checks everything else exactly, and
-:func:`test_resumed_epoch_trains_the_remaining_batches` (recorded scenario ids; strict xfail)
-documents the lost position. Lightning checkpoints also hold no RNG state, so with dropout or
-augmentation a resumed run is a different (equally valid) random draw, not the same run.
+Mid-epoch position: the training loader of :class:`~datamodules.datamodule.GAMDTPDataModule` is a
+``ResumableDataLoader`` (``state_dict`` / ``load_state_dict``: the shuffling generator and the
+batches delivered), so the resumed epoch trains exactly the batches after the checkpoint
+(:func:`test_resumed_epoch_trains_the_remaining_batches`, recorded scenario ids). Lightning
+checkpoints hold no RNG state, so with dropout or augmentation a resumed run is a different (equally
+valid) random draw, not the same run: these tests train without either.
 
 Preprocessing: ``gamdtp preprocess`` (in this process, or with two worker processes) is killed
 with its whole process group while it writes the cache: no manifest, every visible cache file loads,
@@ -228,11 +225,6 @@ def test_killed_mid_epoch_run_resumes_to_the_uninterrupted_result(runs: Runs, fu
     assert resumed_loss and resumed_loss == pytest.approx({s: full_loss[s] for s in resumed_loss}, rel=1e-6)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="GAMDTPDataModule's train DataLoader is not resumable (no state_dict/load_state_dict): the resumed "
-    "epoch restarts at the split's first batch (Lightning: 'your dataloader is not resumable')",
-)
 def test_resumed_epoch_trains_the_remaining_batches(runs: Runs, full_run: Path, killed_run: Path) -> None:
     resumed = runs.tmp / "resumed"
     if not (runs.batches / "resumed").exists():
@@ -242,11 +234,6 @@ def test_resumed_epoch_trains_the_remaining_batches(runs: Runs, full_run: Path, 
     assert runs.recorded("resumed") == expected
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="`--ckpt_path last` looks only in the new run's version_N/checkpoints folder (the CSV logger starts a "
-    "new version), finds nothing and silently trains from scratch",
-)
 def test_ckpt_path_last_resumes_the_killed_run(runs: Runs, killed_run: Path) -> None:
     resumed = _copy(killed_run, "resumed_last")
     result = runs.fit(resumed, ckpt_path="last", record="resumed_last")

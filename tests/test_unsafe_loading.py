@@ -114,11 +114,6 @@ def trained_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[s
     return args, next((tmp / "run").glob("lightning_logs/version_*/checkpoints/last.ckpt"))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the Trainer loads --ckpt_path with the user's --weights_only (default None: False for an http(s) URL, "
-    "which LightningCLI's own weights_only=True pre-read skips); gamdtp should force weights_only=True",
-)
 def test_every_checkpoint_load_is_weights_only(
     trained_checkpoint: tuple[list[str], Path], monkeypatch: pytest.MonkeyPatch
 ) -> None:
