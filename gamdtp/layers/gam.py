@@ -261,6 +261,12 @@ class GAMLayer(nn.Module):
             y, state = self.mamba.step(h[members], state)  # one streaming step per row: [S, D]
             index.append(members)
             values.append(y)
+        elif state is None and not return_state and members.numel():
+            for rows in _length_buckets(sequences, valid):  # [S_b, L_b] right-padded, similar lengths
+                rows_valid = rows >= 0
+                y = self.mamba(h[rows.clamp(min=0)], mask=rows_valid)  # [S_b, L_b, D]
+                index.append(rows[rows_valid])
+                values.append(y[rows_valid])  # [N_b, D]
         elif members.numel() or return_state:
             y = self.mamba(h[sequences.clamp(min=0)], mask=valid, initial_state=state, return_state=return_state)
             if return_state:
@@ -274,6 +280,32 @@ class GAMLayer(nn.Module):
         if index:
             out = out.index_copy(0, torch.cat(index), torch.cat(values))  # [N, D]
         return out, state if return_state else None
+
+
+def _length_buckets(sequences: Tensor, valid: Tensor, max_buckets: int = 4) -> list[Tensor]:
+    """The rows of ``sequences [S, L]`` compacted (valid entries first, in order) and grouped by
+    length, so that little padding is scanned: sorted by length, a new group starts where the
+    length falls to half the group's longest (at most ``max_buckets`` groups; empty rows dropped).
+    Each group is ``[S_b, L_b]`` with ``L_b`` its longest row. A compacted row is the same sequence
+    for :class:`~gamdtp.layers.Mamba2` (it skips padding), and rows are independent, so the outputs
+    equal those of one call over all rows."""
+    lengths = valid.sum(dim=1)  # [S]
+    if not bool((valid[:, 1:] <= valid[:, :-1]).all()):  # not right-padded: move valid entries first
+        order = torch.sort((~valid).to(torch.uint8), dim=1, stable=True).indices  # [S, L]
+        sequences = sequences.gather(1, order)
+    by_length = torch.argsort(lengths, descending=True, stable=True)  # [S]
+    sorted_lengths = lengths[by_length].tolist()
+    buckets, start = [], 0
+    while start < len(sorted_lengths) and sorted_lengths[start] > 0:
+        longest = sorted_lengths[start]
+        stop = start + 1
+        while stop < len(sorted_lengths) and sorted_lengths[stop] > 0 and (
+            2 * sorted_lengths[stop] > longest or len(buckets) == max_buckets - 1
+        ):
+            stop += 1
+        buckets.append(sequences[by_length[start:stop], :longest])
+        start = stop
+    return buckets
 
 
 def _check_sequences(sequences: Tensor, num_nodes: int) -> None:
