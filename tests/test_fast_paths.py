@@ -38,7 +38,7 @@ def test_group_size_must_divide_the_nodes() -> None:
 
 def test_mamba_over_length_buckets_equals_one_call(monkeypatch: pytest.MonkeyPatch) -> None:
     torch.manual_seed(0)
-    layer = GAMLayer(8, num_heads=2, fusion="mamba", mamba_kwargs={"d_state": 4, "head_dim": 4}).double()
+    layer = GAMLayer(8, num_heads=2, fusion="mamba", mamba_kwargs={"d_state": 4, "head_dim": 4}).double().eval()
     x = torch.randn(60, 8, dtype=torch.float64)
     lengths = [12, 11, 7, 6, 5, 3, 2, 1, 1, 0]
     sequences = torch.full((len(lengths), 14), -1)
