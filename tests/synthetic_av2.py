@@ -26,33 +26,15 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from datamodules.synthetic import SCHEMA
+
 NUM_HISTORICAL_STEPS = 50
 NUM_STEPS = 110
 STEP_NS = 100_000_000
 LANE_WIDTH = 3.5
 SEGMENT_LENGTH = 30.0
 
-_SCHEMA = pa.schema(
-    [
-        ("observed", pa.bool_()),
-        ("track_id", pa.string()),
-        ("object_type", pa.string()),
-        ("object_category", pa.int64()),
-        ("timestep", pa.int64()),
-        ("position_x", pa.float64()),
-        ("position_y", pa.float64()),
-        ("heading", pa.float64()),
-        ("velocity_x", pa.float64()),
-        ("velocity_y", pa.float64()),
-        ("scenario_id", pa.string()),
-        ("start_timestamp", pa.float64()),
-        ("end_timestamp", pa.float64()),
-        ("num_timestamps", pa.int64()),
-        ("focal_track_id", pa.string()),
-        ("city", pa.string()),
-    ]
-)
-"""The columns and types of the official scenario files."""
+_SCHEMA = SCHEMA  # the official columns and types, shared with the demo's generator
 
 _OTHER_TYPES = ("vehicle", "pedestrian", "cyclist", "bus", "static", "motorcyclist", "riderless_bicycle")
 _OTHER_CATEGORIES = (2, 1, 0, 2, 1)
