@@ -4,7 +4,8 @@ Both networks are built from the same seed and run on the same batches in this o
 robin, so the ratios are meaningful on a loaded machine even where absolute times are not. For each
 configuration and batch: a **training step** (forward, GAMDTP loss, backward, AdamW step) and an
 **inference** forward (``eval``, ``torch.no_grad``); the time is the minimum over the repeats and
-the peak memory the resident high-water mark above the resident size before the call
+the peak memory the resident high-water mark above the resident size before the call; the
+repeats run round robin over all cases
 (:func:`benchmarks.common.peak_memory_mib`). ``--profile`` prints the top operators of one GAMDTP
 training step (``torch.autograd.profiler``) and the modules that call ``aten::mul``.
 
@@ -123,24 +124,21 @@ def main(argv: list[str] | None = None) -> int:
     for net, optimizer in models.values():  # warm-up (allocator, lazy inits)
         train_step(net, optimizer, loss_fn, data[0])
         inference(net, data[0])
+    cases = {}
+    for i, batch in enumerate(data):
+        for fusion, (net, optimizer) in models.items():
+            cases[fusion, "train", i] = partial(train_step, net, optimizer, loss_fn, batch)
+            cases[fusion, "infer", i] = partial(inference, net, batch)
+    best: dict[tuple[str, str, int], float] = defaultdict(lambda: float("inf"))
+    for _ in range(repeats):  # round robin, so that a change of the machine's load hits every case alike
+        for key, case in cases.items():
+            best[key] = min(best[key], min_time_ms(case, 1))
     time_ms: dict[tuple[str, str], float] = defaultdict(float)
     memory: dict[tuple[str, str], float] = defaultdict(float)
-    for batch in data:
-        for fusion, (net, optimizer) in models.items():
-            cases = {
-                "train": partial(train_step, net, optimizer, loss_fn, batch),
-                "infer": partial(inference, net, batch),
-            }
-            for mode, case in cases.items():
-                time_ms[fusion, mode] += min_time_ms(case, repeats)
-    for batch in data:  # memory after all timings (see benchmarks.common.peak_memory_mib)
-        for fusion, (net, optimizer) in models.items():
-            cases = {
-                "train": partial(train_step, net, optimizer, loss_fn, batch),
-                "infer": partial(inference, net, batch),
-            }
-            for mode, case in cases.items():
-                memory[fusion, mode] = max(memory[fusion, mode], peak_memory_mib(case))
+    for (fusion, mode, _), value in best.items():
+        time_ms[fusion, mode] += value
+    for (fusion, mode, _), case in cases.items():  # memory after all timings (benchmarks.common.peak_memory_mib)
+        memory[fusion, mode] = max(memory[fusion, mode], peak_memory_mib(case))
     params = {fusion: sum(p.numel() for p in net.parameters()) for fusion, (net, _) in models.items()}
     print(f"parameters: gate {params['gate']:,}, attention {params['attention']:,}")
     print(f"{'mode':<6} {'config':<10} {'scenes/s':>9} {'peak MiB':>9}")
