@@ -29,8 +29,8 @@ Example config (LightningCLI ``data:`` section)::
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
 import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -43,6 +43,7 @@ from torch_geometric.transforms import BaseTransform, Compose
 from datamodules.dataset import ScenarioDataset, default_cache_dir, ensure_cache, read_manifest
 from datamodules.sources import SOURCES, ScenarioSource, make_source
 from datamodules.transforms import AgentOcclusion, HorizontalFlip, LaneOcclusion, TargetBuilder
+from gamdtp.distributed import UnrepeatedDistributedSampler
 
 log = logging.getLogger(__name__)
 
@@ -274,10 +275,18 @@ class GAMDTPDataModule(LightningDataModule):
                 pin_memory=self.pin_memory,
                 persistent_workers=self.persistent_workers and self.num_workers > 0,
             )
+        sampler = None
+        if role != "train" and self.trainer is not None and self.trainer.world_size > 1:
+            # evaluation under DDP: every scene on exactly one rank (Lightning's sampler pads with
+            # repeated scenes, which the metric sums would count twice)
+            sampler = UnrepeatedDistributedSampler(
+                self.datasets[role], num_replicas=self.trainer.world_size, rank=self.trainer.global_rank, shuffle=False
+            )
         return DataLoader(
             self.datasets[role],
             batch_size=self.batch_sizes[role],
-            shuffle=self.shuffle and role == "train",
+            shuffle=self.shuffle and role == "train" and sampler is None,
+            sampler=sampler,
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
             persistent_workers=self.persistent_workers and self.num_workers > 0,

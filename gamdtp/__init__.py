@@ -20,6 +20,7 @@ _EXPORTS: dict[str, str] = {
     "knn": "gamdtp.layers",
     "knn_graph": "gamdtp.layers",
     "sequences_from_ids": "gamdtp.layers",
+    "StreamingPredictor": "gamdtp.streaming",
 }
 
 __all__ = ["__version__", *_EXPORTS]

@@ -39,8 +39,8 @@ METRICS = ("val_minADE", "val_minFDE", "val_MR", "val_brier_minFDE")
 
 
 class _DataModule(GAMDTPDataModule):
-    """The package's datamodule with evaluation loaders that never repeat a scene under DDP
-    (``sampler="unrepeated"``) or Lightning's padding sampler (``sampler="padding"``)."""
+    """The package's datamodule (whose evaluation loaders never repeat a scene under DDP), or with
+    Lightning's padding sampler instead (``sampler="padding"``), to show the comparison can fail."""
 
     def __init__(self, *args, sampler: str = "unrepeated", **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -49,10 +49,10 @@ class _DataModule(GAMDTPDataModule):
     def val_dataloader(self):  # noqa: ANN201
         loader = super().val_dataloader()
         trainer = self.trainer
-        if trainer is None or trainer.world_size == 1:
+        if self.sampler == "unrepeated" or trainer is None or trainer.world_size == 1:
+            assert trainer is None or trainer.world_size == 1 or isinstance(loader.sampler, UnrepeatedDistributedSampler)
             return loader
-        kind = UnrepeatedDistributedSampler if self.sampler == "unrepeated" else DistributedSampler
-        sampler = kind(loader.dataset, num_replicas=trainer.world_size, rank=trainer.global_rank, shuffle=False)
+        sampler = DistributedSampler(loader.dataset, num_replicas=trainer.world_size, rank=trainer.global_rank, shuffle=False)
         return type(loader)(loader.dataset, batch_size=loader.batch_size, sampler=sampler)
 
 

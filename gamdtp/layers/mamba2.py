@@ -13,7 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from gamdtp.layers.ssd import ssd_scan, ssd_step
+from gamdtp.layers.ssd import ssd_step
+from gamdtp.layers.ssd_backends import ssd_scan_auto
 
 __all__ = ["GatedRMSNorm", "Mamba2", "Mamba2State"]
 
@@ -253,7 +254,7 @@ class Mamba2(nn.Module):
             [self.d_inner, self.n_groups * self.d_state, self.n_groups * self.d_state], dim=-1
         )  # [b, L, d_inner], [b, L, G·N], [b, L, G·N]
         x_ssm = x_ssm.unflatten(-1, (self.n_heads, self.head_dim))  # [b, L, H, P]
-        y, new_ssm_state = ssd_scan(
+        y, new_ssm_state = ssd_scan_auto(  # mamba-ssm's fused scan on CUDA when installed
             x_ssm,
             self._dt(dt),
             self._A(),
