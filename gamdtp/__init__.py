@@ -5,8 +5,7 @@ The public API is imported lazily so that ``import gamdtp`` (and the ``gamdtp`` 
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from gamdtp._lazy import lazy_exports
 
 __version__ = "0.1.0.dev0"
 
@@ -25,12 +24,4 @@ _EXPORTS: dict[str, str] = {
 
 __all__ = ["__version__", *_EXPORTS]
 
-
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module 'gamdtp' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(__all__)
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -15,8 +15,7 @@ values for all but one of them.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from gamdtp._lazy import lazy_exports
 
 # public name -> module; imported on first use, so that e.g. `gamdtp validate-submission` does not
 # pay for Lightning and torchmetrics
@@ -45,14 +44,4 @@ _EXPORTS: dict[str, str] = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -10,8 +10,7 @@ per-rank parts without duplicates (:func:`merge_parts`).
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from gamdtp._lazy import lazy_exports
 
 # public name -> module; imported on first use, so that e.g. `gamdtp validate-submission` does not
 # pay for Lightning and torchmetrics
@@ -40,14 +39,4 @@ _EXPORTS: dict[str, str] = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(_EXPORTS[name]), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)
