@@ -18,24 +18,9 @@ from torch_geometric.data import HeteroData
 
 from gamdtp.evaluation import DATASETS, JOINT_DATASETS, Evaluator
 from gamdtp.losses import GAMDTPLoss
-from gamdtp.metrics import trajectory_yaw
 from gamdtp.network import GAMDTP, GAMDTPConfig
 from gamdtp.optim import parameter_groups, warmup_cosine
-from gamdtp.prediction import Predictions
-
-
-def _as_list(value: Any) -> list[Any]:
-    if isinstance(value, Tensor):
-        return value.flatten().tolist()
-    return list(value) if isinstance(value, (list, tuple)) else [value]
-
-
-def _flatten(values: Any) -> list[Any]:
-    """A batched per-agent list attribute is a list of per-scenario lists; flatten it."""
-    values = list(values)
-    if values and isinstance(values[0], (list, tuple)):
-        return [v for sub in values for v in sub]
-    return values
+from gamdtp.prediction import Predictions, predictions_at_step
 
 
 def num_scenarios(data: HeteroData) -> int:
@@ -109,34 +94,10 @@ class ForecastingModule(LightningModule):
         return self.to_predictions(data, trajectories, probabilities, self.submitted_agents(data))
 
     def to_predictions(self, data: HeteroData, trajectories: Tensor, probabilities: Tensor, agent_mask: Tensor) -> Predictions:
-        """World-frame :class:`Predictions` of the agents in ``agent_mask [N]``; probabilities in
-        float64, renormalised to sum to one."""
-        agent = data["agent"]
-        rows = agent_mask.nonzero().flatten()  # [A]
-        batch = agent_batch(data)[rows]  # [A]
-        origin = data.origin.view(-1, 2).to(torch.float64)  # [B, 2]
-        local = trajectories[rows].detach().to(torch.float64)  # [A, K, F, 2]
-        current = self.num_historical_steps - 1
-        yaw = trajectory_yaw(
-            local,
-            mode=self.submission_yaw,  # type: ignore[arg-type]
-            start_position=agent.position[rows, current].to(torch.float64)[:, None],
-            start_heading=agent.heading[rows, current].to(torch.float64)[:, None],
-        )  # [A, K, F]
-        probabilities = probabilities[rows].detach().to(torch.float64).clamp_min(0)  # [A, K]
-        probabilities = probabilities / probabilities.sum(-1, keepdim=True).clamp_min(1e-12)
-        track_ids = _flatten(agent.track_id)
-        return Predictions(
-            dataset=self.dataset,
-            scenario_ids=[str(s) for s in _as_list(data.scenario_id)],
-            case_ids=[int(c) for c in _as_list(data.case_id)],
-            track_ids=[str(track_ids[i]) for i in rows.tolist()],
-            batch=batch.cpu(),
-            trajectories=(local + origin[batch].view(-1, 1, 1, 2)).cpu(),
-            probabilities=probabilities.cpu(),
-            focal_mask=agent.focal_mask[rows].cpu(),
-            ego_mask=agent.av_mask[rows].cpu(),
-            yaw=yaw.cpu(),
+        """World-frame :class:`Predictions` of the agents in ``agent_mask [N]`` (see
+        :func:`gamdtp.prediction.predictions_at_step`), with this module's submission yaw."""
+        return predictions_at_step(
+            data, trajectories, probabilities, agent_mask, self.num_historical_steps - 1, self.submission_yaw, self.dataset
         )
 
 

@@ -41,7 +41,7 @@ from gamdtp.modules.map_encoder import MapEncoder
 from gamdtp.modules.memory import StreamMemory
 from gamdtp.modules.quality import QualityScore
 from gamdtp.modules.stage import PredictionStage, QueryPoses, StageContext
-from gamdtp.prediction import Predictions
+from gamdtp.prediction import Predictions, predictions_at_step
 
 FUSIONS = ("gate", "attention", "mamba", "sum")
 
@@ -136,30 +136,20 @@ class GAMDTPOutput:
 
         ``agent_mask [N]`` selects the agents (default: scored agents visible at the current step).
         Probabilities are the softmax of the logits, in float64. ``with_yaw`` adds the heading of
-        each predicted displacement (the first from the last observed position).
+        each predicted displacement (the first from the last observed position; see
+        :func:`gamdtp.prediction.predictions_at_step`).
         """
         agent = data["agent"]
         last = self.valid_mask.size(1) - 1
         if agent_mask is None:
             agent_mask = agent.scored_mask & self.valid_mask[:, last]
-        rows = agent_mask.nonzero().flatten()  # [A]
-        batch = _agent_batch(data)[rows]  # [A]
-        origin = data.origin.view(-1, 2).to(torch.float64)  # [B, 2]
-        local = self.trajectories(keep_proposal_below)[rows, last].detach().to(torch.float64)  # [A, K, F, 2]
-        world = local + origin[batch].view(-1, 1, 1, 2)  # [A, K, F, 2]
-        yaw = _yaw(local, agent.position[rows, last].to(torch.float64)) if with_yaw else None
-        track_ids = _flat(agent.track_id)
-        return Predictions(
-            dataset=_first(data.dataset),
-            scenario_ids=_as_list(data.scenario_id),
-            case_ids=[int(c) for c in _as_list(data.case_id)],
-            track_ids=[track_ids[i] for i in rows.tolist()],
-            batch=batch,
-            trajectories=world,
-            probabilities=torch.softmax(self.logits[rows, last].detach().to(torch.float64), dim=-1),
-            focal_mask=agent.focal_mask[rows],
-            ego_mask=agent.av_mask[rows],
-            yaw=yaw,
+        return predictions_at_step(
+            data,
+            self.trajectories(keep_proposal_below)[:, last],
+            torch.softmax(self.logits[:, last].detach().to(torch.float64), dim=-1),
+            agent_mask,
+            last,
+            yaw_mode="diff" if with_yaw else None,
         )
 
 
@@ -349,28 +339,3 @@ def _pairs_to_dense(values: Tensor, layout: QueryLayout) -> Tensor:
     out = values.new_zeros(layout.pair_index.size(0), layout.num_steps, *values.shape[1:])  # [N, H, ...]
     out[layout.agent, layout.step] = values
     return out
-
-
-def _yaw(trajectories: Tensor, last_position: Tensor) -> Tensor:
-    """Heading of each displacement of ``trajectories [A, K, F, 2]``, the first from ``last_position [A, 2]``."""
-    start = last_position.view(-1, 1, 1, 2).expand(-1, trajectories.size(1), 1, 2)  # [A, K, 1, 2]
-    step = torch.diff(torch.cat([start, trajectories], dim=2), dim=2)  # [A, K, F, 2]
-    return torch.atan2(step[..., 1], step[..., 0])  # [A, K, F]
-
-
-def _as_list(value: Any) -> list[Any]:
-    if isinstance(value, Tensor):
-        return value.flatten().tolist()
-    return list(value) if isinstance(value, (list, tuple)) else [value]
-
-
-def _first(value: Any) -> Any:
-    return _as_list(value)[0]
-
-
-def _flat(values: Any) -> list[Any]:
-    """A batched list attribute is a list of per-scenario lists; flatten it."""
-    values = list(values)
-    if values and isinstance(values[0], (list, tuple)):
-        return [v for sub in values for v in sub]
-    return values

@@ -7,9 +7,15 @@ coordinates** (the scene origin added back), so writers never need the model or 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
+
+from gamdtp.metrics.yaw import trajectory_yaw
+
+if TYPE_CHECKING:
+    from torch_geometric.data import HeteroData
 
 
 @dataclass
@@ -62,3 +68,64 @@ class Predictions:
             ego_mask=self.ego_mask[rows],
             yaw=None if self.yaw is None else self.yaw[rows],
         )
+
+
+def _as_list(value: Any) -> list[Any]:
+    if isinstance(value, Tensor):
+        return value.flatten().tolist()
+    return list(value) if isinstance(value, (list, tuple)) else [value]
+
+
+def _flatten(values: Any) -> list[Any]:
+    """A batched per-agent list attribute is a list of per-scenario lists; flatten it."""
+    values = list(values)
+    if values and isinstance(values[0], (list, tuple)):
+        return [v for sub in values for v in sub]
+    return values
+
+
+def predictions_at_step(
+    data: HeteroData,
+    trajectories: Tensor,
+    probabilities: Tensor,
+    agent_mask: Tensor,
+    step: int,
+    yaw_mode: str | None = "smoothed",
+    dataset: str | None = None,
+) -> Predictions:
+    """World-frame :class:`Predictions` of the agents in ``agent_mask [N]`` of a batch ``data``.
+
+    ``trajectories [N, K, F, 2]`` are predicted from historical step ``step`` in the origin frame of
+    ``data`` (the frame of ``agent.position``); ``probabilities [N, K]`` are renormalised to sum to one
+    in float64. ``yaw_mode`` (``"smoothed"``, ``"diff"`` or ``None`` for no yaw) picks
+    :func:`gamdtp.metrics.yaw.trajectory_yaw`'s rule, from the agent's position and heading at ``step``.
+    """
+    agent = data["agent"]
+    rows = agent_mask.nonzero().flatten()  # [A]
+    scene = agent.batch if "batch" in agent else torch.zeros(agent.num_nodes, dtype=torch.long, device=rows.device)
+    batch = scene[rows]  # [A]
+    origin = data.origin.view(-1, 2).to(torch.float64)  # [B, 2]
+    local = trajectories[rows].detach().to(torch.float64)  # [A, K, F, 2]
+    yaw = None
+    if yaw_mode is not None:
+        yaw = trajectory_yaw(
+            local,
+            mode=yaw_mode,  # type: ignore[arg-type]
+            start_position=agent.position[rows, step].to(torch.float64)[:, None],
+            start_heading=agent.heading[rows, step].to(torch.float64)[:, None],
+        ).cpu()  # [A, K, F]
+    probabilities = probabilities[rows].detach().to(torch.float64).clamp_min(0)  # [A, K]
+    probabilities = probabilities / probabilities.sum(-1, keepdim=True).clamp_min(1e-12)
+    track_ids = _flatten(agent.track_id)
+    return Predictions(
+        dataset=dataset if dataset is not None else str(_as_list(data.dataset)[0]),
+        scenario_ids=[str(s) for s in _as_list(data.scenario_id)],
+        case_ids=[int(c) for c in _as_list(data.case_id)],
+        track_ids=[str(track_ids[i]) for i in rows.tolist()],
+        batch=batch.cpu(),
+        trajectories=(local + origin[batch].view(-1, 1, 1, 2)).cpu(),
+        probabilities=probabilities.cpu(),
+        focal_mask=agent.focal_mask[rows].cpu(),
+        ego_mask=agent.av_mask[rows].cpu(),
+        yaw=yaw,
+    )
