@@ -246,7 +246,9 @@ class InteractionSource(ScenarioSource):
         windows: which recording windows this source holds: ``"all"``, or the ``"train"`` /
             ``"val"`` part of a time-based split of each recording
             (:func:`~datamodules.readers.interaction.split_windows_in_time`, with
-            ``val_fraction`` and ``gap_frames``); each part has its own cache folder.
+            ``val_fraction`` and ``gap_frames``, cut at a frame set by the recording's frame span
+            alone, so the training part may use a smaller ``window_stride`` than the validation
+            part); each part has its own cache folder.
     """
 
     dataset = "interaction"
@@ -334,7 +336,9 @@ class InteractionSource(ScenarioSource):
         starts = recording_window_starts(first, last, self.window_frames, self.window_stride)
         if self.windows == "all":
             return starts
-        train, val = split_windows_in_time(starts, self.window_frames, self.val_fraction, self.gap_frames)
+        train, val = split_windows_in_time(
+            starts, self.window_frames, self.val_fraction, self.gap_frames, span=(first, last)
+        )
         return train if self.windows == "train" else val
 
     def _parse(self, key: str) -> tuple[Path, int]:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from synthetic_argoverse1 import demo_lanes, regular_timestamps, sequence_rows, write_derived_map, write_sequence_csv
 from synthetic_av2 import write_av2_scenario
-from synthetic_interaction import SyntheticTrack, write_case_csv, write_lanelet2_osm
+from synthetic_interaction import SyntheticTrack, write_case_csv, write_lanelet2_osm, write_recording
 
 from datamodules.dataset import CacheNotReadyError, ScenarioDataset, build_cache
 from datamodules.errors import ScenarioReadError
@@ -56,6 +56,28 @@ def test_interaction_case_files_one_group_per_file(tmp_path: Path) -> None:
     assert source.read("LOC2_val-7").city == "LOC2"
     with pytest.raises(ValueError, match="recordings only"):
         make_source("interaction", tmp_path, "val", windows="train").keys()
+
+
+@pytest.mark.parametrize(("train_stride", "val_stride"), [(1, 10), (13, 7), (10, 10)])
+def test_interaction_recording_split_ignores_the_strides(tmp_path: Path, train_stride: int, val_stride: int) -> None:
+    """Training windows cut with a smaller stride than the validation ones still never share a
+    frame with them: the cut depends on the recording's frame span only."""
+    last_frame = 403
+    write_recording(
+        tmp_path / "train" / "LOC",
+        [SyntheticTrack("1", "car", 1, last_frame, (0.0, 0.0), (5.0, 0.0))],
+        [SyntheticTrack("P1", "pedestrian/bicycle", 5, 60, (3.0, 3.0), (1.0, 0.0))],
+    )
+
+    def starts(windows: str, stride: int) -> list[int]:
+        keys = make_source("interaction", tmp_path, "train", windows=windows, window_stride=stride).keys()
+        return [int(key.rpartition("-f")[2]) for key in keys]
+
+    train, val = starts("train", train_stride), starts("val", val_stride)
+    boundary = 1 + round(0.8 * last_frame)  # frames 1..403 cut at 0.8 of their span
+    assert train == list(range(1, boundary - 40 - 39, train_stride))
+    assert val == [start for start in range(1, last_frame - 38, val_stride) if start >= boundary]
+    assert train and val and max(train) + 39 + 40 < min(val)
 
 
 def test_interaction_missing_map_is_a_named_error_for_each_case(tmp_path: Path) -> None:

@@ -623,14 +623,17 @@ def split_windows_in_time(
     window_frames: int = NUM_HISTORICAL_STEPS + NUM_FUTURE_STEPS,
     val_fraction: float = 0.2,
     gap_frames: int = NUM_HISTORICAL_STEPS + NUM_FUTURE_STEPS,
+    span: tuple[int, int] | None = None,
 ) -> tuple[list[int], list[int]]:
     """Split window start frames into (train, val) by time, the validation windows last.
 
-    The recording span ``[first start, last start + window_frames - 1]`` is cut at frame
+    The recording span ``[first, last]`` (``span``, the recording's first and last frame; default
+    ``[first start, last start + window_frames - 1]``) is cut at frame
     ``B = first + round((1 - val_fraction) * span length)``: validation windows start at ``B`` or
     later, training windows end before ``B - gap_frames``. So a training window and a validation
     window never share a frame, and at least ``gap_frames`` frames (default one window, 4 s at
-    10 Hz) separate them; the windows in between are in neither split.
+    10 Hz) separate them; the windows in between are in neither split. With ``span`` given the cut
+    does not depend on the stride, so the two parts may be cut with different strides.
     """
     if not 0.0 < val_fraction < 1.0:
         raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
@@ -639,7 +642,7 @@ def split_windows_in_time(
     starts = sorted(int(start) for start in start_frames)
     if not starts:
         return [], []
-    first, last = starts[0], starts[-1] + window_frames - 1
+    first, last = span if span is not None else (starts[0], starts[-1] + window_frames - 1)
     boundary = first + math.floor((1.0 - val_fraction) * (last - first + 1) + 0.5)
     val = [start for start in starts if start >= boundary]
     train = [start for start in starts if start + window_frames - 1 < boundary - gap_frames]
