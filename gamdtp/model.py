@@ -9,6 +9,7 @@ test metrics through :class:`gamdtp.evaluation.Evaluator`, ``predict_step`` retu
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -107,8 +108,10 @@ class GAMDTPModule(ForecastingModule):
     Network arguments are those of :class:`gamdtp.network.GAMDTPConfig`; ``joint`` defaults to
     ``True`` for INTERACTION (one winner-takes-all mode per scene). ``keep_proposal_below``: at
     inference, keep the proposal of a mode whose predicted quality score is below this value
-    (``None``: always the refinement). ``warmup_epochs`` / ``max_epochs`` shape the schedule,
-    which is stepped per epoch.
+    (``None``: always the refinement). ``warmup_epochs`` / ``max_epochs`` shape the warm-up +
+    cosine schedule; ``schedule_interval="epoch"`` steps it once per epoch (HPNet), ``"step"`` once
+    per optimiser step, with the two lengths converted to steps (fractions of an epoch allowed), which
+    suits short runs of a few long epochs.
 
     ``score_target_max`` clips the quality-score target of eq. 9. Read literally (Algorithm 1), the
     target is ``|d_p - d_r| / epsilon`` for every agent whose refinement error is the running
@@ -138,6 +141,7 @@ class GAMDTPModule(ForecastingModule):
         max_num_neighbors: int | None = None,
         mamba_kwargs: dict[str, Any] | None = None,
         gam_residual: str = "paper",
+        mode_anchor_std: float | None = None,
         joint: bool | None = None,
         score_weight: float = 0.01,
         score_target_max: float | None = 1.0,
@@ -145,11 +149,14 @@ class GAMDTPModule(ForecastingModule):
         keep_proposal_below: float | None = None,
         lr: float = 3e-4,
         weight_decay: float = 1e-4,
-        warmup_epochs: int = 4,
-        max_epochs: int = 64,
+        warmup_epochs: float = 4,
+        max_epochs: float = 64,
+        schedule_interval: str = "epoch",
         submission_yaw: str = "smoothed",
     ) -> None:
         super().__init__(dataset, num_historical_steps, num_future_steps, submission_yaw)
+        if schedule_interval not in ("epoch", "step"):
+            raise ValueError(f"schedule_interval must be 'epoch' or 'step', not {schedule_interval!r}")
         self.save_hyperparameters()
         self.net = GAMDTP(
             GAMDTPConfig(
@@ -171,6 +178,7 @@ class GAMDTPModule(ForecastingModule):
                 max_num_neighbors=max_num_neighbors,
                 mamba_kwargs=dict(mamba_kwargs or {}),
                 gam_residual=gam_residual,
+                mode_anchor_std=mode_anchor_std,
             )
         )
         self.loss = GAMDTPLoss(
@@ -206,5 +214,14 @@ class GAMDTPModule(ForecastingModule):
     def configure_optimizers(self) -> dict[str, Any]:
         groups = parameter_groups(self, self.hparams.weight_decay)
         optimizer = torch.optim.AdamW(groups, lr=self.hparams.lr)
-        scheduler = warmup_cosine(optimizer, self.hparams.warmup_epochs, self.hparams.max_epochs)
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+        interval = self.hparams.schedule_interval
+        per_epoch = self._steps_per_epoch() if interval == "step" else 1
+        warmup, total = (round(self.hparams[name] * per_epoch) for name in ("warmup_epochs", "max_epochs"))
+        scheduler = warmup_cosine(optimizer, warmup, max(1, total))
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": interval}}
+
+    def _steps_per_epoch(self) -> int:
+        """Optimiser steps per training epoch (reading it sets up the training loader)."""
+        trainer = self.trainer
+        _ = trainer.estimated_stepping_batches  # sets up the training data
+        return max(1, math.ceil(trainer.num_training_batches / trainer.accumulate_grad_batches))
