@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from gamdtp.layers.causal_conv import causal_depthwise_conv1d
 from gamdtp.layers.ssd import ssd_step
 from gamdtp.layers.ssd_backends import ssd_scan_auto
 
@@ -241,16 +242,16 @@ class Mamba2(nn.Module):
     ) -> tuple[Tensor, Mamba2State | None]:
         """The layer for sequences whose valid steps form a prefix of each row (outputs after it are garbage)."""
         batch, length, _ = x.shape
-        z, xBC, dt = self.in_proj(x).split([self.d_inner, self.conv_dim, self.n_heads], dim=-1)
-        xBC = xBC.transpose(1, 2)  # [b, conv_dim, L]
+        z, xBC, dt = self.in_proj(x).split([self.d_inner, self.conv_dim, self.n_heads], dim=-1)  # xBC: [b, L, C]
         conv_state = ssm_state = None
         if initial_state is not None:
             conv_state, ssm_state = initial_state
-            conv_in = torch.cat([conv_state[..., 1:].to(xBC.dtype), xBC], dim=-1)  # [b, conv_dim, d_conv - 1 + L]
+            context = conv_state[..., 1:].transpose(1, 2).to(xBC.dtype)  # last d_conv - 1 inputs, [b, d_conv - 1, C]
+            extended = torch.cat([context, xBC], dim=1)  # [b, d_conv - 1 + L, conv_dim]
+            conv_out = causal_depthwise_conv1d(extended, self.conv1d.weight, self.conv1d.bias)[:, self.d_conv - 1 :]
         else:
-            conv_in = F.pad(xBC, (self.d_conv - 1, 0))  # causal zero left-padding
-        conv_out = F.conv1d(conv_in, self.conv1d.weight, self.conv1d.bias, groups=self.conv_dim)  # [b, conv_dim, L]
-        x_ssm, B, C = F.silu(conv_out.transpose(1, 2)).split(
+            conv_out = causal_depthwise_conv1d(xBC, self.conv1d.weight, self.conv1d.bias)  # zeros before t = 0
+        x_ssm, B, C = F.silu(conv_out).split(
             [self.d_inner, self.n_groups * self.d_state, self.n_groups * self.d_state], dim=-1
         )  # [b, L, d_inner], [b, L, G·N], [b, L, G·N]
         x_ssm = x_ssm.unflatten(-1, (self.n_heads, self.head_dim))  # [b, L, H, P]
@@ -272,7 +273,7 @@ class Mamba2(nn.Module):
         # conv cache: the last d_conv inputs up to the last valid step (context columns, then the sequence)
         if conv_state is None:
             conv_state = xBC.new_zeros(batch, self.conv_dim, self.d_conv)
-        history = torch.cat([conv_state.to(xBC.dtype), xBC], dim=-1)  # [b, conv_dim, d_conv + L]
+        history = torch.cat([conv_state.to(xBC.dtype), xBC.transpose(1, 2)], dim=-1)  # [b, conv_dim, d_conv + L]
         n_valid = torch.full((batch,), length, device=x.device) if mask is None else mask.sum(dim=1)  # [b]
         window = n_valid.unsqueeze(-1) + torch.arange(self.d_conv, device=x.device)  # [b, d_conv]
         new_conv_state = history.gather(2, window.unsqueeze(1).expand(-1, self.conv_dim, -1))  # [b, conv_dim, d_conv]

@@ -1,0 +1,80 @@
+r"""Causal depthwise 1-D convolution along time, channels last (the short convolution of Mamba2).
+
+For an input :math:`x \in \mathbb{R}^{B \times L \times C}`, a kernel :math:`w \in \mathbb{R}^{C \times d}` and a
+bias :math:`b \in \mathbb{R}^{C}`:
+
+.. math::
+    y_{t,c} = b_c + \sum_{i=0}^{d-1} w_{c,i}\, x_{t-(d-1-i),c}, \qquad x_{t,c} = 0 \text{ for } t < 0,
+
+which is ``F.conv1d(F.pad(x.transpose(1, 2), (d - 1, 0)), w.unsqueeze(1), b, groups=C).transpose(1, 2)``.
+
+:func:`causal_depthwise_conv1d` computes it as ``d`` shifted multiply-adds on the ``[B, L, C]`` layout the
+input projection produces, with a hand-written backward of the same form: no transposes, no padded copy, and
+none of the slow generic depthwise-convolution backward of the CPU backends (the largest single operator of a
+GAMDTP training step before; see ``benchmarks/bench_conv.py``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+__all__ = ["causal_depthwise_conv1d"]
+
+
+class _CausalDepthwiseConv1d(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        length, taps = x.shape[1], weight.shape[1]
+        y = x * weight[:, taps - 1]  # shift 0, [B, L, C]
+        if bias is not None:
+            y += bias
+        for shift in range(1, min(taps, length + 1)):
+            if shift < length:
+                y[:, shift:].addcmul_(x[:, : length - shift], weight[:, taps - 1 - shift])  # y_t += w x_{t-shift}
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        return y
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None, Tensor | None]:
+        x, weight = ctx.saved_tensors
+        length, taps = x.shape[1], weight.shape[1]
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_x = grad * weight[:, taps - 1]  # [B, L, C]
+            for shift in range(1, min(taps, length)):
+                grad_x[:, : length - shift].addcmul_(grad[:, shift:], weight[:, taps - 1 - shift])
+            grad_x = grad_x.to(x.dtype)
+        if ctx.needs_input_grad[1]:
+            flat_grad, flat_x = grad.reshape(-1, grad.shape[-1]), x.reshape(-1, x.shape[-1])  # [B·L, C]
+            columns = [(flat_grad * flat_x).sum(0)]  # tap d-1 (shift 0)
+            for shift in range(1, taps):
+                if shift < length:
+                    columns.append((grad[:, shift:] * x[:, : length - shift]).sum((0, 1)))  # [C]
+                else:
+                    columns.append(torch.zeros_like(columns[0]))
+            grad_w = torch.stack(columns[::-1], dim=1).to(weight.dtype)  # [C, d], tap i = shift d-1-i
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_b = grad.sum((0, 1))
+        return grad_x, grad_w, grad_b
+
+
+def causal_depthwise_conv1d(x: Tensor, weight: Tensor, bias: Tensor | None = None) -> Tensor:
+    """``x [B, L, C]``, ``weight [C, d]`` (or ``nn.Conv1d``'s ``[C, 1, d]``), ``bias [C]`` -> ``[B, L, C]``.
+
+    Tap ``d - 1`` multiplies the current step, tap ``0`` the step ``d - 1`` earlier; steps before the
+    sequence are zeros (to continue a sequence, prepend its last ``d - 1`` inputs and drop their outputs).
+    """
+    if weight.dim() == 3:
+        weight = weight.squeeze(1)
+    if x.dim() != 3 or weight.dim() != 2 or weight.shape[0] != x.shape[-1]:
+        raise ValueError(
+            f"causal_depthwise_conv1d: x must be [B, L, C] and weight [C, d], got {tuple(x.shape)} "
+            f"and {tuple(weight.shape)}"
+        )
+    if bias is not None and bias.shape != (x.shape[-1],):
+        raise ValueError(f"causal_depthwise_conv1d: bias must be [{x.shape[-1]}], got {tuple(bias.shape)}")
+    return _CausalDepthwiseConv1d.apply(x, weight, bias)
