@@ -67,6 +67,12 @@ class GAMDTPConfig:
         mamba_kwargs: forwarded to every Mamba2 layer (``d_state``, ``head_dim``, ``expand``, ...).
         gam_residual: ``"paper"`` (eq. 8 literally, which carries ``P`` twice) or ``"single"``
             (one residual ``P``); see :class:`gamdtp.layers.GAMLayer`.
+        mode_anchor_std: ``None`` (the paper, HPNet): the modes differ only by their learned tokens.
+            A number: every mode also adds a learned anchor trajectory ``[F, 2]`` to its proposal (in
+            the agent's frame), initialised as a straight line from 0 to an endpoint drawn from
+            ``N(0, mode_anchor_std^2 I)`` metres. The winner-takes-all loss then trains each anchor on
+            the futures its mode wins (an online clustering of the residuals), which keeps the modes
+            apart where the tokens alone collapse to one trajectory (small training sets).
     """
 
     num_historical_steps: int = 20
@@ -87,6 +93,7 @@ class GAMDTPConfig:
     max_num_neighbors: int | None = None
     mamba_kwargs: dict[str, Any] = field(default_factory=dict)
     gam_residual: str = "paper"
+    mode_anchor_std: float | None = None
 
     def __post_init__(self) -> None:
         if self.fusion not in FUSIONS:
@@ -98,6 +105,8 @@ class GAMDTPConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.num_mamba_layers < 0:
             raise ValueError(f"num_mamba_layers must be >= 0, got {self.num_mamba_layers}")
+        if self.mode_anchor_std is not None and not self.mode_anchor_std > 0:
+            raise ValueError(f"mode_anchor_std must be None or > 0, got {self.mode_anchor_std}")
 
 
 @dataclass
@@ -166,6 +175,12 @@ class GAMDTP(nn.Module):
         self.map_encoder = MapEncoder(c.hidden_dim, c.num_heads, c.dropout, c.lane_hops)
         self.mode_tokens = nn.Embedding(c.num_modes, c.hidden_dim)
         nn.init.normal_(self.mode_tokens.weight, std=0.02)
+        self.mode_anchors = None
+        if c.mode_anchor_std is not None:
+            endpoints = torch.randn(c.num_modes, 1, 2) * c.mode_anchor_std  # [K, 1, 2]
+            ramp = torch.arange(1, c.num_future_steps + 1).view(1, -1, 1) / c.num_future_steps  # [1, F, 1]
+            self.mode_anchors = nn.Parameter(endpoints * ramp)  # [K, F, 2], agent frame
+            self.mode_anchors._no_weight_decay = True  # type: ignore[attr-defined]
         stage = {
             "hidden_dim": c.hidden_dim,
             "num_heads": c.num_heads,
@@ -219,6 +234,8 @@ class GAMDTP(nn.Module):
         proposal_embedding, proposal = self.proposal(
             queries, QueryPoses(ctx.pair_position, ctx.pair_heading, shared_over_modes=True), ctx, scoped("proposal")
         )  # [Q, D], [Q, F, 2]
+        if self.mode_anchors is not None:
+            proposal = (proposal.view(layout.num_pairs, layout.num_modes, -1, 2) + self.mode_anchors).flatten(0, 1)
         refinement_embedding, refinement = self._refine(
             proposal.detach(), frame_position, frame_heading, ctx, scoped("refinement")
         )

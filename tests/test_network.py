@@ -18,6 +18,7 @@ from datamodules.scenario import RawScenario
 from datamodules.transforms import TargetBuilder
 from gamdtp.losses import GAMDTPLoss
 from gamdtp.network import GAMDTP, GAMDTPConfig, GAMDTPOutput
+from gamdtp.optim import parameter_groups
 
 H, F, K = 6, 4, 3
 TINY = {
@@ -223,7 +224,32 @@ def test_ablation_switches(overrides: dict) -> None:
     assert len(model.proposal.backbone.mamba_block.layers) == model.config.num_mamba_layers
 
 
+def test_mode_anchors_shift_each_proposal_in_its_agent_frame() -> None:
+    """With ``mode_anchor_std`` every proposal is the anchor-free proposal plus its mode's anchor,
+    rotated into the agent's frame at ``t``; the initial anchors are straight lines from 0."""
+    model = tiny_model(mode_anchor_std=2.0)
+    anchors = model.mode_anchors.detach().clone()  # [K, F, 2]
+    steps = torch.arange(1, F + 1).view(1, F, 1) / F
+    torch.testing.assert_close(anchors, anchors[:, -1:] * steps)
+    assert anchors[:, -1].norm(dim=-1).min() > 0
+    g = graph(make_raw(6))
+    with_anchors = model(g)
+    with torch.no_grad():
+        model.mode_anchors.zero_()
+    without = model(g)
+    valid = with_anchors.valid_mask
+    cos, sin = with_anchors.frame_heading.cos(), with_anchors.frame_heading.sin()  # [N, H]
+    rotation = torch.stack([torch.stack([cos, -sin], -1), torch.stack([sin, cos], -1)], -2)  # [N, H, 2, 2]
+    expected = without.proposal + torch.einsum("nhij,kfj->nhkfi", rotation, anchors)
+    torch.testing.assert_close(with_anchors.proposal[valid], expected[valid], atol=1e-4, rtol=0)
+    assert not torch.allclose(with_anchors.refinement[valid], without.refinement[valid])
+    decay, no_decay = parameter_groups(model, 1e-4)
+    assert any(p is model.mode_anchors for p in no_decay["params"])
+
+
 def test_config_errors() -> None:
+    with pytest.raises(ValueError, match="mode_anchor_std"):
+        GAMDTPConfig(mode_anchor_std=0.0)
     with pytest.raises(ValueError, match="fusion"):
         GAMDTPConfig(fusion="gated")
     with pytest.raises(ValueError, match="divisible"):
