@@ -156,7 +156,28 @@ class GAMDTPDataModule(LightningDataModule):
         self.num_visible_steps = num_visible_steps
         self.source_options = dict(source_options or {})
         self.split_options = {role: dict(options) for role, options in (split_options or {}).items()}
+        self._check_time_split()
         self.datasets: dict[Role, ScenarioDataset] = {}
+
+    def _check_time_split(self) -> None:
+        """Refuse a time split of one recording split whose other part is missing: the training
+        windows would then share frames with the validation windows."""
+        split = self.splits["train"]
+        if split is None or split != self.splits["val"]:
+            return
+        windows = {
+            role: {**self.source_options, **self.split_options.get(role, {})}.get("windows", "all")
+            for role in ("train", "val")
+        }
+        if (windows["train"] == "train") == (windows["val"] == "val"):
+            return
+        raise ValueError(
+            f"data.split_options: split {split!r} is used for training with windows={windows['train']!r} and for "
+            f"validation with windows={windows['val']!r}, so training windows overlap validation windows; set "
+            "data.split_options.train.windows: train and data.split_options.val.windows: val (a command-line "
+            "override of one key, e.g. --data.split_options.train.window_stride, replaces the role's whole "
+            "dict: pass --data.split_options.train '{windows: train, window_stride: 2}')"
+        )
 
     # --- sources and transforms ----------------------------------------------------------------
 

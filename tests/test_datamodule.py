@@ -169,6 +169,22 @@ def test_interaction_recording_time_split_through_split_options(tmp_path: Path) 
     _check_batch(next(iter(module.train_dataloader())), min(3, len(train)), 10, 30)
 
 
+@pytest.mark.parametrize(
+    "split_options",
+    [
+        {"train": {"window_stride": 2}, "val": {"windows": "val"}},  # a one-key override replaced train's dict
+        {"train": {"windows": "train"}},
+        {"train": {"windows": "all"}, "val": {"windows": "val"}},
+    ],
+)
+def test_a_time_split_with_one_part_missing_is_refused(split_options: dict) -> None:
+    with pytest.raises(ValueError, match="training windows overlap validation windows"):
+        GAMDTPDataModule(
+            "root", "interaction", train_split="recorded", val_split="recorded", split_options=split_options
+        )
+    GAMDTPDataModule("root", "interaction", train_split="recorded", val_split="other", split_options=split_options)
+
+
 # --- real samples --------------------------------------------------------------------------------
 
 SAMPLE_MODULES = {
