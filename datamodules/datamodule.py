@@ -160,8 +160,9 @@ class GAMDTPDataModule(LightningDataModule):
         self.datasets: dict[Role, ScenarioDataset] = {}
 
     def _check_time_split(self) -> None:
-        """Refuse a time split of one recording split whose other part is missing: the training
-        windows would then share frames with the validation windows."""
+        """Refuse a time split of one recording split whose other part is missing (one role takes a
+        part, the other all windows): the training windows would then share frames with the validation
+        windows. Equal parts (e.g. evaluating on the training windows) are deliberate and allowed."""
         split = self.splits["train"]
         if split is None or split != self.splits["val"]:
             return
@@ -169,7 +170,7 @@ class GAMDTPDataModule(LightningDataModule):
             role: {**self.source_options, **self.split_options.get(role, {})}.get("windows", "all")
             for role in ("train", "val")
         }
-        if (windows["train"] == "train") == (windows["val"] == "val"):
+        if windows["train"] == windows["val"] or "all" not in windows.values():
             return
         raise ValueError(
             f"data.split_options: split {split!r} is used for training with windows={windows['train']!r} and for "

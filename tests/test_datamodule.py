@@ -183,6 +183,9 @@ def test_a_time_split_with_one_part_missing_is_refused(split_options: dict) -> N
             "root", "interaction", train_split="recorded", val_split="recorded", split_options=split_options
         )
     GAMDTPDataModule("root", "interaction", train_split="recorded", val_split="other", split_options=split_options)
+    for parts in (("train", "train"), ("train", "val")):  # evaluating on the training windows is deliberate
+        options = {"train": {"windows": parts[0]}, "val": {"windows": parts[1]}}
+        GAMDTPDataModule("root", "interaction", train_split="recorded", val_split="recorded", split_options=options)
 
 
 # --- real samples --------------------------------------------------------------------------------
