@@ -248,7 +248,7 @@ class InteractionSource(ScenarioSource):
             (:func:`~datamodules.readers.interaction.split_windows_in_time`, with
             ``val_fraction`` and ``gap_frames``, cut at a frame set by the recording's frame span
             alone, so the training part may use a smaller ``window_stride`` than the validation
-            part); each part has its own cache folder.
+            part); each part and stride has its own cache folder.
     """
 
     dataset = "interaction"
@@ -286,7 +286,17 @@ class InteractionSource(ScenarioSource):
 
     @property
     def cache_name(self) -> str:
-        return super().cache_name + ("" if self.windows == "all" else f"_{self.windows}")
+        """``<dataset>_<split>``; for recordings also the options that choose the windows (part, stride,
+        and a non-default split), so that differently cut windows of one recording never share a cache
+        folder (one would otherwise rebuild it under the other)."""
+        name = super().cache_name
+        if not self.is_recording_split():
+            return name
+        if self.windows != "all":
+            name += f"_{self.windows}"
+            if (self.val_fraction, self.gap_frames) != (0.2, self.window_frames):
+                name += f"_val{self.val_fraction:g}_gap{self.gap_frames}"
+        return name + f"_stride{self.window_stride}"
 
     def layout_hint(self) -> str:
         return "INTERACTION case csv files, or one folder per location with vehicle_tracks_<n>.csv recordings"

@@ -80,6 +80,27 @@ def test_interaction_recording_split_ignores_the_strides(tmp_path: Path, train_s
     assert train and val and max(train) + 39 + 40 < min(val)
 
 
+def test_interaction_windows_cut_differently_have_their_own_cache_folders(tmp_path: Path) -> None:
+    """Two sources of one recording with different strides (or parts) build side by side in one cache
+    directory: neither rebuilds (deletes) the other's files."""
+    write_lanelet2_osm(tmp_path / "maps" / "LOC.osm")
+    write_recording(tmp_path / "rec" / "LOC", [SyntheticTrack("1", "car", 1, 400, (0.0, 0.0), (5.0, 0.0))], [])
+    sources = [
+        make_source("interaction", tmp_path, "rec", windows=windows, window_stride=stride)
+        for windows, stride in (("train", 2), ("train", 10), ("val", 10), ("all", 10))
+    ]
+    names = [source.cache_name for source in sources]
+    assert names == ["interaction_rec_train_stride2", "interaction_rec_train_stride10", "interaction_rec_val_stride10",
+                     "interaction_rec_stride10"]  # fmt: skip
+    other_split = make_source("interaction", tmp_path, "rec", windows="train", window_stride=2, val_fraction=0.5)
+    assert other_split.cache_name == "interaction_rec_train_val0.5_gap40_stride2"
+    for source in sources:
+        assert build_cache(source, tmp_path / "cache", quiet=True).written == len(source.keys()) > 0
+    for source in sources:  # everything still there: nothing rebuilt
+        report = build_cache(source, tmp_path / "cache", quiet=True)
+        assert report.written == 0 and report.reused == len(source.keys()) and report.rebuilt_reason is None
+
+
 def test_interaction_missing_map_is_a_named_error_for_each_case(tmp_path: Path) -> None:
     car = SyntheticTrack("1", "car", 1, 40, (1.0, 1.7), (5.0, 0.0))
     write_case_csv(tmp_path / "train" / "NOMAP_train.csv", {1: [car], 2: [car]})
