@@ -46,6 +46,10 @@ from gamdtp.prediction import Predictions, predictions_at_step
 FUSIONS = ("gate", "attention", "mamba", "sum")
 
 
+MAMBA_DEFAULTS: dict[str, Any] = {"expand": 1}
+"""Mamba2 arguments of every GAMDTP Mamba layer unless ``GAMDTPConfig.mamba_kwargs`` overrides them."""
+
+
 @dataclass
 class GAMDTPConfig:
     """Hyper-parameters of :class:`GAMDTP` (defaults: the paper's / HPNet's Argoverse 1 values).
@@ -64,7 +68,10 @@ class GAMDTPConfig:
         prediction_window: the Historical Prediction GAM reads the queries of ``t - window .. t - 1``.
         lane_hops: predecessor/successor hops of the lane-lane graph.
         max_num_neighbors: optional cap of neighbours per query in the radius searches.
-        mamba_kwargs: forwarded to every Mamba2 layer (``d_state``, ``head_dim``, ``expand``, ...).
+        mamba_kwargs: forwarded to every Mamba2 layer (``d_state``, ``head_dim``, ``expand``, ...), over
+            :data:`MAMBA_DEFAULTS` (``expand=1``: the paper gives no Mamba sizes; the GAT-Mamba block it
+            builds on uses ``expand=1``, which also keeps a training step within 1.2x the attention-only
+            cost, against 1.5x with mamba_ssm's ``expand=2``; see the README benchmark).
         gam_residual: ``"paper"`` (eq. 8 literally, which carries ``P`` twice) or ``"single"``
             (one residual ``P``); see :class:`gamdtp.layers.GAMLayer`.
         mode_anchor_std: ``None`` (the paper, HPNet): the modes differ only by their learned tokens.
@@ -181,6 +188,7 @@ class GAMDTP(nn.Module):
             ramp = torch.arange(1, c.num_future_steps + 1).view(1, -1, 1) / c.num_future_steps  # [1, F, 1]
             self.mode_anchors = nn.Parameter(endpoints * ramp)  # [K, F, 2], agent frame
             self.mode_anchors._no_weight_decay = True  # type: ignore[attr-defined]
+        mamba_kwargs = {**MAMBA_DEFAULTS, **c.mamba_kwargs}
         stage = {
             "hidden_dim": c.hidden_dim,
             "num_heads": c.num_heads,
@@ -192,14 +200,14 @@ class GAMDTP(nn.Module):
             "lane_radius": c.lane_radius,
             "agent_radius": c.agent_radius,
             "max_num_neighbors": c.max_num_neighbors,
-            "mamba_kwargs": c.mamba_kwargs,
+            "mamba_kwargs": mamba_kwargs,
             "gam_residual": c.gam_residual,
         }
         self.proposal = PredictionStage(**stage)
         self.refinement = PredictionStage(**stage)
         self.proposal_embedding = ProposalEmbedding(c.num_future_steps, c.hidden_dim)
         self.probability_head = ProbabilityHead(c.hidden_dim)
-        self.quality_score = QualityScore(c.hidden_dim, c.mamba_kwargs) if c.use_score else None
+        self.quality_score = QualityScore(c.hidden_dim, mamba_kwargs) if c.use_score else None
 
     def hparams_dict(self) -> dict[str, Any]:
         """The config as a plain dict (for logging and checkpoints)."""

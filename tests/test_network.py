@@ -17,7 +17,7 @@ from datamodules.graph import build_graph
 from datamodules.scenario import RawScenario
 from datamodules.transforms import TargetBuilder
 from gamdtp.losses import GAMDTPLoss
-from gamdtp.network import GAMDTP, GAMDTPConfig, GAMDTPOutput
+from gamdtp.network import MAMBA_DEFAULTS, GAMDTP, GAMDTPConfig, GAMDTPOutput
 from gamdtp.optim import parameter_groups
 
 H, F, K = 6, 4, 3
@@ -245,6 +245,18 @@ def test_mode_anchors_shift_each_proposal_in_its_agent_frame() -> None:
     assert not torch.allclose(with_anchors.refinement[valid], without.refinement[valid])
     decay, no_decay = parameter_groups(model, 1e-4)
     assert any(p is model.mode_anchors for p in no_decay["params"])
+
+
+def test_mamba_defaults_merge_under_the_configured_arguments() -> None:
+    """Every Mamba2 of the network takes ``MAMBA_DEFAULTS`` (expand 1) unless mamba_kwargs overrides it."""
+    from gamdtp.layers.mamba2 import Mamba2
+
+    def inner_sizes(model: GAMDTP) -> set[tuple[int, int]]:
+        return {(m.d_inner // m.d_model, m.d_state) for m in model.modules() if isinstance(m, Mamba2)}
+
+    assert MAMBA_DEFAULTS == {"expand": 1}
+    assert inner_sizes(tiny_model(mamba_kwargs={"d_state": 4, "head_dim": 8})) == {(1, 4)}
+    assert inner_sizes(tiny_model(mamba_kwargs={"d_state": 4, "head_dim": 8, "expand": 2})) == {(2, 4)}
 
 
 def test_config_errors() -> None:
