@@ -5,12 +5,17 @@
 #   gamdtp fit --config configs/interaction_ep0_cpu.yaml --data.root /path/to/interaction
 #   gamdtp predict --config configs/interaction_ep0_cpu.yaml --data.root ... --ckpt_path <ckpt>
 # (predict writes the INTERACTION submission for root/test_multi-agent/*_obs.csv)
+# The recipe (README "Learning on a real intersection"): training windows every 2 frames (761),
+# validation windows every 10 (37); one residual per GAM layer; a learned anchor per mode (without
+# it the 6 modes collapse to one trajectory on this small set); the warm-up + cosine schedule per
+# step over the ~12.5 epochs that fit in 30 minutes with OMP_NUM_THREADS=1.
 seed_everything: 0
 trainer:
   accelerator: cpu
   devices: 1
   max_epochs: 1000
   max_time: "00:00:30:00"
+  val_check_interval: 0.5
   log_every_n_steps: 10
   default_root_dir: runs/interaction_ep0_cpu
   callbacks:
@@ -27,10 +32,13 @@ model:
     agent_radius: 30.0
     history_window: 10
     prediction_window: 10
+    gam_residual: single
+    mode_anchor_std: 2.0
     lr: 1.0e-3
-    warmup_epochs: 1
-    max_epochs: 30
-    mamba_kwargs: {d_state: 16, head_dim: 16}
+    schedule_interval: step
+    warmup_epochs: 0.3
+    max_epochs: 12.5
+    mamba_kwargs: {d_state: 16, head_dim: 16, expand: 2}
 data:
   root: data/interaction
   dataset: interaction
@@ -48,5 +56,5 @@ data:
   lane_occlusion_ratio: 0.0
   source_options: {window_stride: 10}
   split_options:
-    train: {windows: train}
+    train: {windows: train, window_stride: 2}
     val: {windows: val}
