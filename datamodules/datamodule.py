@@ -166,10 +166,7 @@ class GAMDTPDataModule(LightningDataModule):
         split = self.splits["train"]
         if split is None or split != self.splits["val"]:
             return
-        windows = {
-            role: {**self.source_options, **self.split_options.get(role, {})}.get("windows", "all")
-            for role in ("train", "val")
-        }
+        windows = {role: self._options(role).get("windows", "all") for role in ("train", "val")}
         if windows["train"] == windows["val"] or "all" not in windows.values():
             return
         raise ValueError(
@@ -187,15 +184,18 @@ class GAMDTPDataModule(LightningDataModule):
         split = self.splits[role]
         if split is None:
             raise ValueError(f"no {role} split is configured (set data.{role}_split)")
-        options = {**self.source_options, **self.split_options.get(role, {})}
         return make_source(
             self.dataset,
             self.root,
             split,
             num_historical_steps=self.num_historical_steps,
             num_future_steps=self.num_future_steps,
-            **options,
+            **self._options(role),
         )
+
+    def _options(self, role: Role) -> dict[str, Any]:
+        """The source options of one role: ``split_options[role]`` over ``source_options``."""
+        return {**self.source_options, **self.split_options.get(role, {})}
 
     def _cache_dir(self, source: ScenarioSource) -> Path:
         return self.cache_dir if self.cache_dir is not None else default_cache_dir(source)

@@ -252,6 +252,7 @@ class InteractionSource(ScenarioSource):
     """
 
     dataset = "interaction"
+    default_val_fraction = 0.2
     default_num_historical_steps = 10
     default_num_future_steps = 30
     task_size = 256
@@ -264,7 +265,7 @@ class InteractionSource(ScenarioSource):
         map_dir: str | Path | None = None,
         window_stride: int = 10,
         windows: str = "all",
-        val_fraction: float = 0.2,
+        val_fraction: float = default_val_fraction,
         gap_frames: int | None = None,
         **steps: Any,
     ) -> None:
@@ -294,7 +295,7 @@ class InteractionSource(ScenarioSource):
             return name
         if self.windows != "all":
             name += f"_{self.windows}"
-            if (self.val_fraction, self.gap_frames) != (0.2, self.window_frames):
+            if (self.val_fraction, self.gap_frames) != (self.default_val_fraction, self.window_frames):
                 name += f"_val{self.val_fraction:g}_gap{self.gap_frames}"
         return name + f"_stride{self.window_stride}"
 

@@ -70,7 +70,7 @@ class GAMDTPConfig:
         max_num_neighbors: optional cap of neighbours per query in the radius searches.
         mamba_kwargs: forwarded to every Mamba2 layer (``d_state``, ``head_dim``, ``expand``, ...), over
             :data:`MAMBA_DEFAULTS` (``expand=1``: the paper gives no Mamba sizes; the GAT-Mamba block it
-            builds on uses ``expand=1``, which also keeps a training step within 1.2x the attention-only
+            builds on uses ``expand=1``, which also keeps a training step at 1.2-1.4x the attention-only
             cost, against 1.5x with mamba_ssm's ``expand=2``; see the README benchmark).
         gam_residual: ``"paper"`` (eq. 8 literally, which carries ``P`` twice) or ``"single"``
             (one residual ``P``); see :class:`gamdtp.layers.GAMLayer`.

@@ -31,9 +31,8 @@ class _CausalDepthwiseConv1d(torch.autograd.Function):
         y = x * weight[:, taps - 1]  # shift 0, [B, L, C]
         if bias is not None:
             y += bias
-        for shift in range(1, min(taps, length + 1)):
-            if shift < length:
-                y[:, shift:].addcmul_(x[:, : length - shift], weight[:, taps - 1 - shift])  # y_t += w x_{t-shift}
+        for shift in range(1, min(taps, length)):
+            y[:, shift:].addcmul_(x[:, : length - shift], weight[:, taps - 1 - shift])  # y_t += w x_{t-shift}
         ctx.save_for_backward(x, weight)
         ctx.has_bias = bias is not None
         return y
@@ -49,14 +48,9 @@ class _CausalDepthwiseConv1d(torch.autograd.Function):
                 grad_x[:, : length - shift].addcmul_(grad[:, shift:], weight[:, taps - 1 - shift])
             grad_x = grad_x.to(x.dtype)
         if ctx.needs_input_grad[1]:
-            flat_grad, flat_x = grad.reshape(-1, grad.shape[-1]), x.reshape(-1, x.shape[-1])  # [B·L, C]
-            columns = [(flat_grad * flat_x).sum(0)]  # tap d-1 (shift 0)
-            for shift in range(1, taps):
-                if shift < length:
-                    columns.append((grad[:, shift:] * x[:, : length - shift]).sum((0, 1)))  # [C]
-                else:
-                    columns.append(torch.zeros_like(columns[0]))
-            grad_w = torch.stack(columns[::-1], dim=1).to(weight.dtype)  # [C, d], tap i = shift d-1-i
+            grad_w = weight.new_zeros(weight.shape)  # [C, d]; taps reaching before the sequence stay 0
+            for shift in range(min(taps, length)):
+                grad_w[:, taps - 1 - shift] = (grad[:, shift:] * x[:, : length - shift]).sum((0, 1))  # [C]
         if ctx.has_bias and ctx.needs_input_grad[2]:
             grad_b = grad.sum((0, 1))
         return grad_x, grad_w, grad_b
