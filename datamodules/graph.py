@@ -133,8 +133,9 @@ from torch_geometric.data.storage import EdgeStorage, NodeStorage
 
 from datamodules.scenario import RawScenario
 
-LAYOUT_VERSION = 1
-"""Bumped whenever the layout above changes, so that caches built for an older layout are rebuilt."""
+LAYOUT_VERSION = 2
+"""Bumped whenever the layout above, or what a reader writes into it, changes, so that caches built
+before are rebuilt (2: INTERACTION recording windows' ``scenario_id`` names the recording)."""
 
 NOMINAL_STEP_SECONDS = 0.1
 """Spacing given to steps that have no timestamp."""

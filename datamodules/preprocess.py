@@ -40,6 +40,7 @@ _SOURCE_OPTIONS: dict[str, tuple[str, ...]] = {
     "windows": ("interaction",),
     "val_fraction": ("interaction",),
     "gap_frames": ("interaction",),
+    "train_fraction": ("interaction",),
 }
 
 
@@ -79,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--val-fraction", type=float, help="interaction recordings: share of time for 'val'")
     parser.add_argument("--gap-frames", type=int, help="interaction recordings: frames between 'train' and 'val'")
+    parser.add_argument(
+        "--train-fraction", type=float, help="interaction recordings: 'train' keeps the last share of its frames"
+    )
     return parser
 
 

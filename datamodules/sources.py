@@ -249,6 +249,8 @@ class InteractionSource(ScenarioSource):
             ``val_fraction`` and ``gap_frames``, cut at a frame set by the recording's frame span
             alone, so the training part may use a smaller ``window_stride`` than the validation
             part); each part and stride has its own cache folder.
+        train_fraction: the ``"train"`` part keeps only its windows in the last ``train_fraction``
+            of its frames, those nearest the validation part (learning curves).
     """
 
     dataset = "interaction"
@@ -267,6 +269,7 @@ class InteractionSource(ScenarioSource):
         windows: str = "all",
         val_fraction: float = default_val_fraction,
         gap_frames: int | None = None,
+        train_fraction: float = 1.0,
         **steps: Any,
     ) -> None:
         super().__init__(root, split, **steps)
@@ -279,6 +282,9 @@ class InteractionSource(ScenarioSource):
         self.windows = windows
         self.val_fraction = float(val_fraction)
         self.gap_frames = self.window_frames if gap_frames is None else int(gap_frames)
+        if not 0.0 < float(train_fraction) <= 1.0:
+            raise ValueError(f"train_fraction must be in (0, 1], got {train_fraction}")
+        self.train_fraction = float(train_fraction)
         self._is_recording_split: bool | None = None
 
     @property
@@ -297,6 +303,8 @@ class InteractionSource(ScenarioSource):
             name += f"_{self.windows}"
             if (self.val_fraction, self.gap_frames) != (self.default_val_fraction, self.window_frames):
                 name += f"_val{self.val_fraction:g}_gap{self.gap_frames}"
+            if self.windows == "train" and self.train_fraction != 1.0:
+                name += f"_last{self.train_fraction:g}"
         return name + f"_stride{self.window_stride}"
 
     def layout_hint(self) -> str:
@@ -348,8 +356,9 @@ class InteractionSource(ScenarioSource):
         if self.windows == "all":
             return starts
         train, val = split_windows_in_time(
-            starts, self.window_frames, self.val_fraction, self.gap_frames, span=(first, last)
-        )
+            starts, self.window_frames, self.val_fraction, self.gap_frames, span=(first, last),
+            train_fraction=self.train_fraction,
+        )  # fmt: skip
         return train if self.windows == "train" else val
 
     def _parse(self, key: str) -> tuple[Path, int]:

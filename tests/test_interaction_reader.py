@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 from xml.etree import ElementTree
@@ -237,7 +238,7 @@ def test_recording_is_cut_into_renumbered_cases(root: Path) -> None:
     assert result.skipped == []
     assert [s.case_id for s in result.scenarios] == [1, 2, 3, 4, 5, 6, 7]
     s = result.scenarios[2]  # frames 21..60
-    assert (s.scenario_id, s.city, s.extras["start_frame"], s.extras["stride"]) == ("SYN_Road_f21", "SYN_Road", 21, 10)
+    assert (s.scenario_id, s.city, s.extras["start_frame"], s.extras["stride"]) == ("SYN_Road_vehicle_tracks_000_f21", "SYN_Road", 21, 10)
     # renumbered in order of first appearance in the window: 3 (frame 21), P1 (21), 300 (25), P2 (30)
     assert s.agent_track_ids == ["3", "P1", "300", "P2"]
     assert s.agent_ids.tolist() == [1, 2, 3, 4]
@@ -253,6 +254,15 @@ def test_recording_is_cut_into_renumbered_cases(root: Path) -> None:
     assert [w.case_id for w in cut_recording(path, stride=10, start_frames=[41]).scenarios] == [5]
     with pytest.raises(ValueError, match="not a window start"):
         cut_recording(path, stride=10, start_frames=[42])
+
+
+def test_windows_of_two_recordings_of_one_location_have_distinct_ids(root: Path) -> None:
+    first = _recording(root)
+    second = first.with_name("vehicle_tracks_001.csv")
+    shutil.copy(first, second)
+    ids = [{s.scenario_id for s in cut_recording(path, stride=10).scenarios} for path in (first, second)]
+    assert len(ids[0]) == len(ids[1]) == 7 and not ids[0] & ids[1]
+    assert "SYN_Road_vehicle_tracks_001_f21" in ids[1]
 
 
 def test_recording_window_without_agents_is_skipped(root: Path) -> None:
@@ -431,3 +441,30 @@ def test_real_recording_cut_into_windows(sample_data: Path) -> None:
             assert np.array_equal(s.agent_position[row, rows.frame_id.to_numpy() - start], rows[["x", "y"]].to_numpy())
     train, val = split_windows_in_time(result.start_frames, 40, 0.2, 40)
     assert train and val and max(train) + 39 + 40 < min(val)
+
+
+@settings(max_examples=60, deadline=None)
+@given(length=st.integers(200, 900), stride=st.integers(1, 20), fraction=st.floats(0.05, 1.0))
+def test_train_fraction_keeps_the_latest_training_windows(length: int, stride: int, fraction: float) -> None:
+    """Less training data from the end of the training part; the validation part does not change."""
+    starts = recording_window_starts(1, length, 40, stride)
+    full_train, full_val = split_windows_in_time(starts, 40, 0.2, 40, span=(1, length))
+    train, val = split_windows_in_time(starts, 40, 0.2, 40, span=(1, length), train_fraction=fraction)
+    assert val == full_val
+    assert train == full_train[len(full_train) - len(train) :]  # a suffix of the full training part
+    training_frames = max(full_train) + 39 if full_train else 0  # >= the frames the full part covers
+    cut = (1 - fraction) * training_frames  # kept windows start after about this frame
+    assert all(start >= cut - 1 - 40 for start in train)
+    assert all(start < cut + 40 + 1 for start in full_train if start not in train)
+    if fraction == 1.0:
+        assert train == full_train
+
+
+def test_train_fraction_hand_case() -> None:
+    """Frames 1-2000, stride 10: the cut is at 1601, training frames are 1-1560; half of them is
+    781-1560, so the windows starting 781, 791, ..., 1521 (ending by frame 1560)."""
+    starts = recording_window_starts(1, 2000, 40, 10)
+    train, val = split_windows_in_time(starts, 40, 0.2, 40, span=(1, 2000), train_fraction=0.5)
+    assert train == list(range(781, 1522, 10)) and val == list(range(1601, 1962, 10))
+    with pytest.raises(ValueError, match="train_fraction"):
+        split_windows_in_time(starts, 40, 0.2, 40, train_fraction=0.0)

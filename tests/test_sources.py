@@ -94,6 +94,10 @@ def test_interaction_windows_cut_differently_have_their_own_cache_folders(tmp_pa
                      "interaction_rec_stride10"]  # fmt: skip
     other_split = make_source("interaction", tmp_path, "rec", windows="train", window_stride=2, val_fraction=0.5)
     assert other_split.cache_name == "interaction_rec_train_val0.5_gap40_stride2"
+    less = make_source("interaction", tmp_path, "rec", windows="train", window_stride=2, train_fraction=0.5)
+    assert less.cache_name == "interaction_rec_train_last0.5_stride2"
+    assert 0 < len(less.keys()) < len(sources[0].keys())
+    assert make_source("interaction", tmp_path, "rec", windows="val", train_fraction=0.5).cache_name == names[2]
     for source in sources:
         assert build_cache(source, tmp_path / "cache", quiet=True).written == len(source.keys()) > 0
     for source in sources:  # everything still there: nothing rebuilt

@@ -63,7 +63,9 @@ Lanes
 
 ``city`` is the location (the case file's stem without its split suffix, or the recording's folder
 name; the default map is ``<root>/maps/<location>.osm``), ``scenario_id`` is ``<location>_<case_id>`` for cases
-and ``<location>_f<start frame>`` for recording windows, whose ``case_id`` is ``1 + `` the window's
+and ``<location>_<recording>_f<start frame>`` for recording windows (``recording``: the track file's
+stem, e.g. ``vehicle_tracks_000``, so windows of a location's several recordings never share an id),
+whose ``case_id`` is ``1 + `` the window's
 index among all windows of that stride. ``extras``: ``frame_ids``, and for windows ``start_frame``,
 ``stride`` and ``recording`` (the track file's stem).
 
@@ -602,7 +604,7 @@ def cut_recording(
                 vehicle_path,
                 rows,
                 case_id=index_of[start] + 1,
-                scenario_id=f"{location}_f{start}",
+                scenario_id=f"{location}_{vehicle_path.stem}_f{start}",
                 location=location,
                 split=split,
                 lanes=lanes,
@@ -624,6 +626,7 @@ def split_windows_in_time(
     val_fraction: float = 0.2,
     gap_frames: int = NUM_HISTORICAL_STEPS + NUM_FUTURE_STEPS,
     span: tuple[int, int] | None = None,
+    train_fraction: float = 1.0,
 ) -> tuple[list[int], list[int]]:
     """Split window start frames into (train, val) by time, the validation windows last.
 
@@ -634,9 +637,15 @@ def split_windows_in_time(
     window never share a frame, and at least ``gap_frames`` frames (default one window, 4 s at
     10 Hz) separate them; the windows in between are in neither split. With ``span`` given the cut
     does not depend on the stride, so the two parts may be cut with different strides.
+
+    ``train_fraction < 1`` keeps only the training windows inside the last ``train_fraction`` of the
+    training frames ``[first, B - gap_frames)``, the ones nearest the validation part (for learning
+    curves: less training data, the same validation windows and the same gap).
     """
     if not 0.0 < val_fraction < 1.0:
         raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
+    if not 0.0 < train_fraction <= 1.0:
+        raise ValueError(f"train_fraction must be in (0, 1], got {train_fraction}")
     if gap_frames < 0:
         raise ValueError(f"gap_frames must be >= 0, got {gap_frames}")
     starts = sorted(int(start) for start in start_frames)
@@ -645,5 +654,7 @@ def split_windows_in_time(
     first, last = span if span is not None else (starts[0], starts[-1] + window_frames - 1)
     boundary = first + math.floor((1.0 - val_fraction) * (last - first + 1) + 0.5)
     val = [start for start in starts if start >= boundary]
-    train = [start for start in starts if start + window_frames - 1 < boundary - gap_frames]
+    train_end = boundary - gap_frames  # the first frame after the training part
+    train_first = train_end - math.floor(train_fraction * (train_end - first) + 0.5)
+    train = [start for start in starts if train_first <= start and start + window_frames - 1 < train_end]
     return train, val
