@@ -7,8 +7,10 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: epoch}
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {monitor: val_brier_minFDE, mode: min, save_top_k: 3, save_last: true}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # the best 3 by val_brier_minFDE
+      init_args: {monitor: val_brier_minFDE, mode: min, save_top_k: 3}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # last.ckpt: the latest state, at every validation
+      init_args: {filename: last, enable_version_counter: false}
 model:
   class_path: gamdtp.model.GAMDTPModule
   init_args:

@@ -7,7 +7,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
 
+from gamdtp.cli import main
 from gamdtp.lightning_cli import build
 from gamdtp.model import GAMDTPModule
 
@@ -41,3 +44,35 @@ def test_ablation_overlay_builds(base: str, ablation: Path, tmp_path: Path) -> N
     ablated = _build([CONFIGS / base, ablation], tmp_path).model.hparams
     changed = {key for key in plain if plain[key] != ablated.get(key)}
     assert changed, f"{ablation.name} changes nothing on top of {base}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("config", DATASET_CONFIGS, ids=lambda p: p.name)
+def test_last_checkpoint_is_the_latest_state(config: Path, tmp_path: Path) -> None:
+    """``last.ckpt`` holds the final step, not the best one (``ModelCheckpoint(save_last=True)`` next
+    to a monitored top-k writes ``last`` only when the top-k saves, since Lightning 2.6). With
+    ``lr: 0`` the monitored metric never changes, so the top 3 are the first three validations and a
+    ``last.ckpt`` that followed them would hold step 3 of 5."""
+    from synthetic_av2 import write_av2_scenario
+
+    if "av2" not in config.name:
+        cli = _build([config], tmp_path)
+        callbacks = [c for c in cli.trainer.callbacks if isinstance(c, ModelCheckpoint)]
+        assert [c.monitor is None for c in callbacks] == [False, True]
+        assert callbacks[1].filename == "last" and not callbacks[1].save_last and callbacks[1].save_top_k == 1
+        return
+    for split in ("train", "val"):
+        write_av2_scenario(tmp_path / "av2" / split, scenario_id=f"{split}0", seed=3, num_other_agents=1, num_lanes_across=1)
+    args = [
+        "--config", str(config), "--config", str(CONFIGS / "cpu_tiny.yaml"),
+        "--data.root", str(tmp_path / "av2"), "--data.cache_dir", str(tmp_path / "cache"),
+        "--trainer.default_root_dir", str(tmp_path / "run"), "--trainer.max_epochs", "5",
+        "--trainer.enable_progress_bar", "false", "--model.init_args.lr", "0.0",
+        "--data.train_batch_size", "1", "--data.val_batch_size", "1",
+    ]  # fmt: skip
+    assert main(["fit", *args]) == 0
+    checkpoints = tmp_path / "run" / "lightning_logs" / "version_0" / "checkpoints"
+    last = torch.load(checkpoints / "last.ckpt", weights_only=True)
+    best = [path for path in checkpoints.glob("*.ckpt") if path.name != "last.ckpt"]
+    assert last["global_step"] == 5 and last["epoch"] == 4
+    assert sorted(torch.load(path, weights_only=True)["global_step"] for path in best) == [1, 2, 3]
