@@ -19,8 +19,8 @@ from collections import defaultdict
 
 import torch
 from torch import Tensor
-from torch_geometric.data import HeteroData
 
+from datamodules.datamodule import GAMDTPDataModule
 from gamdtp.evaluation import Evaluator, evaluated_agents
 from gamdtp.metrics.utils import displacement_errors
 
@@ -46,8 +46,9 @@ def joint_and_marginal_fde(
     return joint, fde.min(-1).values, scene_mean.min(-1).values
 
 
-def _seen_tracks(datamodule) -> set[tuple[str, str]]:
-    """(recording, raw track id) of every agent in a training window."""
+def _seen_tracks(datamodule: GAMDTPDataModule) -> set[tuple[str, str]]:
+    """(recording, raw track id) of every agent in a training window (ids do not change under the
+    training transforms, which occlude steps, never agents)."""
     datamodule.setup("fit")
     seen = set()
     for data in datamodule.datasets["train"]:
@@ -77,7 +78,6 @@ def main(argv: list[str] | None = None) -> None:
     scene_minima: list[Tensor] = []
     with torch.no_grad():
         for data in cli.datamodule.val_dataloader():
-            data: HeteroData
             trajectories, probabilities = model.forecast(data)
             evaluator.update(data, trajectories, probabilities)
             agent = data["agent"]

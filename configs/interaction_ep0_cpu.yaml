@@ -8,7 +8,9 @@
 # The recipe (README "Learning on a real intersection"): training windows every 2 frames (761),
 # validation windows every 10 (37); one residual per GAM layer; a learned anchor per mode (without
 # it the 6 modes collapse to one trajectory on this small set); the warm-up + cosine schedule per
-# step over the ~12.5 epochs that fit in 30 minutes with OMP_NUM_THREADS=1.
+# step over the ~12.5 epochs that fit in 30 minutes with OMP_NUM_THREADS=1; against the train/val
+# gap of 42 training vehicles: AdamW weight decay 0.05, 10 % of the agent steps and 20 % of the
+# lanes occluded in training.
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -19,8 +21,10 @@ trainer:
   log_every_n_steps: 10
   default_root_dir: runs/interaction_ep0_cpu
   callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {monitor: val_minJointFDE, mode: min, save_top_k: 1, save_last: true}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # the best by val_minJointFDE
+      init_args: {monitor: val_minJointFDE, mode: min, save_top_k: 1}
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint  # last.ckpt: the latest state, at every validation
+      init_args: {filename: last, enable_version_counter: false}
 model:
   class_path: gamdtp.model.GAMDTPModule
   init_args:
@@ -35,6 +39,7 @@ model:
     gam_residual: single
     mode_anchor_std: 2.0
     lr: 1.0e-3
+    weight_decay: 0.05
     schedule_interval: step
     warmup_epochs: 0.3
     max_epochs: 12.5
@@ -53,7 +58,8 @@ data:
   num_workers: 0
   num_visible_steps: 3
   flip_p: 0.5
-  lane_occlusion_ratio: 0.0
+  agent_occlusion_ratio: 0.1
+  lane_occlusion_ratio: 0.2
   source_options: {window_stride: 10}
   split_options:
     train: {windows: train, window_stride: 2}
