@@ -22,7 +22,7 @@ from torch import Tensor
 
 from datamodules.datamodule import GAMDTPDataModule
 from gamdtp.evaluation import Evaluator, evaluated_agents
-from gamdtp.metrics.utils import displacement_errors
+from gamdtp.metrics.utils import displacement_errors, scene_index, scene_sum
 
 
 def joint_and_marginal_fde(
@@ -39,21 +39,27 @@ def joint_and_marginal_fde(
     """
     _, fde = displacement_errors(pred, target, valid_mask)  # [A, K]
     num_scenes = int(scene.max()) + 1
-    count = torch.zeros(num_scenes, dtype=fde.dtype).index_add_(0, scene, torch.ones_like(scene, dtype=fde.dtype))
-    scene_mean = torch.zeros(num_scenes, fde.size(1), dtype=fde.dtype).index_add_(0, scene, fde) / count[:, None]  # [S, K]
+    count = scene_sum(torch.ones_like(fde[:, 0]), scene, num_scenes)  # [S]
+    scene_mean = scene_sum(fde, scene, num_scenes) / count[:, None]  # [S, K]
     best = scene_mean.argmin(-1)  # [S]
     joint = fde.gather(1, best[scene][:, None]).squeeze(1)  # [A]
     return joint, fde.min(-1).values, scene_mean.min(-1).values
 
 
+def _recording(scenario_id: str) -> str:
+    """``<location>_<recording>`` of a recording window's ``<location>_<recording>_f<start>`` id."""
+    return scenario_id.rpartition("_f")[0]
+
+
 def _seen_tracks(datamodule: GAMDTPDataModule) -> set[tuple[str, str]]:
-    """(recording, raw track id) of every agent in a training window (ids do not change under the
-    training transforms, which occlude steps, never agents)."""
+    """(recording, raw track id) of every agent in a training window, read from the cached graphs
+    (``get``: without the training transforms)."""
     datamodule.setup("fit")
+    dataset = datamodule.datasets["train"]
     seen = set()
-    for data in datamodule.datasets["train"]:
-        recording = str(data.scenario_id).rpartition("_f")[0]
-        seen.update((recording, str(track)) for track in data["agent"].track_id)
+    for index in range(dataset.len()):
+        data = dataset.get(index)
+        seen.update((_recording(data.scenario_id), str(track)) for track in data["agent"].track_id)
     return seen
 
 
@@ -80,23 +86,20 @@ def main(argv: list[str] | None = None) -> None:
         for data in cli.datamodule.val_dataloader():
             trajectories, probabilities = model.forecast(data)
             evaluator.update(data, trajectories, probabilities)
-            agent = data["agent"]
-            rows = (evaluated_agents(data, model.dataset) & ~agent.av_mask).nonzero().flatten()  # [A]
+            agent = data["agent"]  # a Batch: scenario_id, track_id are per-graph lists, ptr offsets
+            counted = evaluated_agents(data, model.dataset) & ~agent.av_mask  # [N]
+            rows = counted.nonzero().flatten()  # [A]
             if rows.numel() == 0:
                 continue
             current = agent.target.size(1) - 1
-            batch = agent.batch[rows] if "batch" in agent else torch.zeros_like(rows)  # [A]
-            scene = torch.unique(batch, return_inverse=True)[1]  # [A]
+            scene, _ = scene_index(agent.batch, counted)  # [A]
             joint, marginal, scene_min = joint_and_marginal_fde(
                 trajectories[rows].double(), agent.target[rows, current].double(), agent.target_mask[rows, current], scene
             )
             scene_minima.append(scene_min)
-            ids = data.scenario_id if isinstance(data.scenario_id, list) else [data.scenario_id]
-            tracks = agent.track_id if isinstance(agent.track_id[0], list) else [agent.track_id]
-            starts = agent.ptr[:-1] if "ptr" in agent else torch.zeros(1, dtype=torch.long)
             for j, row in enumerate(rows.tolist()):
-                b = int(batch[j])
-                key = (str(ids[b]).rpartition("_f")[0], str(tracks[b][row - int(starts[b])]))
+                b = int(agent.batch[row])
+                key = (_recording(data.scenario_id[b]), str(agent.track_id[b][row - int(agent.ptr[b])]))
                 groups[key in seen].append((float(joint[j]), float(marginal[j])))
                 tracks_of[key in seen].add(key)
     logged = float(evaluator.compute()["val_minJointFDE"])
