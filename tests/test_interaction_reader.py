@@ -360,6 +360,31 @@ def _inside_any(points: np.ndarray, polygons: list[np.ndarray]) -> np.ndarray:
     return inside_any
 
 
+MAX_OFF_LANELET_M = 5.0
+"""A real car position is at most this far from a lanelet (parked or waiting cars; 2.0 m at most in the
+real samples, while a misaligned map puts cars tens or hundreds of metres away)."""
+
+
+def _distance_to_polygons(points: np.ndarray, polygons: list[np.ndarray]) -> np.ndarray:
+    """Distance ``[Q]`` of each point to the nearest polygon edge (the distance to the polygon for a
+    point outside it)."""
+    best = np.full(len(points), np.inf)
+    for polygon in polygons:
+        a, b = polygon, np.roll(polygon, -1, axis=0)  # [V, 2]
+        ab = b - a  # [V, 2]
+        ap = points[:, None, :] - a[None]  # [Q, V, 2]
+        t = np.clip((ap * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)  # [Q, V]
+        best = np.minimum(best, np.linalg.norm(ap - t[..., None] * ab, axis=-1).min(axis=1, initial=np.inf))
+    return best
+
+
+def test_distance_to_polygons_hand_computed() -> None:
+    square = [np.array([[0.0, 0.0], [2.0, 0.0], [2.0, 2.0], [0.0, 2.0]])]
+    points = np.array([[1.0, 1.0], [5.0, 1.0], [-3.0, -4.0], [1.0, 2.0]])
+    assert np.allclose(_distance_to_polygons(points, square), [1.0, 3.0, 5.0, 0.0])
+    assert np.array_equal(_inside_any(points, square), [True, False, False, False])
+
+
 def _check_against_raw(scenario: RawScenario, table: pd.DataFrame, map_path: Path, num_historical: int = 10) -> None:
     observed = table[table.frame_id <= num_historical]
     assert scenario.num_agents == observed.track_id.nunique()
@@ -391,12 +416,22 @@ def test_every_real_train_case_converts(sample_data: Path) -> None:
             np.concatenate([lanelet_map.left_bound(r), lanelet_map.right_bound(r)[::-1]])
             for r in range(lanelet_map.num_lanelets)
         ]
+        inside_file = []
         for scenario in scenarios:
             _check_against_raw(scenario, table[table.case_id == scenario.case_id], map_path)
-            # the csv coordinates are the map's: cars drive on lanelets
+            # the csv coordinates are the map's: cars drive on lanelets. Real cars also park or wait
+            # off the lanelets (up to ~9 % of one real case's positions at DR_USA_Intersection_GL), so a
+            # case holds the properties real data keeps: most positions on a lanelet, none far from one.
             cars = scenario.agent_type == AGENT_TYPES.index("vehicle")
             points = scenario.agent_position[cars][scenario.agent_visible[cars]]
-            assert _inside_any(points, polygons).mean() >= 0.95, path.name
+            inside = _inside_any(points, polygons)
+            assert inside.mean() > 0.5, f"{path.name} case {scenario.case_id}: most car positions off the map"
+            far = _distance_to_polygons(points[~inside], polygons)
+            assert (far <= MAX_OFF_LANELET_M).all(), (
+                f"{path.name} case {scenario.case_id}: a car {far.max():.1f} m from every lanelet"
+            )
+            inside_file.append(inside)
+        assert np.concatenate(inside_file).mean() >= 0.95, f"{path.name}: under 95 % of car positions on lanelets"
 
 
 def test_real_test_obs_file_converts(sample_data: Path) -> None:
