@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 from torch import nn
 from torch.optim.lr_scheduler import LambdaLR
@@ -47,6 +48,11 @@ def parameter_groups(module: nn.Module, weight_decay: float) -> list[dict[str, o
     ]
 
 
+def cosine_decay(fraction: float, min_ratio: float = 0.0) -> float:
+    """The cosine factor from 1 at ``fraction = 0`` to ``min_ratio`` at ``fraction >= 1``."""
+    return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * min(1.0, max(0.0, fraction))))
+
+
 def warmup_cosine(optimizer: Optimizer, warmup_steps: int, total_steps: int, min_ratio: float = 0.0) -> LambdaLR:
     """Linear warm-up from ``1/warmup_steps`` of the base rate to the base rate, then a cosine decay
     to ``min_ratio`` of it at ``total_steps``. Steps are whatever the caller steps it by (epochs or batches).
@@ -57,7 +63,26 @@ def warmup_cosine(optimizer: Optimizer, warmup_steps: int, total_steps: int, min
     def factor(step: int) -> float:
         if step < warmup_steps:
             return (step + 1) / warmup_steps
-        progress = min(1.0, (step - warmup_steps) / max(1, total_steps - warmup_steps))
-        return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+        return cosine_decay((step - warmup_steps) / max(1, total_steps - warmup_steps), min_ratio)
+
+    return LambdaLR(optimizer, factor)
+
+
+def warmup_cosine_over_time(
+    optimizer: Optimizer, elapsed_fraction: Callable[[], float], warmup_fraction: float, min_ratio: float = 0.0
+) -> LambdaLR:
+    """The warm-up + cosine shape over a **time budget**: at every scheduler step the factor is read at
+    ``elapsed_fraction()`` (0 at the start of training, 1 when the budget is spent), with the first
+    ``warmup_fraction`` of the budget a linear warm-up (from 0.1 % of the base rate). Runs of different
+    speeds under one budget each end their schedule when their budget ends, whatever their step rate.
+    """
+    if not 0.0 <= warmup_fraction < 1.0:
+        raise ValueError(f"warmup_fraction must be in [0, 1), got {warmup_fraction}")
+
+    def factor(_step: int) -> float:
+        fraction = min(1.0, max(0.0, elapsed_fraction()))
+        if fraction < warmup_fraction:
+            return max(fraction / warmup_fraction, 1e-3)
+        return cosine_decay((fraction - warmup_fraction) / (1.0 - warmup_fraction), min_ratio)
 
     return LambdaLR(optimizer, factor)

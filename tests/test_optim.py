@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from gamdtp.model import GAMDTPModule
-from gamdtp.optim import parameter_groups, warmup_cosine
+from gamdtp.optim import parameter_groups, warmup_cosine, warmup_cosine_over_time
 
 
 class _Toy(nn.Module):
@@ -89,3 +89,101 @@ def test_module_schedule_lengths_are_epochs_in_either_interval(interval: str) ->
 def test_module_rejects_an_unknown_schedule_interval() -> None:
     with pytest.raises(ValueError, match="schedule_interval"):
         GAMDTPModule(dataset="interaction", schedule_interval="batch")
+
+
+def test_warmup_cosine_over_time_follows_the_elapsed_share() -> None:
+    """The factor depends on the clock alone: 10 % warm-up, then cosine to 0 at the budget."""
+    optimizer = torch.optim.SGD([nn.Parameter(torch.zeros(1))], lr=2.0)
+    clock = {"fraction": 0.0}
+    scheduler = warmup_cosine_over_time(optimizer, lambda: clock["fraction"], warmup_fraction=0.1)
+    expected = {0.0: 1e-3, 0.05: 0.5, 0.1: 1.0, 0.55: 0.5, 1.0: 0.0, 1.7: 0.0}
+    for fraction, factor in expected.items():
+        clock["fraction"] = fraction
+        optimizer.step()
+        scheduler.step()
+        assert optimizer.param_groups[0]["lr"] == pytest.approx(2.0 * factor, abs=1e-12), fraction
+    with pytest.raises(ValueError, match="warmup_fraction"):
+        warmup_cosine_over_time(optimizer, lambda: 0.0, warmup_fraction=1.0)
+
+
+def test_time_schedule_ends_at_the_trainer_budget(tmp_path) -> None:
+    """``schedule_interval='time'`` reads Lightning's Timer: the rate at each step is the warm-up +
+    cosine factor at the elapsed share of ``max_time`` (fake clock), and it needs a ``max_time``."""
+    from lightning.pytorch.callbacks import Timer
+
+    module = GAMDTPModule(
+        dataset="interaction", num_historical_steps=4, num_future_steps=6, hidden_dim=16, num_heads=2, num_rep=1,
+        mamba_kwargs={"d_state": 4, "head_dim": 8}, warmup_epochs=1, max_epochs=4, schedule_interval="time",
+    )  # fmt: skip
+    timer = Timer(duration={"seconds": 100})
+    clock = {"elapsed": 0.0}
+    timer.time_elapsed = lambda stage="train": clock["elapsed"]  # type: ignore[method-assign]
+    timer.time_remaining = lambda stage="train": 100.0 - clock["elapsed"]  # type: ignore[method-assign]
+
+    class _Trainer:
+        callbacks = [timer]
+
+    module.trainer = _Trainer()  # type: ignore[assignment]
+    config = module.configure_optimizers()
+    optimizer, scheduler = config["optimizer"], config["lr_scheduler"]["scheduler"]
+    assert config["lr_scheduler"]["interval"] == "step"
+    for elapsed, factor in ((12.5, 0.5), (25.0, 1.0), (62.5, 0.5), (100.0, 0.0)):
+        clock["elapsed"] = elapsed
+        optimizer.step()
+        scheduler.step()
+        assert optimizer.param_groups[0]["lr"] / module.hparams.lr == pytest.approx(factor, abs=1e-12), elapsed
+    _Trainer.callbacks = []
+    with pytest.raises(ValueError, match="max_time"):
+        module.configure_optimizers()
+
+
+def test_cpu_time_budget_counts_process_time_and_resumes(monkeypatch) -> None:
+    """The budget reads ``time.process_time`` (not the wall clock), stops the trainer when spent,
+    carries the spent time through a checkpoint, and drives the time schedule."""
+    import gamdtp.budget as budget_module
+    from gamdtp.budget import CPUTimeBudget, parse_duration
+
+    assert parse_duration("00:00:30:00") == 1800 and parse_duration({"minutes": 2}) == 120 and parse_duration(5) == 5
+    with pytest.raises(ValueError, match="DD:HH:MM:SS"):
+        parse_duration("30:00")
+    clock = {"cpu": 100.0}
+    monkeypatch.setattr(budget_module.time, "process_time", lambda: clock["cpu"])
+
+    class _Strategy:
+        @staticmethod
+        def reduce_boolean_decision(decision: bool, all: bool = True) -> bool:
+            return decision
+
+    class _Trainer:
+        strategy = _Strategy()
+        should_stop = False
+
+    budget = CPUTimeBudget("00:00:01:40")  # 100 s
+    trainer = _Trainer()
+    budget.on_train_start(trainer, None)
+    clock["cpu"] = 160.0
+    budget.on_train_batch_end(trainer, None)
+    assert budget.fraction() == pytest.approx(0.6) and not trainer.should_stop
+    resumed = CPUTimeBudget(100)
+    resumed.load_state_dict(budget.state_dict())
+    resumed.on_train_start(trainer, None)
+    clock["cpu"] = 200.0
+    assert resumed.elapsed() == pytest.approx(100.0)
+    resumed.on_train_batch_end(trainer, None)
+    assert trainer.should_stop
+
+    module = GAMDTPModule(
+        dataset="interaction", num_historical_steps=4, num_future_steps=6, hidden_dim=16, num_heads=2, num_rep=1,
+        mamba_kwargs={"d_state": 4, "head_dim": 8}, warmup_epochs=0, max_epochs=4, schedule_interval="time",
+    )  # fmt: skip
+
+    class _Fit:
+        callbacks = [CPUTimeBudget(100)]
+
+    module.trainer = _Fit()  # type: ignore[assignment]
+    config = module.configure_optimizers()
+    _Fit.callbacks[0].on_train_start(trainer, None)
+    clock["cpu"] = 250.0  # 50 s of 100 into the run
+    config["optimizer"].step()
+    config["lr_scheduler"]["scheduler"].step()
+    assert config["optimizer"].param_groups[0]["lr"] / module.hparams.lr == pytest.approx(0.5)
