@@ -13,6 +13,18 @@ caches of the dataset's :mod:`~datamodules.sources`, and the loaders batch
 * ``split_options`` passes source options to one role only, for example the time-based split of
   INTERACTION recordings: ``train_split = val_split = "recorded_trackfiles"`` with
   ``split_options = {"train": {"windows": "train"}, "val": {"windows": "val"}}``.
+* ``parts`` gives a role several named sources (splits with their own options, one cache each):
+  training concatenates them; validation and test get one loader per part, and the model logs each
+  part's metrics (``val_<part>_minJointFDE``) and all parts together (``val_minJointFDE``). For
+  example EP0 recording windows and held-out cases of a second location::
+
+      parts:
+        train:
+          - {name: ep0, split: recorded_trackfiles, options: {windows: train, window_stride: 2}}
+          - {name: gl, split: train, options: {files: [DR_USA_Intersection_GL_train], case_range: [1, 32]}}
+        val:
+          - {name: ep0, split: recorded_trackfiles, options: {windows: val}}
+          - {name: gl, split: train, options: {files: [DR_USA_Intersection_GL_train], case_range: [33, 40]}}
 
 Example config (LightningCLI ``data:`` section)::
 
@@ -30,6 +42,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
@@ -40,6 +53,10 @@ from torch.utils.data import Sampler
 from torch_geometric.loader import DataLoader
 from torch_geometric.transforms import BaseTransform, Compose
 
+from dataclasses import dataclass, field
+
+from torch.utils.data import ConcatDataset
+
 from datamodules.dataset import ScenarioDataset, default_cache_dir, ensure_cache, read_manifest
 from datamodules.sources import SOURCES, ScenarioSource, make_source
 from datamodules.transforms import AgentOcclusion, HorizontalFlip, LaneOcclusion, TargetBuilder
@@ -49,6 +66,22 @@ log = logging.getLogger(__name__)
 
 Role = Literal["train", "val", "test", "predict"]
 ROLES: tuple[Role, ...] = ("train", "val", "test", "predict")
+PART_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9]*$")
+
+
+@dataclass(frozen=True)
+class Part:
+    """One source of a role: a split folder with its own source options (over ``source_options``).
+
+    ``name`` is ``None`` for a role given by ``<role>_split`` (one part); otherwise the part's name
+    in metric keys (letters and digits).
+    """
+
+    name: str | None
+    split: str
+    options: dict[str, Any] = field(default_factory=dict)
+
+
 _STAGE_ROLES: dict[str, tuple[Role, ...]] = {
     "fit": ("train", "val"),
     "validate": ("val",),
@@ -86,6 +119,8 @@ class GAMDTPDataModule(LightningDataModule):
             ``window_stride``, ...).
         split_options: further source options for one role (``"train"``, ``"val"``, ``"test"``,
             ``"predict"``), merged over ``source_options``.
+        parts: several sources for a role, ``{role: [{name, split, options}, ...]}`` (see the module
+            docstring); a role listed here ignores its ``<role>_split`` and ``split_options``.
     """
 
     def __init__(
@@ -115,6 +150,7 @@ class GAMDTPDataModule(LightningDataModule):
         num_visible_steps: int = 2,
         source_options: dict[str, Any] | None = None,
         split_options: dict[str, dict[str, Any]] | None = None,
+        parts: dict[str, list[dict[str, Any]]] | None = None,
     ) -> None:
         super().__init__()
         if dataset not in SOURCES:
@@ -156,42 +192,66 @@ class GAMDTPDataModule(LightningDataModule):
         self.num_visible_steps = num_visible_steps
         self.source_options = dict(source_options or {})
         self.split_options = {role: dict(options) for role, options in (split_options or {}).items()}
+        self.role_parts = _parse_parts(parts)
+        for role in self.role_parts:
+            self.splits[role] = self.role_parts[role][0].split
+        if "predict" not in self.role_parts and "test" in self.role_parts and predict_split is None:
+            self.role_parts["predict"] = self.role_parts["test"]
         self._check_time_split()
-        self.datasets: dict[Role, ScenarioDataset] = {}
+        self.datasets: dict[Role, ScenarioDataset | ConcatDataset] = {}
+        self.part_datasets: dict[Role, list[ScenarioDataset]] = {}
 
     def _check_time_split(self) -> None:
         """Refuse a time split of one recording split whose other part is missing (one role takes a
         part, the other all windows): the training windows would then share frames with the validation
         windows. Equal parts (e.g. evaluating on the training windows) are deliberate and allowed."""
-        split = self.splits["train"]
-        if split is None or split != self.splits["val"]:
-            return
-        windows = {role: self._options(role).get("windows", "all") for role in ("train", "val")}
-        if windows["train"] == windows["val"] or "all" not in windows.values():
-            return
-        raise ValueError(
-            f"data.split_options: split {split!r} is used for training with windows={windows['train']!r} and for "
-            f"validation with windows={windows['val']!r}, so training windows overlap validation windows; set "
-            "data.split_options.train.windows: train and data.split_options.val.windows: val (a command-line "
-            "override of one key, e.g. --data.split_options.train.window_stride, replaces the role's whole "
-            "dict: pass --data.split_options.train '{windows: train, window_stride: 2}')"
-        )
+        for train in self.parts("train"):
+            for val in self.parts("val"):
+                if train.split != val.split:
+                    continue
+                if _is_case_selection(train.options) or _is_case_selection(val.options):
+                    _check_case_selections(train, val)
+                    continue
+                windows = {"train": train.options.get("windows", "all"), "val": val.options.get("windows", "all")}
+                if windows["train"] == windows["val"] or "all" not in windows.values():
+                    continue
+                raise ValueError(
+                    f"data.split_options: split {train.split!r} is used for training with windows={windows['train']!r} "
+                    f"and for validation with windows={windows['val']!r}, so training windows overlap validation "
+                    "windows; set data.split_options.train.windows: train and data.split_options.val.windows: val (a "
+                    "command-line override of one key, e.g. --data.split_options.train.window_stride, replaces the "
+                    "role's whole dict: pass --data.split_options.train '{windows: train, window_stride: 2}')"
+                )
 
-    # --- sources and transforms ----------------------------------------------------------------
-
-    def source(self, role: Role) -> ScenarioSource:
-        """The raw source of one role's split."""
+    def parts(self, role: Role) -> list[Part]:
+        """The sources of a role: its ``parts``, or the one ``<role>_split`` (``[]`` if unset)."""
+        if role in self.role_parts:
+            return [Part(p.name, p.split, {**self.source_options, **p.options}) for p in self.role_parts[role]]
         split = self.splits[role]
-        if split is None:
-            raise ValueError(f"no {role} split is configured (set data.{role}_split)")
+        return [] if split is None else [Part(None, split, self._options(role))]
+
+    def part_names(self, role: Role) -> list[str | None]:
+        """The names of a role's parts (``[None]`` for a single ``<role>_split``)."""
+        return [part.name for part in self.parts(role)]
+
+    def part_source(self, part: Part) -> ScenarioSource:
         return make_source(
             self.dataset,
             self.root,
-            split,
+            part.split,
             num_historical_steps=self.num_historical_steps,
             num_future_steps=self.num_future_steps,
-            **self._options(role),
+            **part.options,
         )
+
+    def source(self, role: Role) -> ScenarioSource:
+        """The raw source of a one-part role's split (see :meth:`parts` for roles of several parts)."""
+        parts = self.parts(role)
+        if not parts:
+            raise ValueError(f"no {role} split is configured (set data.{role}_split)")
+        if len(parts) > 1:
+            raise ValueError(f"the {role} role has {len(parts)} parts; use parts({role!r}) and part_source()")
+        return self.part_source(parts[0])
 
     def _options(self, role: Role) -> dict[str, Any]:
         """The source options of one role: ``split_options[role]`` over ``source_options``."""
@@ -217,18 +277,19 @@ class GAMDTPDataModule(LightningDataModule):
 
     # --- Lightning hooks -----------------------------------------------------------------------
 
-    def _roles(self) -> list[Role]:
-        """Configured roles, each split once (predict shares the test split's cache)."""
+    def _sources(self) -> list[ScenarioSource]:
+        """The source of every configured part of every role, each cache once (predict shares the test
+        split's cache)."""
         seen: set[tuple[str, str]] = set()
-        roles = []
+        sources = []
         for role in ROLES:
-            if self.splits[role] is None:
-                continue
-            source = self.source(role)
-            if (source.cache_name, str(self._cache_dir(source))) not in seen:
-                seen.add((source.cache_name, str(self._cache_dir(source))))
-                roles.append(role)
-        return roles
+            for part in self.parts(role):
+                source = self.part_source(part)
+                key = (source.cache_name, str(self._cache_dir(source)))
+                if key not in seen:
+                    seen.add(key)
+                    sources.append(source)
+        return sources
 
     def prepare_data(self) -> None:
         """Convert (or, with ``preprocess=False``, check) the cache of every configured split.
@@ -237,18 +298,15 @@ class GAMDTPDataModule(LightningDataModule):
         (with a log line); ``setup`` reports it if a stage needs it. A missing ``root`` with no
         ready cache at all is an error.
         """
-        roles = self._roles()
-        ready = {
-            role: read_manifest(self.source(role), self._cache_dir(self.source(role)))[0] is not None for role in roles
-        }
-        if not self.root.is_dir() and not any(ready.values()):
+        sources = self._sources()
+        ready = [read_manifest(source, self._cache_dir(source))[0] is not None for source in sources]
+        if not self.root.is_dir() and not any(ready):
             raise FileNotFoundError(
                 f"data.root {self.root} does not exist and no cache is ready: set data.root to the {self.dataset} "
-                f"folder holding the split folders {sorted({str(self.splits[role]) for role in roles})}"
+                f"folder holding the split folders {sorted({source.split for source in sources})}"
             )
-        for role in roles:
-            source = self.source(role)
-            if not source.split_dir.is_dir() and not ready[role]:
+        for source, is_ready in zip(sources, ready):
+            if not source.split_dir.is_dir() and not is_ready:
                 log.info(
                     "%s split %r: no raw folder %s and no cache; left out", self.dataset, source.split, source.split_dir
                 )
@@ -265,24 +323,30 @@ class GAMDTPDataModule(LightningDataModule):
 
     def setup(self, stage: str | None = None) -> None:
         """Open the caches the stage needs (all configured splits when ``stage`` is ``None``)."""
-        roles = [role for role in (_STAGE_ROLES[stage] if stage else ROLES) if self.splits[role] is not None]
+        roles = [role for role in (_STAGE_ROLES[stage] if stage else ROLES) if self.parts(role)]
         distributed = self.trainer is not None and self.trainer.world_size > 1
         for role in roles:
             if role in self.datasets:
                 continue
-            source = self.source(role)
-            self.datasets[role] = ScenarioDataset(
-                None,
-                source,
-                None,
-                transform=self.train_transform() if role == "train" else self.eval_transform(),
-                cache_dir=self._cache_dir(source),
-                num_workers=self.preprocess_workers,
-                on_error=self.on_error,
-                build=self.preprocess and not distributed,  # ranks only read what prepare_data built
-            )
+            datasets = []
+            for part in self.parts(role):
+                source = self.part_source(part)
+                datasets.append(
+                    ScenarioDataset(
+                        None,
+                        source,
+                        None,
+                        transform=self.train_transform() if role == "train" else self.eval_transform(),
+                        cache_dir=self._cache_dir(source),
+                        num_workers=self.preprocess_workers,
+                        on_error=self.on_error,
+                        build=self.preprocess and not distributed,  # ranks only read what prepare_data built
+                    )
+                )
+            self.part_datasets[role] = datasets
+            self.datasets[role] = datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
 
-    def _loader(self, role: Role) -> DataLoader:
+    def _loader(self, role: Role) -> DataLoader | list[DataLoader]:
         if role not in self.datasets:
             self.setup({"train": "fit", "val": "validate", "test": "test", "predict": "predict"}[role])
         if role not in self.datasets:
@@ -297,15 +361,21 @@ class GAMDTPDataModule(LightningDataModule):
                 pin_memory=self.pin_memory,
                 persistent_workers=self.persistent_workers and self.num_workers > 0,
             )
+        if role == "train":
+            return self._plain_loader(self.datasets[role], role)
+        loaders = [self._plain_loader(dataset, role) for dataset in self.part_datasets[role]]
+        return loaders[0] if role not in self.role_parts else loaders  # one loader per named part
+
+    def _plain_loader(self, dataset: Any, role: Role) -> DataLoader:
         sampler = None
         if role != "train" and self.trainer is not None and self.trainer.world_size > 1:
             # evaluation under DDP: every scene on exactly one rank (Lightning's sampler pads with
             # repeated scenes, which the metric sums would count twice)
             sampler = UnrepeatedDistributedSampler(
-                self.datasets[role], num_replicas=self.trainer.world_size, rank=self.trainer.global_rank, shuffle=False
+                dataset, num_replicas=self.trainer.world_size, rank=self.trainer.global_rank, shuffle=False
             )
         return DataLoader(
-            self.datasets[role],
+            dataset,
             batch_size=self.batch_sizes[role],
             shuffle=self.shuffle and role == "train" and sampler is None,
             sampler=sampler,
@@ -325,6 +395,52 @@ class GAMDTPDataModule(LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader("predict")
+
+
+def _is_case_selection(options: dict[str, Any]) -> bool:
+    return options.get("files") is not None or options.get("case_range") is not None
+
+
+def _check_case_selections(train: Part, val: Part) -> None:
+    """Refuse a training and a validation selection of one case split that can share a case: both
+    read a common case file (``files`` unset means all of them) and their ``case_range`` overlap."""
+    train_files, val_files = train.options.get("files"), val.options.get("files")
+    if train_files is not None and val_files is not None and not set(train_files) & set(val_files):
+        return
+    low = [float("-inf"), float("inf")]
+    (a, b), (c, d) = (p.options.get("case_range") or low for p in (train, val))
+    if b < c or d < a:
+        return
+    raise ValueError(
+        f"data.parts: training part {train.name!r} and validation part {val.name!r} both select cases of split "
+        f"{train.split!r} (case_range {train.options.get('case_range')} and {val.options.get('case_range')}, files "
+        f"{train_files} and {val_files}), so a validation case would be in training; make the ranges disjoint"
+    )
+
+
+def _parse_parts(parts: dict[str, list[dict[str, Any]]] | None) -> dict[Role, list[Part]]:
+    """``data.parts`` as :class:`Part` lists, with errors naming the bad entry."""
+    parsed: dict[Role, list[Part]] = {}
+    for role, entries in (parts or {}).items():
+        if role not in ROLES:
+            raise ValueError(f"data.parts keys must be among {ROLES}, got {role!r}")
+        if not entries:
+            raise ValueError(f"data.parts.{role} is empty")
+        items = []
+        for i, entry in enumerate(entries):
+            unknown = set(entry) - {"name", "split", "options"}
+            if unknown or "name" not in entry or "split" not in entry:
+                raise ValueError(
+                    f"data.parts.{role}[{i}] must be {{name, split, options}}, got keys {sorted(entry)}"
+                )
+            if not PART_NAME.match(str(entry["name"])):
+                raise ValueError(f"data.parts.{role}[{i}].name {entry['name']!r}: use letters and digits only")
+            items.append(Part(str(entry["name"]), str(entry["split"]), dict(entry.get("options") or {})))
+        names = [item.name for item in items]
+        if len(set(names)) != len(names):
+            raise ValueError(f"data.parts.{role}: part names repeat ({names})")
+        parsed[role] = items  # type: ignore[index]
+    return parsed
 
 
 class _ResumableBatchSampler(Sampler[list[int]]):

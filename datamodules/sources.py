@@ -251,6 +251,11 @@ class InteractionSource(ScenarioSource):
             part); each part and stride has its own cache folder.
         train_fraction: the ``"train"`` part keeps only its windows in the last ``train_fraction``
             of its frames, those nearest the validation part (learning curves).
+        files: case files only: keep the files whose stem is listed (``None``: every csv file).
+        case_range: case files only: ``[first, last]``, keep the cases with ``first <= case_id <= last``
+            (``None``: every case). With ``files``, the way to hold out cases of one file, e.g.
+            cases 1-32 of a location for training and 33-40 for validation; each selection has its
+            own cache folder.
     """
 
     dataset = "interaction"
@@ -270,9 +275,17 @@ class InteractionSource(ScenarioSource):
         val_fraction: float = default_val_fraction,
         gap_frames: int | None = None,
         train_fraction: float = 1.0,
+        files: Sequence[str] | None = None,
+        case_range: Sequence[int] | None = None,
         **steps: Any,
     ) -> None:
         super().__init__(root, split, **steps)
+        self.files = None if files is None else sorted(str(name) for name in files)
+        if self.files is not None and not self.files:
+            raise ValueError("files must name at least one case file stem (or be None for all)")
+        self.case_range = None if case_range is None else (int(case_range[0]), int(case_range[-1]))
+        if case_range is not None and (len(case_range) != 2 or self.case_range[0] > self.case_range[1]):
+            raise ValueError(f"case_range must be [first, last] with first <= last, got {list(case_range)}")
         if windows not in ("all", "train", "val"):
             raise ValueError(f"windows must be 'all', 'train' or 'val', not {windows!r}")
         if int(window_stride) < 1:
@@ -298,6 +311,10 @@ class InteractionSource(ScenarioSource):
         folder (one would otherwise rebuild it under the other)."""
         name = super().cache_name
         if not self.is_recording_split():
+            if self.files is not None:
+                name += "_" + "+".join(self.files)
+            if self.case_range is not None:
+                name += f"_cases{self.case_range[0]}-{self.case_range[1]}"
             return name
         if self.windows != "all":
             name += f"_{self.windows}"
@@ -309,6 +326,16 @@ class InteractionSource(ScenarioSource):
 
     def layout_hint(self) -> str:
         return "INTERACTION case csv files, or one folder per location with vehicle_tracks_<n>.csv recordings"
+
+    def _case_files(self) -> list[Path]:
+        """The split's case csv files, those named by ``files`` only (each must exist)."""
+        found = sorted(self.split_dir.glob("*.csv"))
+        if self.files is None:
+            return found
+        missing = sorted(set(self.files) - {path.stem for path in found})
+        if missing:
+            raise FileNotFoundError(f"{self.split_dir}: no case file {missing} (files: {self.files})")
+        return [path for path in found if path.stem in self.files]
 
     def _recordings(self) -> list[Path]:
         return sorted(self.split_dir.glob("*/vehicle_tracks_*.csv"))
@@ -328,11 +355,15 @@ class InteractionSource(ScenarioSource):
                 raise ValueError(
                     f"{self.split_dir} holds case files: windows={self.windows!r} applies to recordings only"
                 )
+            first, last = self.case_range if self.case_range is not None else (None, None)
             return [
                 f"{csv.stem}-{case}"
-                for csv in sorted(self.split_dir.glob("*.csv"))
+                for csv in self._case_files()
                 for case in list_interaction_cases(csv)
+                if first is None or first <= case <= last
             ]
+        if self.files is not None or self.case_range is not None:
+            raise ValueError(f"{self.split_dir} holds recordings: files / case_range apply to case files only")
         return [
             f"{vehicle_csv.parent.name}-{vehicle_csv.stem}-f{start}"
             for vehicle_csv in self._recordings()
@@ -426,6 +457,7 @@ class InteractionSource(ScenarioSource):
                 raise RuntimeError(f"{path}: the reader returned nothing for {key!r}")
 
     def options(self) -> dict[str, JSONValue]:
+        selection = {"files": self.files, "case_range": None if self.case_range is None else list(self.case_range)}
         return {
             **super().options(),
             "map_dir": str(self.map_dir),
@@ -433,6 +465,7 @@ class InteractionSource(ScenarioSource):
             "windows": self.windows,
             "val_fraction": self.val_fraction,
             "gap_frames": self.gap_frames,
+            **{key: value for key, value in selection.items() if value is not None},  # (older caches lack them)
             "map_files": _file_signature([self.map_dir], "*.osm"),
         }
 

@@ -18,6 +18,7 @@ _EXPORTS: dict[str, str] = {
     "radius_graph": "gamdtp.layers",
     "knn": "gamdtp.layers",
     "knn_graph": "gamdtp.layers",
+    "neighbourhood_sequences": "gamdtp.layers",
     "sequences_from_ids": "gamdtp.layers",
     "StreamingPredictor": "gamdtp.streaming",
 }

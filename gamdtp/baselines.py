@@ -37,8 +37,9 @@ class _PhysicsBaseline(ForecastingModule):
         dt: float = 0.1,
         velocity: Velocity = "vector",
         submission_yaw: str = "smoothed",
+        eval_agents: str = "current",
     ) -> None:
-        super().__init__(dataset, num_historical_steps, num_future_steps, submission_yaw)
+        super().__init__(dataset, num_historical_steps, num_future_steps, submission_yaw, eval_agents)
         if velocity not in ("vector", "heading"):
             raise ValueError(f"velocity must be 'vector' or 'heading', got {velocity!r}")
         self.dt = dt
@@ -86,8 +87,9 @@ class ConstantAcceleration(_PhysicsBaseline):
         velocity: Velocity = "vector",
         window: int = 5,
         submission_yaw: str = "smoothed",
+        eval_agents: str = "current",
     ) -> None:
-        super().__init__(dataset, num_historical_steps, num_future_steps, dt, velocity, submission_yaw)
+        super().__init__(dataset, num_historical_steps, num_future_steps, dt, velocity, submission_yaw, eval_agents)
         if window < 1:
             raise ValueError(f"window must be >= 1, got {window}")
         self.window = window

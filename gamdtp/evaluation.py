@@ -8,7 +8,8 @@ the official metrics of :mod:`gamdtp.metrics`:
 * Argoverse 1 / Argoverse 2 (single-agent): the focal agent of each scenario; minADE, minFDE, MR
   (2 m) and brier-minFDE for K = 6 and minADE, minFDE, MR for K = 1 (``..._k1``).
 * INTERACTION (multi-agent, joint): the scored agents (``track_to_predict``, every car in train/val)
-  visible at the current step, one joint prediction per scenario, the ego (``interesting_agent``)
+  visible at the current step (or, ``eval_agents="fully_visible"``, HPNet's rule: visible at all
+  ``H + F`` steps; :data:`EVAL_AGENTS`), one joint prediction per scenario, the ego (``interesting_agent``)
   excluded from the scores as in the official evaluation; minJointADE, minJointFDE, minJointMR, CCR
   and consistent-minJointMR (the leaderboard's ranking metric; predicted yaw from
   :func:`gamdtp.metrics.trajectory_yaw`, smoothed).
@@ -63,13 +64,30 @@ def _metrics(dataset: str) -> dict[str, Metric]:
     }
 
 
-def evaluated_agents(data: HeteroData, dataset: str) -> Tensor:
-    """``[N]`` bool: the agents the benchmark of ``dataset`` scores, among those with a target."""
+EVAL_AGENTS = ("current", "fully_visible")
+"""Which of the scored agents the metrics read (``eval_agents``):
+
+* ``"current"``: every scored agent (INTERACTION: every car in train/val, ``track_to_predict`` in
+  test; Argoverse: the focal agent) visible at the current step with at least one future step;
+* ``"fully_visible"``: HPNet's INTERACTION validation rule, the scored agents visible at every one of
+  the ``H + F`` steps. The official test set's targets are such agents (``track_to_predict`` cars are
+  fully observed over the 4 s), so on INTERACTION train/val cases this is the rule closest to the
+  leaderboard's; ``"current"`` also scores cars that leave or enter the scene.
+"""
+
+
+def evaluated_agents(data: HeteroData, dataset: str, rule: str = "current") -> Tensor:
+    """``[N]`` bool: the agents the benchmark of ``dataset`` scores, among those with a target,
+    under ``rule`` (:data:`EVAL_AGENTS`)."""
+    if rule not in EVAL_AGENTS:
+        raise ValueError(f"eval_agents must be one of {EVAL_AGENTS}, got {rule!r}")
     agent = data["agent"]
     h = int(agent.target_mask.size(1)) if "target_mask" in agent else None
     current = agent.visible_mask[:, (h or agent.visible_mask.size(1)) - 1]  # [N]
     chosen = agent.scored_mask if dataset in JOINT_DATASETS else agent.focal_mask
     has_target = agent.target_mask[:, -1].any(-1) if "target_mask" in agent else torch.zeros_like(current)
+    if rule == "fully_visible":
+        return chosen & agent.visible_mask.all(dim=1) & has_target
     return chosen & current & has_target
 
 
@@ -80,17 +98,22 @@ class Evaluator(nn.Module):
     frame of ``data`` (the frame of ``agent.target``), one row per agent of the batch.
     """
 
-    def __init__(self, dataset: str, prefix: str) -> None:
+    def __init__(self, dataset: str, prefix: str, agents: str = "current") -> None:
         super().__init__()
+        if agents not in EVAL_AGENTS:
+            raise ValueError(f"eval_agents must be one of {EVAL_AGENTS}, got {agents!r}")
         self.dataset = dataset
+        self.agents = agents
+        self.num_updates = 0  # batches with at least one evaluated agent since the last reset
         self.metrics = MetricCollection(_metrics(dataset), prefix=f"{prefix}_", compute_groups=False)
 
     def update(self, data: HeteroData, trajectories: Tensor, probabilities: Tensor) -> int:
         """Update with one batch; returns the number of evaluated agents (0: nothing to score)."""
         agent = data["agent"]
-        rows = evaluated_agents(data, self.dataset).nonzero().flatten()  # [A]
+        rows = evaluated_agents(data, self.dataset, self.agents).nonzero().flatten()  # [A]
         if rows.numel() == 0:
             return 0
+        self.num_updates += 1
         current = agent.target.size(1) - 1
         pred = trajectories[rows].float()  # [A, K, F, 2]
         prob = probabilities[rows].float()  # [A, K]
@@ -118,3 +141,4 @@ class Evaluator(nn.Module):
 
     def reset(self) -> None:
         self.metrics.reset()
+        self.num_updates = 0

@@ -10,18 +10,24 @@ test metrics through :class:`gamdtp.evaluation.Evaluator`, ``predict_step`` retu
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import torch
 from lightning.pytorch import LightningModule
-from torch import Tensor
+from lightning.pytorch.callbacks import Timer
+from torch import Tensor, nn
 from torch_geometric.data import HeteroData
 
+from gamdtp.budget import CPUTimeBudget
 from gamdtp.evaluation import DATASETS, JOINT_DATASETS, Evaluator
 from gamdtp.losses import GAMDTPLoss
 from gamdtp.network import GAMDTP, GAMDTPConfig
-from gamdtp.optim import parameter_groups, warmup_cosine
+from gamdtp.optim import parameter_groups, warmup_cosine, warmup_cosine_over_time
 from gamdtp.prediction import Predictions, predictions_at_step
+
+
+LOSS_AGENTS = ("all", "scored")
 
 
 def num_scenarios(data: HeteroData) -> int:
@@ -43,6 +49,12 @@ class ForecastingModule(LightningModule):
             that are scored and submitted.
         num_historical_steps, num_future_steps: ``H`` and ``F`` (linked from the data config).
         submission_yaw: ``"smoothed"`` or ``"diff"`` yaw in the predictions (INTERACTION files).
+        eval_agents: which scored agents the metrics read, ``"current"`` (visible at the current step)
+            or ``"fully_visible"`` (HPNet's INTERACTION validation rule); see
+            :data:`gamdtp.evaluation.EVAL_AGENTS`.
+
+    When the data module gives validation or test several named parts (``data.parts``), every part
+    is also evaluated on its own: ``val_<part>_<metric>`` next to ``val_<metric>`` over all parts.
     """
 
     def __init__(
@@ -51,6 +63,7 @@ class ForecastingModule(LightningModule):
         num_historical_steps: int = 50,
         num_future_steps: int = 60,
         submission_yaw: str = "smoothed",
+        eval_agents: str = "current",
     ) -> None:
         super().__init__()
         if dataset not in DATASETS:
@@ -59,25 +72,65 @@ class ForecastingModule(LightningModule):
         self.num_historical_steps = num_historical_steps
         self.num_future_steps = num_future_steps
         self.submission_yaw = submission_yaw
-        self.val_metrics = Evaluator(dataset, "val")
-        self.test_metrics = Evaluator(dataset, "test")
+        self.eval_agents = eval_agents
+        self.val_metrics = Evaluator(dataset, "val", eval_agents)
+        self.test_metrics = Evaluator(dataset, "test", eval_agents)
+        self.part_metrics = nn.ModuleDict()  # "<stage>_<part>" -> Evaluator, built in setup()
+        self._parts: dict[str, list[str]] = {}
 
     def forecast(self, data: HeteroData) -> tuple[Tensor, Tensor]:
         """``(trajectories [N, K, F, 2], probabilities [N, K])`` from the current step, origin frame."""
         raise NotImplementedError
 
     # --- evaluation ---------------------------------------------------------------------------
-    def _evaluate(self, data: HeteroData, evaluator: Evaluator) -> None:
+    def setup(self, stage: str) -> None:
+        """One :class:`Evaluator` per named validation / test part of the data module."""
+        datamodule = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        if datamodule is None or not hasattr(datamodule, "part_names"):
+            return
+        for role in ("val", "test"):
+            names = datamodule.part_names(role)
+            if not names or names == [None]:
+                continue
+            self._parts[role] = names
+            for name in names:
+                key = f"{role}_{name}"
+                if key not in self.part_metrics:
+                    self.part_metrics[key] = Evaluator(self.dataset, key, self.eval_agents).to(self.device)
+
+    def _evaluate(self, data: HeteroData, role: str, dataloader_idx: int) -> None:
+        evaluator = self.val_metrics if role == "val" else self.test_metrics
         trajectories, probabilities = self.forecast(data)
-        count = evaluator.update(data, trajectories, probabilities)
-        if count:
-            self.log_dict(evaluator.metrics, on_step=False, on_epoch=True, batch_size=count)
+        if role not in self._parts:
+            count = evaluator.update(data, trajectories, probabilities)
+            if count:
+                self.log_dict(evaluator.metrics, on_step=False, on_epoch=True, batch_size=count)
+            return
+        evaluator.update(data, trajectories, probabilities)  # all parts together, logged at the epoch end
+        self.part_metrics[f"{role}_{self._parts[role][dataloader_idx]}"].update(data, trajectories, probabilities)
 
-    def validation_step(self, data: HeteroData, batch_idx: int) -> None:
-        self._evaluate(data, self.val_metrics)
+    def _log_parts(self, role: str) -> None:
+        """Log and reset the all-parts and per-part metrics of a multi-part stage (epoch end)."""
+        if role not in self._parts:
+            return
+        evaluators = [self.val_metrics if role == "val" else self.test_metrics]
+        evaluators += [self.part_metrics[f"{role}_{name}"] for name in self._parts[role]]
+        for evaluator in evaluators:
+            if evaluator.num_updates or self.trainer.world_size > 1:  # (every rank joins the sync)
+                self.log_dict(evaluator.compute(), add_dataloader_idx=False)
+            evaluator.reset()
 
-    def test_step(self, data: HeteroData, batch_idx: int) -> None:
-        self._evaluate(data, self.test_metrics)
+    def validation_step(self, data: HeteroData, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._evaluate(data, "val", dataloader_idx)
+
+    def test_step(self, data: HeteroData, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._evaluate(data, "test", dataloader_idx)
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_parts("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_parts("test")
 
     # --- prediction ---------------------------------------------------------------------------
     def submitted_agents(self, data: HeteroData) -> Tensor:
@@ -111,7 +164,15 @@ class GAMDTPModule(ForecastingModule):
     (``None``: always the refinement). ``warmup_epochs`` / ``max_epochs`` shape the warm-up +
     cosine schedule; ``schedule_interval="epoch"`` steps it once per epoch (HPNet), ``"step"`` once
     per optimiser step, with the two lengths converted to steps (fractions of an epoch allowed), which
-    suits short runs of a few long epochs.
+    suits short runs of a few long epochs. ``"time"`` spreads the schedule over the training budget, a
+    :class:`gamdtp.budget.CPUTimeBudget` callback or else the trainer's ``max_time`` (the factor is read
+    at the elapsed share of the budget at every step, the warm-up is the first
+    ``warmup_epochs / max_epochs`` of it), so that configurations of different speeds compared under
+    one budget each end their schedule exactly when their budget ends.
+
+    ``loss_agents``: the agents the losses supervise, ``"all"`` (every agent with a future, pedestrians
+    and cyclists included) or ``"scored"`` (HPNet: only the agents the benchmark scores, on
+    INTERACTION the cars, whose joint winner-takes-all mode is then chosen over the cars alone).
 
     ``score_target_max`` clips the quality-score target of eq. 9. Read literally (Algorithm 1), the
     target is ``|d_p - d_r| / epsilon`` for every agent whose refinement error is the running
@@ -142,11 +203,15 @@ class GAMDTPModule(ForecastingModule):
         mamba_kwargs: dict[str, Any] | None = None,
         gam_residual: str = "paper",
         mode_anchor_std: float | None = None,
+        agent_order: str = "forward",
+        mode_order: str = "forward",
         joint: bool | None = None,
         score_weight: float = 0.01,
         score_target_max: float | None = 1.0,
         huber_beta: float = 1.0,
         keep_proposal_below: float | None = None,
+        loss_agents: str = "all",
+        eval_agents: str = "current",
         lr: float = 3e-4,
         weight_decay: float = 1e-4,
         warmup_epochs: float = 4,
@@ -154,9 +219,11 @@ class GAMDTPModule(ForecastingModule):
         schedule_interval: str = "epoch",
         submission_yaw: str = "smoothed",
     ) -> None:
-        super().__init__(dataset, num_historical_steps, num_future_steps, submission_yaw)
-        if schedule_interval not in ("epoch", "step"):
-            raise ValueError(f"schedule_interval must be 'epoch' or 'step', not {schedule_interval!r}")
+        super().__init__(dataset, num_historical_steps, num_future_steps, submission_yaw, eval_agents)
+        if loss_agents not in LOSS_AGENTS:
+            raise ValueError(f"loss_agents must be one of {LOSS_AGENTS}, not {loss_agents!r}")
+        if schedule_interval not in ("epoch", "step", "time"):
+            raise ValueError(f"schedule_interval must be 'epoch', 'step' or 'time', not {schedule_interval!r}")
         self.save_hyperparameters()
         self.net = GAMDTP(
             GAMDTPConfig(
@@ -179,6 +246,8 @@ class GAMDTPModule(ForecastingModule):
                 mamba_kwargs=dict(mamba_kwargs or {}),
                 gam_residual=gam_residual,
                 mode_anchor_std=mode_anchor_std,
+                agent_order=agent_order,
+                mode_order=mode_order,
             )
         )
         self.loss = GAMDTPLoss(
@@ -200,7 +269,10 @@ class GAMDTPModule(ForecastingModule):
     def training_step(self, data: HeteroData, batch_idx: int) -> Tensor:
         output = self.net(data)
         agent = data["agent"]
-        terms = self.loss(output, agent.target, agent.target_mask, agent.predict_mask, agent_batch(data))
+        supervised = agent.predict_mask  # [N, H]
+        if self.hparams.loss_agents == "scored":
+            supervised = supervised & agent.scored_mask.unsqueeze(-1)
+        terms = self.loss(output, agent.target, agent.target_mask, supervised, agent_batch(data))
         self.log_dict(
             {f"train_{name}": value for name, value in terms.as_dict().items() if name != "loss"},
             on_step=True,
@@ -215,10 +287,31 @@ class GAMDTPModule(ForecastingModule):
         groups = parameter_groups(self, self.hparams.weight_decay)
         optimizer = torch.optim.AdamW(groups, lr=self.hparams.lr)
         interval = self.hparams.schedule_interval
+        if interval == "time":
+            warmup_fraction = self.hparams.warmup_epochs / self.hparams.max_epochs
+            scheduler = warmup_cosine_over_time(optimizer, self._budget_fraction(), warmup_fraction)
+            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
         per_epoch = self._steps_per_epoch() if interval == "step" else 1
         warmup, total = (round(self.hparams[name] * per_epoch) for name in ("warmup_epochs", "max_epochs"))
         scheduler = warmup_cosine(optimizer, warmup, max(1, total))
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": interval}}
+
+    def _budget_fraction(self) -> Callable[[], float]:
+        """The elapsed share of the training budget: the shortest :class:`gamdtp.budget.CPUTimeBudget`
+        callback's CPU time, else the trainer's ``max_time`` (Lightning's :class:`Timer`). Both store their state in
+        checkpoints, so a resumed run continues the schedule where it stopped."""
+        budgets = [c for c in self.trainer.callbacks if isinstance(c, CPUTimeBudget)]
+        if budgets:
+            return min(budgets, key=lambda budget: budget.duration).fraction  # the one that ends the run
+        timers = [c for c in self.trainer.callbacks if isinstance(c, Timer) and c.time_remaining() is not None]
+        if not timers:
+            raise ValueError(
+                "model.schedule_interval='time' needs a budget: set trainer.max_time or add a "
+                "gamdtp.budget.CPUTimeBudget callback"
+            )
+        timer = timers[0]
+        duration = timer.time_elapsed() + timer.time_remaining()  # the budget, in seconds
+        return lambda: timer.time_elapsed() / duration
 
     def _steps_per_epoch(self) -> int:
         """Optimiser steps per training epoch (reading it sets up the training loader)."""

@@ -27,10 +27,9 @@ from torch_geometric.data import Batch, HeteroData
 
 from datamodules.scenario import AGENT_TYPES
 from gamdtp.modules.edges import (
+    ORDERS,
     QueryLayout,
-    agent_sequences,
-    distance_rank,
-    mode_sequences,
+    mamba_orders,
     temporal_pair_edges,
     temporal_sequences,
 )
@@ -80,6 +79,10 @@ class GAMDTPConfig:
             ``N(0, mode_anchor_std^2 I)`` metres. The winner-takes-all loss then trains each anchor on
             the futures its mode wins (an online clustering of the residuals), which keeps the modes
             apart where the tokens alone collapse to one trajectory (small training sets).
+        agent_order, mode_order: the order of the Agent GAM's and the Mode GAM's Mamba sequences,
+            one of :data:`~gamdtp.modules.edges.ORDERS` (``"forward"``: agents nearest the focal agent
+            first, modes ``0..K-1``; ``"reverse"``; ``"bidirectional"``; ``"neighbourhood"``: each
+            query's attention sources, farthest first, ending at the query). The paper fixes no order.
     """
 
     num_historical_steps: int = 20
@@ -101,8 +104,13 @@ class GAMDTPConfig:
     mamba_kwargs: dict[str, Any] = field(default_factory=dict)
     gam_residual: str = "paper"
     mode_anchor_std: float | None = None
+    agent_order: str = "forward"
+    mode_order: str = "forward"
 
     def __post_init__(self) -> None:
+        for name in ("agent_order", "mode_order"):
+            if getattr(self, name) not in ORDERS:
+                raise ValueError(f"{name} must be one of {ORDERS}, got {getattr(self, name)!r}")
         if self.fusion not in FUSIONS:
             raise ValueError(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
         if self.hidden_dim % self.num_heads:
@@ -202,6 +210,8 @@ class GAMDTP(nn.Module):
             "max_num_neighbors": c.max_num_neighbors,
             "mamba_kwargs": mamba_kwargs,
             "gam_residual": c.gam_residual,
+            "agent_order": c.agent_order,
+            "mode_order": c.mode_order,
         }
         self.proposal = PredictionStage(**stage)
         self.refinement = PredictionStage(**stage)
@@ -291,6 +301,7 @@ class GAMDTP(nn.Module):
         embedding, position, heading = self.encode_states(agent, n, t)  # [P, D], [P, 2], [P]
         time = data.timestamps.view(layout.num_scenes, -1)[layout.scene, t]  # [P]
         lane_embedding, lane_position, lane_heading, lane_scene = self.encode_map(data)
+        agent_order, mode_order = mamba_orders(layout, position, agent.focal_mask[n], c.agent_order, c.mode_order)
         return StageContext(
             layout=layout,
             pair_position=position,
@@ -307,8 +318,8 @@ class GAMDTP(nn.Module):
             history_edges=temporal_pair_edges(layout, 0, c.history_window),
             historical_edges=temporal_pair_edges(layout, 1, c.prediction_window),
             temporal_sequences=temporal_sequences(layout),
-            agent_sequences=agent_sequences(layout, distance_rank(layout, position, agent.focal_mask[n])),
-            mode_sequences=mode_sequences(layout),
+            agent_sequences=agent_order,
+            mode_sequences=mode_order,
         )
 
     def encode_states(self, agent: Any, n: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:

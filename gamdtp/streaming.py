@@ -40,12 +40,7 @@ import torch
 from torch import Tensor
 from torch_geometric.data import HeteroData
 
-from gamdtp.modules.edges import (
-    QueryLayout,
-    agent_sequences,
-    distance_rank,
-    mode_sequences,
-)
+from gamdtp.modules.edges import QueryLayout, mamba_orders
 from gamdtp.modules.memory import StreamMemory
 from gamdtp.modules.stage import StageContext
 from gamdtp.network import GAMDTP
@@ -163,6 +158,7 @@ class StreamingPredictor:
         historical = self._window(c.prediction_window, include_current=False, record=record)
         states = [torch.cat([f[f"state.{i}"] for f in history]) for i in range(4)]
         lane_embedding, lane_position, lane_heading, lane_scene = self.lanes
+        agent_order, mode_order = mamba_orders(layout, position, self.static.focal_mask[n], c.agent_order, c.mode_order)
         ctx = StageContext(
             layout=layout,
             pair_position=position,
@@ -179,8 +175,8 @@ class StreamingPredictor:
             history_edges=_window_edges(history, n),
             historical_edges=_window_edges(historical, n),
             temporal_sequences=torch.arange(layout.num_queries, device=device).view(-1, 1),
-            agent_sequences=agent_sequences(layout, distance_rank(layout, position, self.static.focal_mask[n])),
-            mode_sequences=mode_sequences(layout),
+            agent_sequences=agent_order,
+            mode_sequences=mode_order,
         )
         slots = (n.unsqueeze(-1) * k + torch.arange(k, device=device)).reshape(-1)  # [Q]
         memory = StreamMemory(self.num_agents * k, slots, historical, record, self.states)

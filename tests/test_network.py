@@ -162,8 +162,9 @@ def test_rotating_and_translating_the_scene_moves_the_predictions() -> None:
     assert torch.allclose(out_moved.score, out.score, atol=1e-4)
 
 
-def test_batched_equals_per_scene() -> None:
-    model = tiny_model()
+@pytest.mark.parametrize("order", ["forward", "reverse", "bidirectional", "neighbourhood"])
+def test_batched_equals_per_scene(order: str) -> None:
+    model = tiny_model(agent_order=order, mode_order=order)
     graphs = [graph(make_raw(4)), graph(make_raw(5, num_agents=4, focal=False))]
     together = model(Batch.from_data_list(graphs))
     start = 0
@@ -357,10 +358,11 @@ def test_real_samples_forward_and_backward(sample_data) -> None:
         assert len(pred.track_ids) == int((agent.scored_mask & agent.visible_mask[:, h - 1]).sum()) > 0
 
 
-def test_permuting_the_agents_permutes_the_predictions() -> None:
+@pytest.mark.parametrize("order", ["forward", "reverse", "bidirectional", "neighbourhood"])
+def test_permuting_the_agents_permutes_the_predictions(order: str) -> None:
     """The agent Mamba runs in distance order, not row order, so the network is equivariant to
-    the order in which a reader lists the agents."""
-    model = tiny_model()
+    the order in which a reader lists the agents, in every sequence order."""
+    model = tiny_model(agent_order=order, mode_order=order)
     raw = make_raw(13, num_agents=6)
     order = np.array([3, 0, 5, 1, 4, 2])
     fields = ("agent_position", "agent_heading", "agent_velocity", "agent_visible", "agent_type", "agent_category")

@@ -8,9 +8,11 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 from lightning.pytorch.callbacks import ModelCheckpoint
 
 from gamdtp.cli import main
+from gamdtp.layers.mamba2 import Mamba2
 from gamdtp.lightning_cli import build
 from gamdtp.model import GAMDTPModule
 
@@ -44,6 +46,25 @@ def test_ablation_overlay_builds(base: str, ablation: Path, tmp_path: Path) -> N
     ablated = _build([CONFIGS / base, ablation], tmp_path).model.hparams
     changed = {key for key in plain if plain[key] != ablated.get(key)}
     assert changed, f"{ablation.name} changes nothing on top of {base}"
+    declared = yaml.safe_load(ablation.read_text())["model"]["init_args"]
+    assert changed == set(declared), f"{ablation.name} changes {sorted(changed)}, its file says {sorted(declared)}"
+    assert all(ablated[key] == value for key, value in declared.items())
+
+
+def _mamba_layers(model: torch.nn.Module) -> list[str]:
+    return [name for name, module in model.named_modules() if isinstance(module, Mamba2)]
+
+
+@pytest.mark.parametrize("base", ["interaction.yaml", "interaction_ep0_cpu.yaml", "argoverse1.yaml"])
+def test_hpnet_baseline_holds_no_mamba(base: str, tmp_path: Path) -> None:
+    """The HPNet config is attention everywhere: no Mamba2 module anywhere in the network (GAM branches,
+    Mamba block, quality score), while the plain GAMDTP config and every other ablation keep some."""
+    hpnet = _build([CONFIGS / base, CONFIGS / "ablation" / "hpnet.yaml"], tmp_path).model
+    assert _mamba_layers(hpnet) == []
+    assert hpnet.net.quality_score is None and len(hpnet.net.proposal.backbone.mamba_block.layers) == 0
+    for overlay in [None, *(p for p in ABLATIONS if p.name != "hpnet.yaml")]:
+        configs = [CONFIGS / base] if overlay is None else [CONFIGS / base, overlay]
+        assert _mamba_layers(_build(configs, tmp_path).model), overlay
 
 
 @pytest.mark.slow

@@ -45,6 +45,10 @@ def _stream_and_compare(model: GAMDTP, data, atol: float) -> None:
         {"fusion": "attention"},
         {"num_rep": 2, "num_mamba_layers": 2, "history_window": 2, "prediction_window": 4},
         {"use_score": False, "fusion": "sum", "num_mamba_layers": 0},
+        {"agent_order": "reverse", "mode_order": "reverse"},
+        {"agent_order": "bidirectional", "mode_order": "bidirectional"},
+        {"agent_order": "neighbourhood", "mode_order": "neighbourhood"},
+        {"fusion": "attention", "num_mamba_layers": 0, "use_score": False},  # the HPNet configuration
     ],
 )
 def test_streaming_equals_the_full_pass_float64(overrides: dict) -> None:

@@ -13,6 +13,8 @@ from gamdtp.layers.mlp import FeedForward
 
 Fusion = Literal["gate", "attention", "mamba", "sum"]
 Residual = Literal["paper", "single"]
+Direction = Literal["forward", "bidirectional"]
+Readout = Literal["each", "last"]
 FUSIONS: tuple[str, ...] = ("gate", "attention", "mamba", "sum")
 
 
@@ -51,6 +53,33 @@ def sequences_from_ids(seq_id: Tensor, position: Tensor | None = None) -> Tensor
     sequences = torch.full((counts.numel(), int(counts.max())), -1, dtype=torch.long, device=node.device)
     sequences[row, col] = node
     return sequences  # [S, L]
+
+
+def neighbourhood_sequences(edge_index: Tensor, distance: Tensor, num_nodes: int) -> Tensor:
+    """One row per destination node: its sources in **descending** ``distance``, then the node itself.
+
+    The rows of :class:`GAMLayer`'s ``sequence_readout="last"``: a causal scan along a row reaches the
+    node last, after every neighbour it attends to, farthest first (ties keep the edge order).
+
+    Args:
+        edge_index: ``[2, E]`` int64 (row 0 source, row 1 destination, both in ``[0, num_nodes)``).
+        distance: ``[E]`` the length of each edge.
+        num_nodes: ``N``.
+
+    Returns:
+        ``[N, L]`` int64, ``L`` = the largest in-degree + 1, right-padded with ``-1``.
+    """
+    src, dst = edge_index
+    by_distance = torch.argsort(distance, descending=True, stable=True)  # [E]
+    order = by_distance[torch.argsort(dst[by_distance], stable=True)]  # [E] by (dst, -distance, edge)
+    degree = torch.bincount(dst, minlength=num_nodes)  # [N]
+    start = torch.cumsum(degree, 0) - degree  # [N]
+    column = torch.arange(order.numel(), device=src.device) - start[dst[order]]  # [E]
+    rows = torch.full((num_nodes, int(degree.max()) + 1 if num_nodes else 1), -1, dtype=torch.long, device=src.device)
+    rows[dst[order], column] = src[order]
+    nodes = torch.arange(num_nodes, device=src.device)  # [N]
+    rows[nodes, degree] = nodes  # every row ends at its node
+    return rows  # [N, L]
 
 
 class GAMLayer(nn.Module):
@@ -104,6 +133,15 @@ class GAMLayer(nn.Module):
     length-1 sequences. Build it with :func:`sequences_from_ids` from a (sequence id, position) pair
     per node, or by index arithmetic when the layout is a grid.
 
+    ``direction="bidirectional"`` (as bidirectional Mamba models do) scans every row forwards with one
+    Mamba2 and backwards with a second one (own weights) and averages the two outputs, so that each
+    entry reads the whole row, not only the entries before it.
+
+    ``sequence_readout="last"`` reads each row as the *neighbourhood of one node*: the row lists
+    context nodes and ends (last valid entry) at the node whose output it gives; a node may then appear
+    in several rows (as context), but ends at most one. Nodes that end no row run as length-1
+    sequences. Build such rows with :func:`neighbourhood_sequences`.
+
     Streaming (one frame at a time): ``return_mamba_state=True`` also returns the Mamba2 caches after
     the last valid entry of every row of ``sequences``, and ``mamba_state`` continues each row from
     such caches (rows of ``mamba_state`` match rows of ``sequences``; loose nodes always start from
@@ -124,6 +162,7 @@ class GAMLayer(nn.Module):
             kind, see Streaming).
         src_dim: width of ``x_src`` in the bipartite case (default ``hidden_dim``).
         residual: ``"paper"`` or ``"single"`` (see above).
+        direction: ``"forward"`` (causal scan) or ``"bidirectional"`` (see above).
         mamba_kwargs: keyword arguments of :class:`~gamdtp.layers.Mamba2` (``d_state``, ``head_dim``, ...).
 
     Shapes:
@@ -149,8 +188,11 @@ class GAMLayer(nn.Module):
         src_dim: int | None = None,
         residual: Residual = "paper",
         mamba_kwargs: dict[str, Any] | None = None,
+        direction: Direction = "forward",
     ) -> None:
         super().__init__()
+        if direction not in ("forward", "bidirectional"):
+            raise ValueError(f"direction must be 'forward' or 'bidirectional', got {direction!r}")
         if fusion not in FUSIONS:
             raise ValueError(f"fusion must be one of {FUSIONS}, got {fusion!r}")
         if residual not in ("paper", "single"):
@@ -167,6 +209,8 @@ class GAMLayer(nn.Module):
         self.norm_edge = None
         self.attention = None
         self.mamba = None
+        self.mamba_backward = None
+        self.direction = direction
         self.gate = None
         if fusion != "mamba":
             if self.edge_dim > 0:
@@ -176,6 +220,8 @@ class GAMLayer(nn.Module):
             )
         if fusion != "attention":
             self.mamba = Mamba2(hidden_dim, **(mamba_kwargs or {}))
+            if direction == "bidirectional":
+                self.mamba_backward = Mamba2(hidden_dim, **(mamba_kwargs or {}))
         if fusion == "gate":
             self.gate = nn.Linear(hidden_dim, hidden_dim)
         self.norm_ffn = nn.LayerNorm(hidden_dim) if ffn else None
@@ -187,7 +233,7 @@ class GAMLayer(nn.Module):
         for module in (self.norm, self.norm_src, self.norm_edge, self.norm_ffn):
             if module is not None:
                 module.reset_parameters()
-        for module in (self.attention, self.mamba, self.ffn):
+        for module in (self.attention, self.mamba, self.mamba_backward, self.ffn):
             if module is not None:
                 module.reset_parameters()
         if self.gate is not None:
@@ -205,12 +251,21 @@ class GAMLayer(nn.Module):
         return_mamba_state: bool = False,
         group_size: int = 1,
         grouped_source: bool = False,
+        sequence_readout: Readout = "each",
     ) -> Tensor | tuple[Tensor, Mamba2State]:
         """Fuse graph attention and Mamba2 for the destination nodes ``x``; see the class docstring."""
         if self.bipartite and x_src is None:
             raise ValueError("a bipartite GAMLayer needs x_src")
         if (mamba_state is not None or return_mamba_state) and (self.mamba is None or sequences is None):
             raise ValueError("mamba_state / return_mamba_state need a Mamba branch and sequences")
+        if (mamba_state is not None or return_mamba_state) and (
+            self.mamba_backward is not None or sequence_readout != "each"
+        ):
+            raise ValueError("streaming Mamba states need a forward scan with sequence_readout='each'")
+        if sequence_readout not in ("each", "last"):
+            raise ValueError(f"sequence_readout must be 'each' or 'last', got {sequence_readout!r}")
+        if sequence_readout == "last" and self.mamba_backward is not None:
+            raise ValueError("sequence_readout='last' reads a causal scan; it has no bidirectional form")
         h = self.norm(x)  # [N, D] LN(P)
         p_attention = p_mamba = state = None
         if self.attention is not None:
@@ -221,7 +276,13 @@ class GAMLayer(nn.Module):
             edges = None if edge_attr is None else self.norm_edge(edge_attr)  # [E, edge_dim] LN(E)
             p_attention = x + self.attention((source, h), edge_index, edges, group_size, grouped_source)  # [N, D] eq. 6
         if self.mamba is not None:
-            mixed, state = self._mamba_along(h, sequences, mamba_state, return_mamba_state)  # [N, D]
+            if sequence_readout == "last":
+                mixed, state = self._mamba_neighbourhoods(h, sequences), None  # [N, D]
+            else:
+                mixed, state = self._mamba_along(self.mamba, h, sequences, mamba_state, return_mamba_state)  # [N, D]
+            if self.mamba_backward is not None:
+                backward = None if sequences is None else sequences.flip(1)  # [S, L] each row reversed
+                mixed = 0.5 * (mixed + self._mamba_along(self.mamba_backward, h, backward, None, False)[0])
             p_mamba = x + mixed  # eq. 5
         out = self._fuse(x, p_attention, p_mamba)  # [N, D]
         if self.ffn is not None:
@@ -242,14 +303,39 @@ class GAMLayer(nn.Module):
             fused = g * p_attention + (1 - g) * p_mamba  # [N, D]
         return fused + x if self.residual == "paper" else fused  # eq. 8 keeps the second P
 
+    def _mamba_neighbourhoods(self, h: Tensor, sequences: Tensor | None) -> Tensor:
+        """Mamba2 over each row of ``sequences`` (a neighbourhood ending at its node); each row's output
+        at its last valid entry goes to that node ``[N, D]``; nodes ending no row: length-1 sequences."""
+        num_nodes = h.size(0)
+        if sequences is None:
+            return self.mamba(h.unsqueeze(1)).squeeze(1)  # [N, D]
+        _check_sequences(sequences, num_nodes, unique=False)
+        index, values = [], []
+        for rows in _length_buckets(sequences, sequences >= 0):  # [S_b, L_b] right-padded
+            last = (rows >= 0).sum(dim=1) - 1  # [S_b]
+            y = self.mamba(h[rows.clamp(min=0)], mask=rows >= 0)  # [S_b, L_b, D]
+            ends = torch.arange(rows.size(0), device=h.device)
+            index.append(rows[ends, last])  # [S_b] the node each row ends at
+            values.append(y[ends, last])  # [S_b, D]
+        ended = torch.cat(index) if index else torch.zeros(0, dtype=torch.long, device=h.device)
+        if ended.numel() and int(torch.bincount(ended, minlength=num_nodes).max()) > 1:
+            raise ValueError("a node ends more than one row of sequences (sequence_readout='last')")
+        covered = torch.zeros(num_nodes, dtype=torch.bool, device=h.device)
+        covered[ended] = True
+        singles = torch.nonzero(~covered).flatten()  # [N - S']
+        if singles.numel():
+            index.append(singles)
+            values.append(self.mamba(h[singles].unsqueeze(1)).squeeze(1))  # [N - S', D]
+        return torch.zeros_like(h).index_copy(0, torch.cat(index), torch.cat(values))  # [N, D]
+
     def _mamba_along(
-        self, h: Tensor, sequences: Tensor | None, state: Mamba2State | None, return_state: bool
+        self, mamba: Mamba2, h: Tensor, sequences: Tensor | None, state: Mamba2State | None, return_state: bool
     ) -> tuple[Tensor, Mamba2State | None]:
-        """Mamba2 over the given sequences of node features ``h [N, D]`` -> ``[N, D]`` (and the caches
+        """``mamba`` over the given sequences of node features ``h [N, D]`` -> ``[N, D]`` (and the caches
         of the sequence rows when ``return_state``)."""
         num_nodes = h.size(0)
         if sequences is None:
-            return self.mamba(h.unsqueeze(1)).squeeze(1), None  # [N, D], every node a length-1 sequence
+            return mamba(h.unsqueeze(1)).squeeze(1), None  # [N, D], every node a length-1 sequence
         _check_sequences(sequences, num_nodes)
         valid = sequences >= 0  # [S, L]
         members = sequences[valid]  # [N_seq]
@@ -258,24 +344,24 @@ class GAMLayer(nn.Module):
         singles = torch.nonzero(~covered).flatten()  # [N - N_seq]
         index, values = [], []
         if state is not None and return_state and sequences.size(1) == 1 and bool(valid.all()):
-            y, state = self.mamba.step(h[members], state)  # one streaming step per row: [S, D]
+            y, state = mamba.step(h[members], state)  # one streaming step per row: [S, D]
             index.append(members)
             values.append(y)
         elif state is None and not return_state and members.numel():
             for rows in _length_buckets(sequences, valid):  # [S_b, L_b] right-padded, similar lengths
                 rows_valid = rows >= 0
-                y = self.mamba(h[rows.clamp(min=0)], mask=rows_valid)  # [S_b, L_b, D]
+                y = mamba(h[rows.clamp(min=0)], mask=rows_valid)  # [S_b, L_b, D]
                 index.append(rows[rows_valid])
                 values.append(y[rows_valid])  # [N_b, D]
         elif members.numel() or return_state:
-            y = self.mamba(h[sequences.clamp(min=0)], mask=valid, initial_state=state, return_state=return_state)
+            y = mamba(h[sequences.clamp(min=0)], mask=valid, initial_state=state, return_state=return_state)
             if return_state:
                 y, state = y
             index.append(members)
             values.append(y[valid])  # [N_seq, D]
         if singles.numel():
             index.append(singles)
-            values.append(self.mamba(h[singles].unsqueeze(1)).squeeze(1))  # [N - N_seq, D]
+            values.append(mamba(h[singles].unsqueeze(1)).squeeze(1))  # [N - N_seq, D]
         out = torch.zeros_like(h)
         if index:
             out = out.index_copy(0, torch.cat(index), torch.cat(values))  # [N, D]
@@ -308,7 +394,7 @@ def _length_buckets(sequences: Tensor, valid: Tensor, max_buckets: int = 4) -> l
     return buckets
 
 
-def _check_sequences(sequences: Tensor, num_nodes: int) -> None:
+def _check_sequences(sequences: Tensor, num_nodes: int, unique: bool = True) -> None:
     if sequences.dim() != 2 or sequences.dtype != torch.long:
         raise ValueError(f"sequences must be an int64 [S, L] tensor, got {sequences.dtype} {list(sequences.shape)}")
     if sequences.numel() == 0:
@@ -316,5 +402,5 @@ def _check_sequences(sequences: Tensor, num_nodes: int) -> None:
     if int(sequences.min()) < -1 or int(sequences.max()) >= num_nodes:
         raise ValueError(f"sequences hold indices outside [-1, {num_nodes}) (N = {num_nodes} nodes)")
     members = sequences[sequences >= 0]
-    if members.numel() and int(torch.bincount(members, minlength=num_nodes).max()) > 1:
+    if unique and members.numel() and int(torch.bincount(members, minlength=num_nodes).max()) > 1:
         raise ValueError("a node appears more than once in sequences")

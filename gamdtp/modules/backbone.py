@@ -6,11 +6,14 @@ along that family's axis:
 ============================  ===========================================  ==========================================
 module                        attention edges (same stage's query poses)    Mamba order
 ============================  ===========================================  ==========================================
-Agent GAM                     (n', t, k) -> (n, t, k), n' != n, within      agents of one (scene, t, k), nearest to the
-                              ``agent_radius``                              focal agent (or the scene centre) first
+Agent GAM                     (n', t, k) -> (n, t, k), n' != n, within      ``agent_order``: agents of one (scene, t, k)
+                              ``agent_radius``                              by distance to the focal agent, or each
+                                                                            query's neighbourhood
 Historical Prediction GAM     (n, t', k) -> (n, t, k), 0 < t - t' <= W      steps of one (n, k), ascending (causal)
-Mode GAM                      (n, t, k') -> (n, t, k), k' != k              modes 0..K-1 of one (n, t)
+Mode GAM                      (n, t, k') -> (n, t, k), k' != k              ``mode_order``: modes of one (n, t)
 ============================  ===========================================  ==========================================
+
+The orders are listed in :data:`gamdtp.modules.edges.ORDERS`.
 
 After the ``N_rep`` repetitions the :class:`~gamdtp.modules.mamba_block.MambaBlock` runs along the
 time axis (causal), so every query depends only on states at or before its own step.
@@ -34,6 +37,8 @@ class Relation:
 
     With ``group_size = K > 1`` the edges are shared by the ``K`` mode queries of each pair (row 1
     indexes pairs, and row 0 too when ``grouped_source``); see :class:`~gamdtp.layers.GraphAttention`.
+    ``readout="last"``: ``sequences`` are neighbourhoods, one per query, each ending at its query
+    (see :class:`~gamdtp.layers.GAMLayer`).
     """
 
     edge_index: Tensor
@@ -41,6 +46,7 @@ class Relation:
     sequences: Tensor
     group_size: int = 1
     grouped_source: bool = False
+    readout: str = "each"
 
     def attend(
         self, layer: GAMLayer, x: Tensor, memory: StreamMemory | None = None, key: str = "", **kwargs: Any
@@ -57,6 +63,7 @@ class Relation:
             edge_attr=self.edge_attr,
             group_size=self.group_size,
             grouped_source=self.grouped_source,
+            sequence_readout=self.readout,
             **kwargs,
         )
         if kwargs.get("return_mamba_state"):
@@ -85,10 +92,12 @@ class GAMBackbone(nn.Module):
         num_mamba_layers: int,
         mamba_kwargs: dict[str, Any] | None = None,
         residual: str = "paper",
+        agent_order: str = "forward",
+        mode_order: str = "forward",
     ) -> None:
         super().__init__()
 
-        def layers() -> nn.ModuleList:
+        def layers(order: str = "forward") -> nn.ModuleList:
             return nn.ModuleList(
                 GAMLayer(
                     hidden_dim,
@@ -98,13 +107,14 @@ class GAMBackbone(nn.Module):
                     fusion=fusion,
                     mamba_kwargs=mamba_kwargs,
                     residual=residual,
+                    direction="bidirectional" if order == "bidirectional" else "forward",
                 )
                 for _ in range(num_rep)
             )
 
-        self.agent_layers = layers()
-        self.historical_layers = layers()
-        self.mode_layers = layers()
+        self.agent_layers = layers(agent_order)
+        self.historical_layers = layers()  # along time: causal
+        self.mode_layers = layers(mode_order)
         self.mamba_block = MambaBlock(hidden_dim, num_mamba_layers, mamba_kwargs)
 
     def forward(self, x: Tensor, graphs: BackboneGraphs, memory: StreamMemory | None = None) -> Tensor:

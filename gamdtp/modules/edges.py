@@ -23,6 +23,23 @@ from torch import Tensor
 from gamdtp.layers.gam import sequences_from_ids
 from gamdtp.layers.neighbors import radius, radius_graph
 
+ORDERS: tuple[str, ...] = ("forward", "reverse", "bidirectional", "neighbourhood")
+"""Orders of the Agent and Mode GAMs' Mamba sequences (``GAMDTPConfig.agent_order`` / ``mode_order``):
+
+* ``"forward"``: one sequence per (scene, step, mode), agents nearest the focal agent (or the scene
+  centre) first, so rank 0, the focal agent, reads no other agent; one per pair for the modes,
+  ``0..K-1``, so mode 0 reads no other mode;
+* ``"reverse"``: the same sequences, farthest agent (last mode) first, so the focal agent (mode 0)
+  reads all others;
+* ``"bidirectional"``: the forward sequences scanned forwards and backwards by two Mamba2 layers,
+  averaged (each entry reads the whole sequence);
+* ``"neighbourhood"``: one sequence per query, its graph-attention sources in descending distance,
+  ending at the query (:func:`gamdtp.layers.neighbourhood_sequences`): each query reads exactly the
+  agents (modes) its attention reads, nearest last.
+
+Time stays causal in every case.
+"""
+
 
 @dataclass
 class QueryLayout:
@@ -150,6 +167,33 @@ def temporal_sequences(layout: QueryLayout) -> Tensor:
 def mode_sequences(layout: QueryLayout) -> Tensor:
     """Mamba order along the modes: one sequence ``k = 0..K-1`` per pair. ``[P, K]``."""
     return torch.arange(layout.num_queries, device=layout.agent.device).view(layout.num_pairs, layout.num_modes)
+
+
+def expand_rows_over_modes(rows: Tensor, num_modes: int) -> Tensor:
+    """Pair-level sequence rows ``[P, L]`` (``-1`` padded) -> query-level rows ``[P * K, L]``: row
+    ``p * K + k`` holds the same pairs' queries of mode ``k``."""
+    k = torch.arange(num_modes, device=rows.device).view(1, -1, 1)  # [1, K, 1]
+    queries = rows.unsqueeze(1) * num_modes + k  # [P, K, L]
+    return torch.where(rows.unsqueeze(1) >= 0, queries, -1).flatten(0, 1)  # [P * K, L]
+
+
+def mamba_orders(
+    layout: QueryLayout, position: Tensor, focal: Tensor, agent_order: str, mode_order: str
+) -> tuple[Tensor | None, Tensor | None]:
+    """The Agent and Mode GAMs' Mamba sequences of one forward (see :data:`ORDERS`): ``[S, L]`` each,
+    or ``None`` for ``"neighbourhood"`` (built by each stage from its own attention edges).
+    ``position [P, 2]`` and ``focal [P]`` of the pairs."""
+    for name, order in (("agent_order", agent_order), ("mode_order", mode_order)):
+        if order not in ORDERS:
+            raise ValueError(f"{name} must be one of {ORDERS}, got {order!r}")
+    agents = modes = None
+    if agent_order != "neighbourhood":
+        rank = distance_rank(layout, position, focal)  # [P]
+        agents = agent_sequences(layout, -rank if agent_order == "reverse" else rank)
+    if mode_order != "neighbourhood":
+        modes = mode_sequences(layout)
+        modes = modes.flip(1) if mode_order == "reverse" else modes
+    return agents, modes
 
 
 def agent_sequences(layout: QueryLayout, rank: Tensor) -> Tensor:

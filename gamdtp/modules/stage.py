@@ -15,9 +15,10 @@ each proposal's anchor (one pose per mode), so its lane and agent graphs are sea
 anchors. Edge geometry is always relative to the destination query's pose, so both stages are
 query-centric. Time differences on temporal edges are those of the observed steps
 (``timestamps[t'] - timestamps[t]``) in both stages. The Mamba orders (time per (agent, mode),
-agents by distance to the focal agent at ``t``, modes per pair) come from the
-:class:`StageContext` and are the same for both stages; the two context GAM layers also run their
-Mamba branch along time, causally.
+agents by distance to the focal agent at ``t``, modes per pair; :data:`~gamdtp.modules.edges.ORDERS`)
+come from the :class:`StageContext` and are the same for both stages, except the per-query
+``"neighbourhood"`` orders, which each stage builds from its own agent and mode edges; the two
+context GAM layers also run their Mamba branch along time, causally.
 """
 
 from __future__ import annotations
@@ -28,11 +29,12 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from gamdtp.layers.gam import GAMLayer
+from gamdtp.layers.gam import GAMLayer, neighbourhood_sequences
 from gamdtp.modules.backbone import BackboneGraphs, GAMBackbone, Relation
 from gamdtp.modules.edges import (
     QueryLayout,
     expand_over_modes,
+    expand_rows_over_modes,
     grouped_radius,
     grouped_radius_graph,
     mode_edges,
@@ -65,8 +67,8 @@ class StageContext:
     historical_edges: Tensor  # [2, E] pair-level (n, t') -> (n, t), 0 < t - t' <= W_p (streaming: the
     # source indexes the pairs of the cached earlier frames, oldest first, then the current pairs)
     temporal_sequences: Tensor  # [S, L] queries along time per (n, k)
-    agent_sequences: Tensor  # [S, L] queries along agents per (scene, t, k)
-    mode_sequences: Tensor  # [P, K]
+    agent_sequences: Tensor | None  # [S, L] queries along agents per (scene, t, k); None: per-query neighbourhoods
+    mode_sequences: Tensor | None  # [P, K]; None: per-query neighbourhoods
 
 
 @dataclass
@@ -94,6 +96,7 @@ class PredictionStage(nn.Module):
         lane_radius, agent_radius: radii of the lane -> query and agent -> agent graphs (m).
         max_num_neighbors: optional cap per destination for both radius searches.
         mamba_kwargs: forwarded to every Mamba2 layer.
+        agent_order, mode_order: the Agent / Mode GAMs' Mamba orders (:data:`~gamdtp.modules.edges.ORDERS`).
     """
 
     def __init__(
@@ -110,9 +113,12 @@ class PredictionStage(nn.Module):
         max_num_neighbors: int | None = None,
         mamba_kwargs: dict[str, Any] | None = None,
         gam_residual: str = "paper",
+        agent_order: str = "forward",
+        mode_order: str = "forward",
     ) -> None:
         super().__init__()
         self.num_future_steps = num_future_steps
+        self.agent_order, self.mode_order = agent_order, mode_order
         self.lane_radius = lane_radius
         self.agent_radius = agent_radius
         self.max_num_neighbors = max_num_neighbors
@@ -132,8 +138,9 @@ class PredictionStage(nn.Module):
         self.historical_edge_encoder = RelativeEdgeEncoder(hidden_dim, extra_dim=1)
         self.mode_edge_encoder = RelativeEdgeEncoder(hidden_dim)
         self.backbone = GAMBackbone(
-            hidden_dim, num_heads, num_rep, fusion, dropout, num_mamba_layers, mamba_kwargs, gam_residual
-        )
+            hidden_dim, num_heads, num_rep, fusion, dropout, num_mamba_layers, mamba_kwargs, gam_residual,
+            agent_order=agent_order, mode_order=mode_order,
+        )  # fmt: skip
         self.trajectory_head = TwoLayerMLP(hidden_dim, hidden_dim, num_future_steps * 2)
 
     def forward(
@@ -191,10 +198,21 @@ class PredictionStage(nn.Module):
         src, dst = modes
         mode_position, mode_heading = rows.to_queries(poses.position), rows.to_queries(poses.heading)  # [Q, 2], [Q]
         geometry = relative_pose(mode_position[src], mode_heading[src], mode_position[dst], mode_heading[dst])
+        agent_relation = relation(agent, self.agent_edge_encoder, ctx.agent_sequences, same, False)
+        mode_relation = Relation(modes, self.mode_edge_encoder(geometry), ctx.mode_sequences)
+        if self.agent_order == "neighbourhood":
+            distance = torch.linalg.vector_norm(poses.position[agent[0]] - poses.position[agent[1]], dim=-1)  # [E]
+            agent_rows = neighbourhood_sequences(agent, distance, poses.position.size(0))  # [R, L]
+            agent_relation.sequences = rows.rows_to_queries(agent_rows)  # [Q, L]
+            agent_relation.readout = "last"
+        if self.mode_order == "neighbourhood":
+            distance = torch.linalg.vector_norm(mode_position[src] - mode_position[dst], dim=-1)  # [E]
+            mode_relation.sequences = neighbourhood_sequences(modes, distance, layout.num_queries)  # [Q, K]
+            mode_relation.readout = "last"
         return BackboneGraphs(
-            agent=relation(agent, self.agent_edge_encoder, ctx.agent_sequences, same, False),
+            agent=agent_relation,
             historical=relation(historical, self.historical_edge_encoder, ctx.temporal_sequences, earlier, True),
-            mode=Relation(modes, self.mode_edge_encoder(geometry), ctx.mode_sequences),
+            mode=mode_relation,
         )
 
 
@@ -220,6 +238,11 @@ class _Rows:
     def to_queries(self, values: Tensor) -> Tensor:
         """Per-row ``values [R, ...]`` at query level ``[Q, ...]``."""
         return self.layout.expand(values) if self.shared else values
+
+    def rows_to_queries(self, sequences: Tensor) -> Tensor:
+        """Sequence rows over rows ``[R, L]`` as rows over queries ``[Q, L]`` (one per mode when rows
+        are pairs)."""
+        return expand_rows_over_modes(sequences, self.k) if self.shared else sequences
 
     def from_pair_edges(self, edge_index: Tensor, source_is_row: bool = True) -> Tensor:
         """Pair-level edges ``[2, E]`` at row level (expanded over the modes when rows are queries)."""

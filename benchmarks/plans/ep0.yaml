@@ -1,0 +1,12 @@
+# GAMDTP against HPNet on the EP0 recipe (configs/interaction_ep0_cpu.yaml), 30 CPU-minutes per run:
+#   python benchmarks/compare.py benchmarks/plans/ep0.yaml --root $D --cache-dir <tmp> --out runs/compare/ep0
+recipe: configs/interaction_ep0_cpu.yaml
+cpu_time: "00:00:30:00"
+seeds: [0, 1, 2]
+monitor: val_minJointFDE
+variants:
+  hpnet: {configs: [configs/ablation/hpnet.yaml]}
+  gamdtp: {}
+  gamdtp_agent_reverse: {args: [--model.init_args.agent_order, reverse]}
+  gamdtp_agent_bidirectional: {args: [--model.init_args.agent_order, bidirectional, --model.init_args.mode_order, bidirectional]}
+  gamdtp_neighbourhood: {args: [--model.init_args.agent_order, neighbourhood, --model.init_args.mode_order, neighbourhood]}

@@ -1,0 +1,11 @@
+# GAMDTP against HPNet on the two-site recipe (configs/interaction_two_sites_cpu.yaml: EP0 + GL cases
+# 1-32 for training; EP0 validation windows and GL cases 33-40, never trained on, for validation):
+#   python benchmarks/compare.py benchmarks/plans/two_sites.yaml --root $D --cache-dir <tmp> \
+#       --out runs/compare/two_sites --parts "" ep0_ gl_
+recipe: configs/interaction_two_sites_cpu.yaml
+cpu_time: "00:00:30:00"
+seeds: [0, 1, 2]
+monitor: val_minJointFDE
+variants:
+  hpnet: {configs: [configs/ablation/hpnet.yaml]}
+  gamdtp: {}

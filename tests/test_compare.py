@@ -1,0 +1,66 @@
+"""``benchmarks/compare.py``: the commands it plans, what it reads from a run's CSV log, and the
+mean ± standard deviation it tabulates (hand-computed)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from benchmarks.compare import Run, mean_std, plan_runs, read_metrics, table
+
+
+def _write_log(folder: Path, rows: list[dict[str, object]]) -> None:
+    path = folder / "csv" / "version_0" / "metrics.csv"
+    path.parent.mkdir(parents=True)
+    keys = sorted({key for row in rows for key in row})
+    lines = [",".join(keys)] + [",".join(str(row.get(key, "")) for key in keys) for row in rows]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_plan_gives_every_variant_and_seed_one_budgeted_command(tmp_path: Path) -> None:
+    plan = {
+        "recipe": "configs/interaction_ep0_cpu.yaml", "cpu_time": "00:00:10:00", "seeds": [0, 1],
+        "variants": {"hpnet": {"configs": ["configs/ablation/hpnet.yaml"]}, "gamdtp": {"args": ["--x", 1]}},
+    }  # fmt: skip
+    runs = plan_runs(plan, tmp_path, root="/data", cache_dir=None)
+    assert [(r.variant, r.seed) for r in runs] == [("hpnet", 0), ("gamdtp", 0), ("hpnet", 1), ("gamdtp", 1)]
+    command = runs[0].command
+    assert command[command.index("--seed_everything") + 1] == "0"
+    assert command[command.index("--trainer.callbacks.duration") + 1] == "00:00:10:00"
+    assert command[command.index("--trainer.max_time") + 1] == "null"
+    assert command[command.index("--model.init_args.schedule_interval") + 1] == "time"
+    assert "configs/ablation/hpnet.yaml" in command and "--data.cache_dir" not in command
+    assert runs[1].command[-2:] == ["--x", "1"] and runs[3].folder == tmp_path / "gamdtp" / "seed1"
+
+
+def test_read_metrics_takes_the_last_and_the_best_validation(tmp_path: Path) -> None:
+    _write_log(tmp_path, [
+        {"epoch": 0, "step": 9, "train_loss": 3.0},
+        {"epoch": 0, "step": 49, "val_minJointFDE": 2.0, "val_minJointADE": 0.9},
+        {"epoch": 1, "step": 99, "val_minJointFDE": 1.5, "val_minJointADE": 0.7},
+        {"epoch": 1, "step": 149, "val_minJointFDE": 1.7, "val_minJointADE": 0.6},
+        {"epoch": 2, "step": 160, "train_loss": 1.0},
+    ])  # fmt: skip
+    result = read_metrics(tmp_path, "val_minJointFDE")
+    assert result["last"] == {"val_minJointFDE": 1.7, "val_minJointADE": 0.6}
+    assert result["best"] == {"val_minJointFDE": 1.5, "val_minJointADE": 0.7}
+    assert result["best_step"] == 99 and result["steps"] == 160
+    with pytest.raises(FileNotFoundError, match="metrics.csv"):
+        read_metrics(tmp_path / "missing", "val_minJointFDE")
+
+
+def test_table_mean_and_sample_standard_deviation(tmp_path: Path) -> None:
+    assert mean_std([1.0, 2.0, 3.0]) == "2.000 ± 1.000" and mean_std([1.25]) == "1.250" and mean_std([]) == "-"
+    runs = []
+    for seed, (last, best) in enumerate([(1.2, 1.1), (1.4, 1.3)]):
+        run = Run("gamdtp", seed, ["gamdtp", "fit"], tmp_path / f"s{seed}")
+        run.folder.mkdir()
+        result = {"last": {"val_minJointFDE": last}, "best": {"val_minJointFDE": best}, "steps": 100 + seed}
+        run.result_file.write_text(json.dumps(result))
+        runs.append(run)
+    runs.append(Run("unfinished", 0, [], tmp_path / "none"))
+    lines = table(runs, ["minJointFDE"], ["val_"]).splitlines()
+    assert len(lines) == 3
+    assert lines[2] == "| gamdtp | 2 | 100 ± 1 | 1.300 ± 0.141 (1.200 ± 0.141) |"
