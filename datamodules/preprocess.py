@@ -41,6 +41,8 @@ _SOURCE_OPTIONS: dict[str, tuple[str, ...]] = {
     "val_fraction": ("interaction",),
     "gap_frames": ("interaction",),
     "train_fraction": ("interaction",),
+    "files": ("interaction",),
+    "case_range": ("interaction",),
 }
 
 
@@ -83,6 +85,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--train-fraction", type=float, help="interaction recordings: 'train' keeps the last share of its frames"
     )
+    parser.add_argument(
+        "--files", nargs="+", metavar="STEM", help="interaction case files: only these csv stems (a data.parts selection)"
+    )
+    parser.add_argument(
+        "--case-range", nargs=2, type=int, metavar=("FIRST", "LAST"),
+        help="interaction case files: only the cases FIRST <= case_id <= LAST",
+    )  # fmt: skip
     return parser
 
 

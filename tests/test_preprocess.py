@@ -92,3 +92,27 @@ def test_wrong_root_and_wrong_options_say_what_to_fix(tmp_path: Path, capsys: py
     with pytest.raises(SystemExit) as caught:
         main(["--dataset", "av2", "--root", str(tmp_path), "--split", "train", "--window-stride", "5"])
     assert caught.value.code == 2 and "--window-stride applies to interaction only" in capsys.readouterr().err
+
+
+def test_a_case_selection_builds_the_cache_the_data_module_reads(tmp_path: Path) -> None:
+    """``--files`` / ``--case-range`` pre-build exactly the cache folder of a ``data.parts`` selection."""
+    from synthetic_interaction import SyntheticTrack, write_case_csv, write_lanelet2_osm
+
+    from datamodules.datamodule import GAMDTPDataModule
+
+    root = tmp_path / "interaction"
+    write_lanelet2_osm(root / "maps" / "LOC.osm")
+    track = [SyntheticTrack("1", "car", 1, 40, (1.0, 1.7), (4.0, 0.0))]
+    write_case_csv(root / "train" / "LOC_train.csv", {case: track for case in range(1, 6)})
+    write_case_csv(root / "train" / "OTHER_train.csv", {1: track})
+    args = ["--dataset", "interaction", "--root", str(root), "--split", "train", "--cache-dir", str(tmp_path / "c")]
+    assert main([*args, "--files", "LOC_train", "--case-range", "2", "4", "--num-workers", "0", "--quiet"]) == 0
+    (folder,) = [p for p in (tmp_path / "c").iterdir() if p.is_dir()]
+    assert sorted(p.stem for p in folder.glob("*.pt")) == [f"LOC_train-{case}" for case in (2, 3, 4)]
+    module = GAMDTPDataModule(
+        str(root), "interaction", train_split=None, val_split=None, test_split=None, cache_dir=str(tmp_path / "c"),
+        num_historical_steps=10, num_future_steps=30, preprocess=False,
+        parts={"val": [{"name": "loc", "split": "train", "options": {"files": ["LOC_train"], "case_range": [2, 4]}}]},
+    )  # fmt: skip
+    module.setup("validate")  # preprocess=False: only reads a ready cache
+    assert len(module.datasets["val"]) == 3
