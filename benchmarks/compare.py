@@ -2,7 +2,7 @@
 
 Every run is ``gamdtp fit`` in its own process with ``OMP_NUM_THREADS=1``, ``--parallel`` at a time,
 the same budget of **CPU time** for all (:class:`gamdtp.budget.CPUTimeBudget` in place of the
-recipe's wall-clock ``max_time``: one thread's CPU time is the compute a run received, so runs made
+recipe's wall-clock ``max_time`` and budget callbacks, written to the run's ``budget.yaml``: one thread's CPU time is the compute a run received, so runs made
 while the machine is busy get the same compute as runs made on a quiet one, they just take longer),
 and ``model.schedule_interval: time``: each run's warm-up + cosine schedule is spread over its own
 budget (the learning rate reaches 0 when the budget ends, whatever the configuration's step rate),
@@ -72,8 +72,38 @@ def load_plan(path: Path) -> dict[str, Any]:
     return plan
 
 
+def budget_overlay(recipe: str, cpu_time: str, folder: Path) -> dict[str, Any]:
+    """The per-run config layered last: the recipe's callbacks with its budget callbacks replaced by one
+    :class:`gamdtp.budget.CPUTimeBudget` of ``cpu_time``, no wall-clock ``max_time``, a CSV logger in
+    ``folder`` (a list in a later config replaces the earlier list, so the callbacks are written out)."""
+    trainer = (yaml.safe_load(Path(recipe).read_text()) or {}).get("trainer", {})
+    budget = {"class_path": "gamdtp.budget.CPUTimeBudget", "init_args": {"duration": cpu_time}}
+    callbacks: list[dict[str, Any]] = []
+    for callback in trainer.get("callbacks") or []:  # the recipe's order kept (jsonargparse merges lists by position)
+        if str(callback.get("class_path", "")).rpartition(".")[2] not in ("CPUTimeBudget", "Timer"):
+            callbacks.append(callback)
+        elif budget not in callbacks:
+            callbacks.append(budget)
+    if budget not in callbacks:
+        callbacks.append(budget)
+    return {
+        "trainer": {
+            "max_time": None,
+            "callbacks": callbacks,
+            "default_root_dir": str(folder),
+            "enable_progress_bar": False,
+            "logger": {
+                "class_path": "lightning.pytorch.loggers.CSVLogger",
+                "init_args": {"save_dir": str(folder), "name": "csv"},
+            },
+        },
+        "model": {"init_args": {"schedule_interval": "time"}},
+    }
+
+
 def plan_runs(plan: dict[str, Any], out: Path, root: str | None, cache_dir: str | None) -> list[Run]:
-    """One :class:`Run` per (variant, seed), in seed-major order (every variant's first seed first)."""
+    """One :class:`Run` per (variant, seed), in seed-major order (every variant's first seed first);
+    each run's folder gets its ``budget.yaml`` (:func:`budget_overlay`)."""
     runs = []
     for seed in plan["seeds"]:
         for name, variant in plan["variants"].items():
@@ -82,18 +112,7 @@ def plan_runs(plan: dict[str, Any], out: Path, root: str | None, cache_dir: str 
             command = ["gamdtp", "fit", "--config", plan["recipe"]]
             for overlay in variant.get("configs", []):
                 command += ["--config", overlay]
-            command += [
-                "--seed_everything", str(seed),
-                "--trainer.max_time", "null",
-                "--trainer.callbacks+=gamdtp.budget.CPUTimeBudget",
-                "--trainer.callbacks.duration", plan["cpu_time"],
-                "--model.init_args.schedule_interval", "time",
-                "--trainer.default_root_dir", str(folder),
-                "--trainer.logger", "lightning.pytorch.loggers.CSVLogger",
-                "--trainer.logger.save_dir", str(folder),
-                "--trainer.logger.name", "csv",
-                "--trainer.enable_progress_bar", "false",
-            ]  # fmt: skip
+            command += ["--config", str(folder / "budget.yaml"), "--seed_everything", str(seed)]
             if root is not None:
                 command += ["--data.root", root]
             if cache_dir is not None:
@@ -122,7 +141,7 @@ def read_metrics(folder: Path, monitor: str) -> dict[str, Any]:
     return {"last": metrics(validations[-1]), "best": metrics(best), "best_step": int(best["step"]), "steps": steps}
 
 
-def execute(runs: list[Run], parallel: int, monitor: str) -> None:
+def execute(runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time: str) -> None:
     """Run the unfinished runs, ``parallel`` at a time; each writes ``result.json`` when it ends."""
     pending = [run for run in runs if not run.result_file.is_file()]
     active: list[tuple[Run, subprocess.Popen[bytes], float]] = []
@@ -131,6 +150,7 @@ def execute(runs: list[Run], parallel: int, monitor: str) -> None:
         while pending and len(active) < parallel:
             run = pending.pop(0)
             run.folder.mkdir(parents=True, exist_ok=True)
+            (run.folder / "budget.yaml").write_text(yaml.safe_dump(budget_overlay(recipe, cpu_time, run.folder)))
             log = (run.folder / "fit.log").open("wb")
             print(f"start {run.variant} seed {run.seed}: {shlex.join(run.command)}", flush=True)
             active.append((run, subprocess.Popen(run.command, stdout=log, stderr=subprocess.STDOUT, env=env), time.time()))
@@ -198,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.only:
         runs = [run for run in runs if run.variant in args.only]
     if not args.table_only:
-        execute(runs, args.parallel, plan["monitor"])
+        execute(runs, args.parallel, plan["monitor"], plan["recipe"], plan["cpu_time"])
     text = table(runs, args.columns, [f"val_{part}" for part in args.parts])
     commands = [json.loads(r.result_file.read_text())["command"] for r in runs if r.result_file.is_file()]
     args.out.mkdir(parents=True, exist_ok=True)

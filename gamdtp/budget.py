@@ -71,6 +71,10 @@ class CPUTimeBudget(Callback):
         """The elapsed share of the budget (may pass 1 by the last step)."""
         return self.elapsed() / self.duration
 
+    @property
+    def state_key(self) -> str:
+        return self._generate_state_key(duration=self.duration)
+
     def on_train_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
         self._start = time.process_time()
 

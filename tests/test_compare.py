@@ -8,7 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.compare import Run, mean_std, plan_runs, read_metrics, table
+from benchmarks.compare import Run, budget_overlay, mean_std, plan_runs, read_metrics, table
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _write_log(folder: Path, rows: list[dict[str, object]]) -> None:
@@ -28,11 +30,30 @@ def test_plan_gives_every_variant_and_seed_one_budgeted_command(tmp_path: Path) 
     assert [(r.variant, r.seed) for r in runs] == [("hpnet", 0), ("gamdtp", 0), ("hpnet", 1), ("gamdtp", 1)]
     command = runs[0].command
     assert command[command.index("--seed_everything") + 1] == "0"
-    assert command[command.index("--trainer.callbacks.duration") + 1] == "00:00:10:00"
-    assert command[command.index("--trainer.max_time") + 1] == "null"
-    assert command[command.index("--model.init_args.schedule_interval") + 1] == "time"
-    assert "configs/ablation/hpnet.yaml" in command and "--data.cache_dir" not in command
+    assert command[command.index("configs/ablation/hpnet.yaml") + 2] == str(runs[0].folder / "budget.yaml")
+    assert "--data.cache_dir" not in command
     assert runs[1].command[-2:] == ["--x", "1"] and runs[3].folder == tmp_path / "gamdtp" / "seed1"
+
+
+@pytest.mark.parametrize("recipe", ["interaction_ep0_cpu.yaml", "interaction_two_sites_cpu.yaml"])
+def test_budget_overlay_replaces_the_recipes_budget_and_builds(recipe: str, tmp_path: Path) -> None:
+    """The recipe's callbacks are kept but for its budget (one CPU-time budget of the plan's length
+    replaces it and max_time), and the overlaid config builds through the CLI."""
+    import yaml
+
+    from gamdtp.budget import CPUTimeBudget
+    from gamdtp.lightning_cli import build
+
+    path = ROOT / "configs" / recipe
+    overlay = budget_overlay(str(path), "00:00:05:00", tmp_path)
+    (tmp_path / "budget.yaml").write_text(yaml.safe_dump(overlay))
+    cli = build(["--config", str(path), "--config", str(tmp_path / "budget.yaml"), "--data.root", str(tmp_path)])
+    budgets = [c for c in cli.trainer.callbacks if isinstance(c, CPUTimeBudget)]
+    assert [b.duration for b in budgets] == [300.0]
+    assert cli.model.hparams.schedule_interval == "time"
+    kept = [c for c in yaml.safe_load(path.read_text())["trainer"]["callbacks"] if "CPUTimeBudget" not in c["class_path"]]
+    assert [c for c in overlay["trainer"]["callbacks"] if "CPUTimeBudget" not in c["class_path"]] == kept
+    assert overlay["trainer"]["max_time"] is None
 
 
 def test_read_metrics_takes_the_last_and_the_best_validation(tmp_path: Path) -> None:
