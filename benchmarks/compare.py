@@ -208,12 +208,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--root", help="data.root for every run")
     parser.add_argument("--cache-dir", help="data.cache_dir for every run")
     parser.add_argument("--parallel", type=int, default=2)
+    parser.add_argument("--cpu-time", help="override the plan's budget (screening runs), 'DD:HH:MM:SS'")
+    parser.add_argument("--seeds", nargs="*", type=int, help="override the plan's seeds")
     parser.add_argument("--only", nargs="*", help="run only these variants")
     parser.add_argument("--table-only", action="store_true", help="print the table of the finished runs")
     parser.add_argument("--columns", nargs="*", default=list(DEFAULT_COLUMNS))
     parser.add_argument("--parts", nargs="*", default=[""], help="metric prefixes after val_, e.g. '' ep0_ gl_")
     args = parser.parse_args(argv)
     plan = load_plan(args.plan)
+    plan["cpu_time"] = args.cpu_time or plan["cpu_time"]
+    plan["seeds"] = plan["seeds"] if args.seeds is None else args.seeds
     runs = plan_runs(plan, args.out, args.root, args.cache_dir)
     if args.only:
         runs = [run for run in runs if run.variant in args.only]
