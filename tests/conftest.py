@@ -35,3 +35,19 @@ def sample_data() -> Path:
     if not root.is_dir():
         pytest.skip(f"{SAMPLE_DATA_VARIABLE}={value} is not a folder")
     return root
+
+
+@pytest.fixture(scope="session")
+def renamed_sample_data(sample_data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A copy of the samples laid out the same way with other scenes and file names (``renamed_samples``)."""
+    from renamed_samples import write_renamed_samples
+
+    root = tmp_path_factory.mktemp("renamed") / "data"
+    write_renamed_samples(sample_data, root)
+    return root
+
+
+@pytest.fixture(params=["samples", "renamed"])
+def sample_layout(request: pytest.FixtureRequest) -> Path:
+    """The samples, then their renamed copy: for tests that must find their files from the layout."""
+    return request.getfixturevalue("sample_data" if request.param == "samples" else "renamed_sample_data")

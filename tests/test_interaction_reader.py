@@ -450,12 +450,16 @@ def test_real_test_obs_file_converts(sample_data: Path) -> None:
 
 
 def test_real_recording_cut_into_windows(sample_data: Path) -> None:
-    folder = _interaction(sample_data) / "recorded_trackfiles" / "DR_USA_Intersection_EP0"
-    vehicle_csv = folder / "vehicle_tracks_000.csv"
-    if not vehicle_csv.is_file():
-        pytest.skip(f"no recording at {vehicle_csv}")
+    recordings = _interaction(sample_data) / "recorded_trackfiles"
+    vehicle_csvs = sorted(recordings.glob("*/vehicle_tracks_*.csv"))
+    if not vehicle_csvs:
+        pytest.skip(f"no <location>/vehicle_tracks_*.csv recording under {recordings}")
+    vehicle_csv = vehicle_csvs[0]
+    folder = vehicle_csv.parent
     stride = 20
-    vehicles, pedestrians = pd.read_csv(vehicle_csv), pd.read_csv(folder / "pedestrian_tracks_000.csv")
+    pedestrian_csv = folder / vehicle_csv.name.replace("vehicle", "pedestrian")
+    vehicles = pd.read_csv(vehicle_csv)
+    pedestrians = pd.read_csv(pedestrian_csv) if pedestrian_csv.is_file() else vehicles.iloc[:0]
     frames = np.concatenate([vehicles.frame_id.to_numpy(), pedestrians.frame_id.to_numpy()])
     first, last = int(frames.min()), int(frames.max())
     expected_windows = (last - first + 1 - 40) // stride + 1
@@ -469,7 +473,7 @@ def test_real_recording_cut_into_windows(sample_data: Path) -> None:
         window = window[window.frame_id.between(start, start + 39)]
         seen = window[window.frame_id < start + 10]
         assert sorted(s.agent_track_ids) == sorted(seen.track_id.unique().tolist())
-        assert s.num_lanes == _lanelet_count(folder.parent.parent / "maps" / "DR_USA_Intersection_EP0.osm")
+        assert s.num_lanes == _lanelet_count(recordings.parent / "maps" / f"{folder.name}.osm")
         for track_id in seen.track_id.unique()[:3]:
             rows = window[window.track_id == track_id]
             row = s.agent_track_ids.index(track_id)

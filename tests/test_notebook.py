@@ -50,8 +50,9 @@ def _outputs_text(cell: dict) -> str:
 
 @pytest.mark.slow
 def test_quickstart_notebook_runs(
-    sample_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    sample_layout: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """On the samples and on a copy with other scenes and file names: the notebook names no sample file."""
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     code_cells = [cell for cell in notebook.cells if cell.cell_type == "code"]
     assert code_cells, f"{NOTEBOOK} has no code cell"
@@ -60,7 +61,7 @@ def test_quickstart_notebook_runs(
     )
 
     # The kernel inherits this process's environment.
-    monkeypatch.setenv(SAMPLE_DATA_VARIABLE, str(sample_data))
+    monkeypatch.setenv(SAMPLE_DATA_VARIABLE, str(sample_layout))
     monkeypatch.delenv(
         "MPLBACKEND", raising=False
     )  # ipykernel then uses its inline backend (no display needed)

@@ -185,18 +185,29 @@ def test_interaction_zip_round_trip(tmp_path: Path) -> None:
     assert sum(len(t) for t in tables.values()) == 9 * 30
 
 
-def test_interaction_columns_match_the_official_example(tmp_path: Path, sample_data: Path) -> None:
-    example = pd.read_csv(sample_data / "interaction" / "submission_example" / "DR_CHN_Merging_ZS0_sub.csv")
-    path = write_interaction_zip(_interaction_predictions(), tmp_path / "sub.zip")
-    ours = read_interaction_submission(path)["DR_CHN_Merging_ZS0_sub.csv"]
+def _example_submission(samples: Path) -> Path:
+    """The first ``*_sub.csv`` of the layout's ``interaction/submission_example/`` (skips without one)."""
+    examples = sorted((samples / "interaction" / "submission_example").glob("*_sub.csv"))
+    if not examples:
+        pytest.skip(f"no *_sub.csv under {samples / 'interaction' / 'submission_example'}")
+    return examples[0]
+
+
+def test_interaction_columns_match_the_official_example(tmp_path: Path, sample_layout: Path) -> None:
+    example_path = _example_submission(sample_layout)
+    location = example_path.name.removesuffix("_sub.csv")
+    example = pd.read_csv(example_path)
+    predictions = make_predictions(
+        "interaction", [f"{location}_1", f"{location}_2"], agents_per_scenario=3, case_ids=[1, 2], with_yaw=True
+    )
+    path = write_interaction_zip(predictions, tmp_path / "sub.zip")
+    ours = read_interaction_submission(path)[example_path.name]
     assert list(ours.columns) == list(example.columns)
     assert dict(ours.dtypes) == dict(example.dtypes)
     with zipfile.ZipFile(path) as archive:
-        first_line = archive.read("DR_CHN_Merging_ZS0_sub.csv").decode().splitlines()[1]
-    example_line = (
-        (sample_data / "interaction" / "submission_example" / "DR_CHN_Merging_ZS0_sub.csv").read_text().splitlines()[1]
-    )
-    assert first_line.split(",")[:7][0] == example_line.split(",")[0] == "1.0"  # case_id written as a float
+        first_line = archive.read(example_path.name).decode().splitlines()[1]
+    example_line = example_path.read_text().splitlines()[1]
+    assert first_line.split(",")[0] == "1.0" and example_line.split(",")[0].endswith(".0")  # case_id as a float
     assert first_line.split(",")[4:7] == ["car", "1.0", "0.0"]  # agent_type, track_to_predict, interesting_agent
     # the example's structure: every (case, track) has frames 11..40, one interesting agent per case
     for frame in (example, ours):
