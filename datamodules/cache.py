@@ -10,7 +10,9 @@ A cache folder holds one split of one dataset::
 Every file is written to a hidden temporary file in the same folder, flushed to disk with
 ``fsync`` and moved into place with ``os.replace``, so a reader never sees a half-written file:
 after a crash a scenario file is either complete or absent (a leftover ``.*.tmp`` is removed on the
-next run). ``manifest.json`` exists only once every key has been converted or counted as a skip,
+next run). A folder that cannot be written (full, read-only, a file in its place) stops the run with
+:class:`~gamdtp.atomic.UnwritableFolderError`, one line naming the folder, and leaves nothing
+half-written. ``manifest.json`` exists only once every key has been converted or counted as a skip,
 so a split's length is known without looking at the raw files again.
 
 A scenario file is ``torch.save`` of a plain dictionary (strings, ints and tensors only)::
@@ -30,16 +32,19 @@ another fingerprint is then rebuilt, with a message that says why.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import pickle
-import uuid
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
+
+from gamdtp import atomic
+from gamdtp.atomic import TMP_MARK, atomic_path
 
 CACHE_VERSION = 1
 """Version of the cached scenario layout; bump it when graph.py's output or this format changes."""
@@ -49,7 +54,9 @@ MANIFEST_FORMAT = "gamdtp-cache-manifest"
 HEADER_NAME = "cache.json"
 MANIFEST_NAME = "manifest.json"
 SUFFIX = ".pt"
-TMP_SUFFIX = ".tmp"
+TMP_SUFFIX = TMP_MARK
+WHAT = "the scenario cache"
+"""What the cache writes, in :class:`~gamdtp.atomic.UnwritableFolderError` messages."""
 
 
 class CacheFileError(ValueError):
@@ -89,46 +96,34 @@ def fingerprint(dataset: str, split: str, options: Mapping[str, Any]) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
-def _fsync_dir(directory: Path) -> None:
-    descriptor = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(descriptor)
-    finally:
-        os.close(descriptor)
-
-
 def atomic_write(path: Path, write: Any) -> int:
-    """Write ``path`` atomically: ``write(file)`` fills a temporary file that then replaces it.
+    """Write ``path`` atomically (:func:`gamdtp.atomic.atomic_path`): ``write(file)`` fills a buffer
+    whose bytes go to a temporary file in the same folder that then replaces ``path``; returns the
+    number of bytes. (The buffer first: ``torch.save`` into a file that fails to grow reports a vague
+    ``RuntimeError``, a plain write the ``OSError`` itself.)
 
-    Returns the number of bytes written. The temporary file lives in the same folder (so
-    ``os.replace`` is atomic), starts with ``.`` and ends with ``.tmp``; it is removed on failure.
+    Raises:
+        UnwritableFolderError: naming the folder, when it cannot be written (no temporary file is
+            left behind).
     """
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}{TMP_SUFFIX}")
-    try:
-        with open(tmp, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-            size = handle.tell()
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return size
+    buffer = io.BytesIO()
+    write(buffer)
+    with atomic_path(path, WHAT) as temporary, open(temporary, "wb") as handle:
+        handle.write(buffer.getbuffer())
+    return buffer.getbuffer().nbytes
 
 
 def write_json(path: Path, content: Mapping[str, Any]) -> None:
     """Write a JSON file atomically (and make the rename durable)."""
     text = json.dumps(content, indent=1, sort_keys=True).encode()
     atomic_write(path, lambda handle: handle.write(text))
-    _fsync_dir(path.parent)
 
 
 def read_json(path: Path) -> dict[str, Any] | None:
     """The JSON object in ``path``, ``None`` if it does not exist; ``CacheFileError`` if corrupt."""
     try:
         content = json.loads(path.read_text())
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):  # no such file (or a file where its folder should be)
         return None
     except (OSError, ValueError) as error:
         raise CacheFileError(path, f"unreadable cache metadata ({error}); delete the folder to rebuild") from error
@@ -186,8 +181,8 @@ def load_scenario(path: str | os.PathLike[str], expected_fingerprint: str | None
     return payload["data"]
 
 
-def is_temporary(name: str) -> bool:
-    return name.startswith(".") and name.endswith(TMP_SUFFIX)
+is_temporary = atomic.is_temporary
+"""Whether a file name is a temporary file of an interrupted write (removed on the next run)."""
 
 
 def file_name(key: str) -> str:

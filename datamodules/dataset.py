@@ -18,7 +18,6 @@ scenario and the worker's traceback in the message.
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import logging
 import multiprocessing
@@ -39,13 +38,10 @@ import torch
 from torch_geometric.data import Dataset
 
 from datamodules import cache
+from datamodules.cache_locks import ReaderLease, acquire_reader, building, rebuilding, release_reader
 from datamodules.errors import ScenarioReadError, ScenarioSkipped
 from datamodules.sources import ScenarioSource, check_key, make_source
-
-try:
-    import fcntl
-except ImportError:  # not POSIX: no lock (one preprocessing run at a time is then the user's job)
-    fcntl = None  # type: ignore[assignment]
+from gamdtp.atomic import UnwritableFolderError, make_folder, unwritable
 
 log = logging.getLogger(__name__)
 
@@ -117,9 +113,9 @@ def split_cache_dir(cache_dir: str | Path, source: ScenarioSource) -> Path:
 @dataclass(frozen=True)
 class _Result:
     key: str
-    status: Literal["ok", "skipped", "error", "failed"]
+    status: Literal["ok", "skipped", "error", "unwritable", "failed"]
     size: int = 0
-    error: ScenarioReadError | ScenarioSkipped | None = None
+    error: ScenarioReadError | ScenarioSkipped | UnwritableFolderError | None = None
     message: str = ""
 
 
@@ -162,7 +158,11 @@ def _convert(keys: Sequence[str]) -> list[_Result]:
             except ScenarioReadError as error:
                 results.append(_Result(key, "error", error=error))
                 continue
-            size = cache.save_scenario(directory / cache.file_name(key), key, _worker_state["fingerprint"], data)
+            try:
+                size = cache.save_scenario(directory / cache.file_name(key), key, _worker_state["fingerprint"], data)
+            except UnwritableFolderError as error:  # a full or read-only disk: no point going on
+                results.append(_Result(key, "unwritable", error=error))
+                break
             results.append(_Result(key, "ok", size=size))
     except Exception:  # a bug, not bad data: report it with the worker's traceback
         done = {result.key for result in results}
@@ -264,7 +264,7 @@ class _Progress:
 
 def _prepare_folder(directory: Path, header: dict[str, Any], force: bool) -> str | None:
     """Make ``directory`` a cache folder for ``header``; return why an old cache was discarded."""
-    directory.mkdir(parents=True, exist_ok=True)
+    make_folder(directory, cache.WHAT)
     reason = None
     if force:
         reason = "rebuild requested"
@@ -275,12 +275,22 @@ def _prepare_folder(directory: Path, header: dict[str, Any], force: bool) -> str
                 reason = f"{directory} holds scenario files but no {cache.HEADER_NAME}"
         elif old.get("fingerprint") != header["fingerprint"]:
             reason = _difference(old, header)
-    if reason is not None:
-        log.warning("cache %s is out of date (%s): rebuilding it", directory, reason)
     ours = (cache.HEADER_NAME, cache.MANIFEST_NAME)
-    for entry in os.scandir(directory):  # only the cache's own files: nothing else is ever deleted
-        outdated = reason is not None and (entry.name.endswith(cache.SUFFIX) or entry.name in ours)
-        if outdated or cache.is_temporary(entry.name):  # temporary files are left by interrupted runs
+    outdated = [
+        entry.path
+        for entry in os.scandir(directory)  # only the cache's own files: nothing else is ever deleted
+        if reason is not None and (entry.name.endswith(cache.SUFFIX) or entry.name in ours)
+    ]
+    if outdated:
+        why = "a rebuild was requested" if force else f"the cache is out of date ({reason})"
+        with rebuilding(directory, why):  # never under another process that reads the folder
+            log.warning("cache %s is out of date (%s): rebuilding it", directory, reason)
+            for path in outdated:
+                os.unlink(path)
+    elif reason is not None:
+        log.warning("cache %s is out of date (%s): rebuilding it", directory, reason)
+    for entry in os.scandir(directory):
+        if cache.is_temporary(entry.name):  # temporary files are left by interrupted runs
             os.unlink(entry.path)
     cache.write_json(directory / cache.HEADER_NAME, header)
     return reason
@@ -370,9 +380,12 @@ def build_cache(
         duplicates = [key for key, count in Counter(keys).items() if count > 1]
         raise ValueError(f"{source}: duplicate scenario keys {duplicates[:5]}")
     report = PreprocessReport(source.dataset, source.split, directory, total=len(keys), num_workers=num_workers)
-    with _exclusive(directory):  # the whole conversion, so that two runs never overlap
-        report.rebuilt_reason = _prepare_folder(directory, header, force)
-        (directory / cache.MANIFEST_NAME).unlink(missing_ok=True)
+    with building(directory):  # the whole conversion, so that two runs never overlap
+        try:
+            report.rebuilt_reason = _prepare_folder(directory, header, force)
+            (directory / cache.MANIFEST_NAME).unlink(missing_ok=True)
+        except OSError as error:  # a read-only folder, for example
+            raise unwritable(directory, cache.WHAT, error) from error
         present = {entry.name for entry in os.scandir(directory)}
         missing = [key for key in keys if cache.file_name(key) not in present]
         report.reused = len(keys) - len(missing)
@@ -408,20 +421,6 @@ def build_cache(
     return report
 
 
-@contextlib.contextmanager
-def _exclusive(directory: Path) -> Iterator[None]:
-    """Hold an advisory lock on a cache folder, so that two runs never build it at once."""
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    with open(directory.parent / f".{directory.name}.lock", "a+b") as handle:
-        if fcntl is not None:
-            try:
-                fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                log.warning("waiting for another preprocessing run to finish %s", directory)
-                fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
-        yield
-
-
 def default_cache_dir(source: ScenarioSource) -> Path:
     """``<root>/processed``: where a cache goes when no ``cache_dir`` is given."""
     return source.root / "processed"
@@ -434,6 +433,7 @@ def ensure_cache(
     build: bool = True,
     force: bool = False,
     rescan: bool = False,
+    hold: bool = False,
     **options: Any,
 ) -> tuple[dict[str, Any], PreprocessReport | None]:
     """The split's current manifest, building the cache first where needed.
@@ -443,24 +443,48 @@ def ensure_cache(
     converts everything again. Returns the manifest and the :class:`PreprocessReport` (``None``
     when nothing had to be done). ``options`` go to :func:`build_cache`.
 
+    With ``hold``, the caller is a reader: on return it holds a reader lease on the folder
+    (:func:`datamodules.cache_locks.acquire_reader`; end it with ``release_reader``), taken before
+    the manifest was read, so that no other process can rebuild the folder under it.
+
     Raises:
         CacheNotReadyError: the cache is missing or stale and ``build`` is False; the message
             gives the command that builds it.
+        datamodules.cache_locks.CacheBusyError: the cache has to be rebuilt but another process
+            reads it.
     """
-    manifest, reason = (None, "rebuild requested") if force else read_manifest(source, cache_dir)
-    if manifest is not None and not (rescan and build):
-        return manifest, None
-    if not build:
-        raise CacheNotReadyError(
-            f"the {source.dataset} {source.split} cache is not ready: {reason}. Run "
-            f"`gamdtp preprocess --dataset {source.dataset} --root {source.root} --split {source.split} "
-            f"--cache-dir {cache_dir}` first"
-        )
-    report = build_cache(source, cache_dir, force=force, **options)
-    manifest, reason = read_manifest(source, cache_dir)
-    if manifest is None:
-        raise RuntimeError(f"the cache was built but is not readable: {reason}")
-    return manifest, report
+    directory = split_cache_dir(cache_dir, source)
+    report = None
+    if force and not build:
+        raise _not_ready(source, cache_dir, "rebuild requested")
+    if build and (force or rescan):
+        report = build_cache(source, cache_dir, force=force, **options)
+    for attempt in range(2):  # a second try when another process rebuilt the folder differently in between
+        if hold:
+            acquire_reader(directory)
+        try:
+            manifest, reason = read_manifest(source, cache_dir)
+        except BaseException:
+            if hold:
+                release_reader(directory)
+            raise
+        if manifest is not None:
+            return manifest, report
+        if hold:
+            release_reader(directory)  # a reader of a stale cache must not stop its rebuild
+        if not build:
+            raise _not_ready(source, cache_dir, reason)
+        if attempt == 0:
+            report = build_cache(source, cache_dir, **options)
+    raise RuntimeError(f"the cache was built but is not readable: {reason}")
+
+
+def _not_ready(source: ScenarioSource, cache_dir: str | Path, reason: str | None) -> CacheNotReadyError:
+    return CacheNotReadyError(
+        f"the {source.dataset} {source.split} cache is not ready: {reason}. Run "
+        f"`gamdtp preprocess --dataset {source.dataset} --root {source.root} --split {source.split} "
+        f"--cache-dir {cache_dir}` first"
+    )
 
 
 def _account(report: PreprocessReport, source: ScenarioSource, result: _Result, on_error: OnError) -> None:
@@ -468,6 +492,9 @@ def _account(report: PreprocessReport, source: ScenarioSource, result: _Result, 
     if result.status == "ok":
         report.written += 1
         report.bytes_written += result.size
+    elif result.status == "unwritable":
+        assert result.error is not None
+        raise result.error
     elif result.status == "failed":
         raise RuntimeError(
             f"{source.dataset} {source.split} scenario {result.key!r} ({source.path(result.key)}) failed "
@@ -548,7 +575,9 @@ class ScenarioDataset(Dataset):
             force=force_reload,
             quiet=quiet,
             mp_context=mp_context,
+            hold=True,
         )
+        self._lease = ReaderLease(split_cache_dir(self.cache_root, self.source))  # while this dataset lives
         if self.report is not None and self.report.skipped:
             log.warning("%s", self.report.summary())
         self.keys: list[str] = list(self.manifest["keys"])

@@ -13,8 +13,14 @@ is left as it is, without listing the raw files again (``--rescan`` converts sce
 since, ``--force`` rebuilds everything). For each split the command prints the scenarios
 written, those already cached, those skipped (grouped by reason), the time and the speed.
 
+Two runs on one cache folder never build it at once: the second waits for the first and then finds
+its work done. A rebuild that would delete files (``--force``, or a cache of another version or
+options) stops with an error while another process (a training run) reads the folder.
+
 Exit status: 0 done; 1 a scenario could not be read (the message names the file; ``--on-error
-skip`` counts such scenarios as skips instead); 2 wrong arguments or data root.
+skip`` counts such scenarios as skips instead), the cache folder cannot be written (full,
+read-only), or it cannot be rebuilt now because another process reads it; 2 wrong arguments or
+data root.
 """
 
 from __future__ import annotations
@@ -26,9 +32,11 @@ from collections.abc import Sequence
 from typing import Any
 
 from datamodules.cache import CacheFileError
+from datamodules.cache_locks import CacheBusyError
 from datamodules.dataset import default_cache_dir, ensure_cache, split_cache_dir
 from datamodules.errors import ScenarioReadError
 from datamodules.sources import SOURCES, make_source
+from gamdtp.atomic import UnwritableFolderError
 
 # option -> the datasets whose source takes it
 _SOURCE_OPTIONS: dict[str, tuple[str, ...]] = {
@@ -118,6 +126,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 on_error=args.on_error,
                 quiet=args.quiet,
             )
+        except (CacheBusyError, UnwritableFolderError) as error:  # another run reads the cache; a full disk
+            print(f"gamdtp preprocess: error: {error}", file=sys.stderr)
+            return 1
         except (FileNotFoundError, ValueError) as error:
             if isinstance(error, (ScenarioReadError, CacheFileError)):
                 notes = "".join(f"\n  {note}" for note in getattr(error, "__notes__", []))

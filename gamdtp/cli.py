@@ -5,7 +5,7 @@ is instant and a missing optional dependency only affects the command that needs
 
 A known user error (a config file that is not valid YAML or has an unknown key or a value of the
 wrong type, a data root or checkpoint that does not exist, a checkpoint that the safe loader
-refuses, a cache that is not ready) prints one line to stderr, ``gamdtp <command>: error: ...``,
+refuses, a cache that is not ready or busy, a folder that cannot be written) prints one line to stderr, ``gamdtp <command>: error: ...``,
 saying what to fix, and exits with status 2 (1 for unreadable data); ``GAMDTP_DEBUG=1`` shows the
 traceback instead. Config files are read with a safe YAML loader: ``!!python/...`` tags are refused.
 """
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import importlib
 import os
 import pickle
@@ -37,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 LIGHTNING_COMMANDS = frozenset({"fit", "validate", "test", "predict"})
 DEBUG_VARIABLE = "GAMDTP_DEBUG"
 _CKPT_KEYWORDS = frozenset({"last", "best", "hpc", "registry"})  # Lightning's named checkpoints
+_DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT})
 
 
 class UserError(Exception):
@@ -159,6 +161,7 @@ def _raising_parse_errors() -> Iterator[None]:
 def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
     """The :class:`UserError` for a known user error raised by a command, else ``None``."""
     from gamdtp._optional import MissingExtraError
+    from gamdtp.atomic import UnwritableFolderError
 
     if isinstance(error, UserError):
         return error
@@ -175,13 +178,18 @@ def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
         )
     if isinstance(error, MissingExtraError):
         return UserError(_one_line(error))
+    if isinstance(error, UnwritableFolderError):
+        return UserError(_one_line(error), status=1)
+    if isinstance(error, OSError) and error.errno in _DISK_ERRNOS:  # a full / read-only disk under a library
+        return UserError(_one_line(f"cannot write {error.filename or 'a file'}: {error.strerror}"), status=1)
     data_errors: tuple[type[BaseException], ...] = ()
     if "datamodules.dataset" in sys.modules:
         from datamodules.cache import CacheFileError
+        from datamodules.cache_locks import CacheBusyError
         from datamodules.dataset import CacheNotReadyError
         from datamodules.errors import ScenarioReadError
 
-        data_errors = (CacheFileError, CacheNotReadyError, ScenarioReadError)
+        data_errors = (CacheFileError, CacheNotReadyError, ScenarioReadError, CacheBusyError)
     if data_errors and isinstance(error, data_errors):
         notes = "; ".join(getattr(error, "__notes__", []))
         return UserError(_one_line(f"{error}{'; ' + notes if notes else ''}"), status=1)

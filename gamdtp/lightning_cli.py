@@ -7,7 +7,9 @@
   paths work).
 * ``fit`` defaults: a CSV logger under ``trainer.default_root_dir`` (``runs/``; set
   ``trainer.logger`` to a TensorBoardLogger to use TensorBoard) and a rich progress bar; the per-dataset configs in ``configs/``
-  add checkpointing on the benchmark's ranking metric.
+  add checkpointing on the benchmark's ranking metric. Checkpoints are written atomically in their
+  own folder (:class:`gamdtp.checkpoint_io.AtomicCheckpointIO`, unless the config gives a
+  ``CheckpointIO`` plugin).
 * ``predict`` writes the dataset's leaderboard file: unless the config already has a
   :class:`~gamdtp.submission.SubmissionWriter` callback, the dataset's writer is added, writing to
   ``<trainer.default_root_dir>/submission/<file>`` (Argoverse 1 ``.h5``, Argoverse 2 ``.parquet``,
@@ -22,12 +24,14 @@ from pathlib import Path
 from typing import Any
 
 from jsonargparse import set_parsing_settings
+from lightning.fabric.plugins import CheckpointIO
 from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ProgressBar, RichProgressBar
 from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
 
 from datamodules.datamodule import GAMDTPDataModule
+from gamdtp.checkpoint_io import AtomicCheckpointIO
 from gamdtp.model import ForecastingModule
 
 LINKED = ("dataset", "num_historical_steps", "num_future_steps")
@@ -50,6 +54,10 @@ class GAMDTPCLI(LightningCLI):
         given = given if isinstance(given, list) else [given]
         if config.get("enable_progress_bar") is not False and not any(isinstance(c, ProgressBar) for c in given):
             callbacks = [*callbacks, RichProgressBar()]  # a default that `enable_progress_bar: false` turns off
+        plugins = config.get("plugins") or []
+        plugins = plugins if isinstance(plugins, list) else [plugins]
+        if not any(isinstance(plugin, CheckpointIO) for plugin in plugins):  # atomic checkpoints in their folder
+            config["plugins"] = [*plugins, AtomicCheckpointIO()]
         return super()._instantiate_trainer(config, callbacks)
 
     def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:

@@ -11,14 +11,14 @@ probability (the server keeps the top 6 by probability).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
 from gamdtp._optional import require
+from gamdtp.atomic import atomic_path
 from gamdtp.prediction import Predictions
-from gamdtp.submission.parts import focal_rows
+from gamdtp.submission.parts import SUBMISSION, focal_rows
 
 DATASET_NAME = "argoverse_forecasting"
 FUTURE_STEPS = 30
@@ -62,12 +62,9 @@ def write_argoverse1_h5(predictions: Predictions, path: str | Path, compression_
         raise ValueError(f"compression_level must be 0-9 (gzip), got {compression_level}")
     h5py = require("h5py", "writing the Argoverse 1 submission")
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     table = argoverse1_rows(predictions)
-    temporary = path.with_name(f".{path.name}.tmp")
-    with h5py.File(temporary, "w") as file:
+    with atomic_path(path, SUBMISSION) as temporary, h5py.File(temporary, "w") as file:
         file.create_dataset(DATASET_NAME, data=table, compression="gzip", compression_opts=compression_level)
-    os.replace(temporary, path)
     return path
 
 

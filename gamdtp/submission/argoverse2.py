@@ -17,15 +17,15 @@ file back with the official loader and checks it (``verify``).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
 from gamdtp._optional import require
+from gamdtp.atomic import atomic_path
 from gamdtp.prediction import Predictions
-from gamdtp.submission.parts import focal_rows, scenario_rows
+from gamdtp.submission.parts import SUBMISSION, focal_rows, scenario_rows
 
 FUTURE_STEPS = 60
 TIE_BREAK = 1e-9
@@ -110,16 +110,10 @@ def write_argoverse2_parquet(
     expected = challenge_predictions(predictions, tracks)
     submission = module.ChallengeSubmission(predictions=expected)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp")
-    submission.to_parquet(temporary)
-    if verify:
-        try:
+    with atomic_path(path, SUBMISSION) as temporary:  # a failed check, too, leaves no file behind
+        submission.to_parquet(temporary)
+        if verify:
             _check_round_trip(expected, module.ChallengeSubmission.from_parquet(temporary).predictions, path)
-        except ValueError:
-            temporary.unlink()
-            raise
-    os.replace(temporary, path)
     return path
 
 

@@ -22,7 +22,6 @@ trailing ``_<case_id>`` (also ``-``, ``/``, ``:``, ``#``), see :func:`interactio
 from __future__ import annotations
 
 import io
-import os
 import zipfile
 from pathlib import Path
 from typing import Literal
@@ -31,9 +30,10 @@ import numpy as np
 import pandas as pd
 import torch
 
+from gamdtp.atomic import atomic_path
 from gamdtp.metrics.yaw import trajectory_yaw
 from gamdtp.prediction import Predictions
-from gamdtp.submission.parts import scenario_rows
+from gamdtp.submission.parts import SUBMISSION, scenario_rows
 
 FIRST_FRAME = 11
 LAST_FRAME = 40
@@ -130,12 +130,13 @@ def interaction_tables(predictions: Predictions, yaw_mode: YawMode = "auto") -> 
 def write_interaction_zip(predictions: Predictions, path: str | Path, yaw_mode: YawMode = "auto") -> Path:
     """Write ``<location>_sub.csv`` for every location into the zip file ``path`` (atomically)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp")
-    with zipfile.ZipFile(temporary, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-        for location, table in sorted(interaction_tables(predictions, yaw_mode).items()):
+    tables = interaction_tables(predictions, yaw_mode)
+    with (
+        atomic_path(path, SUBMISSION) as temporary,
+        zipfile.ZipFile(temporary, "w", compression=zipfile.ZIP_DEFLATED) as archive,
+    ):
+        for location, table in sorted(tables.items()):
             archive.writestr(f"{location}{SUFFIX}", table.to_csv(index=False))
-    os.replace(temporary, path)
     return path
 
 

@@ -8,14 +8,17 @@ with ``allow_pickle=False``.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from gamdtp.atomic import atomic_path
 from gamdtp.prediction import Predictions
+
+SUBMISSION = "the submission file"
+"""What the format writers write, in :class:`~gamdtp.atomic.UnwritableFolderError` messages."""
 
 _FIELDS = ("batch", "trajectories", "probabilities", "focal_mask", "ego_mask")
 
@@ -30,10 +33,8 @@ def save_part(path: str | Path, predictions: Predictions) -> None:
     arrays["track_ids"] = np.array(predictions.track_ids, dtype=str).reshape(-1)
     if predictions.yaw is not None:
         arrays["yaw"] = predictions.yaw.detach().cpu().numpy()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.tmp.npz")
-    np.savez(temporary, **arrays)
-    os.replace(temporary, path)
+    with atomic_path(path, "prediction parts", suffix=".npz") as temporary:
+        np.savez(temporary, **arrays)
 
 
 def load_part(path: str | Path) -> Predictions:

@@ -1,0 +1,199 @@
+"""One cache folder, several processes: builds never overlap, a rebuild never pulls files from under a reader.
+
+Every test runs real processes (``subprocess``) on small generated data.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from fake_source import FakeSource, reads
+from synthetic_av2 import write_av2_scenario
+
+from datamodules import cache
+from datamodules.dataset import build_cache, split_cache_dir
+from datamodules.sources import make_source
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the cache locks are POSIX flock locks")
+
+TESTS = Path(__file__).resolve().parent
+ROOT = TESTS.parent
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS)]), "OMP_NUM_THREADS": "1"}
+
+_BUILDER = """
+import time
+from pathlib import Path
+from fake_source import FakeSource
+from datamodules.dataset import ensure_cache
+
+source = FakeSource({root!r}, count={count}, delay={delay}, log_dir={log!r}, variant={variant})
+print("ready", flush=True)
+while not Path({go!r}).exists():
+    time.sleep(0.01)
+manifest, report = ensure_cache(source, {cache!r}, quiet=True)
+print("written", 0 if report is None else report.written, len(manifest["keys"]), flush=True)
+"""
+
+_READER = """
+import time
+from pathlib import Path
+from datamodules.dataset import ScenarioDataset
+print("started", flush=True)
+while not Path({begin!r}).exists():
+    time.sleep(0.01)
+{make_dataset}
+keys = list(dataset.keys)
+print("ready", len(dataset), flush=True)
+stop, done = Path({stop!r}), 0
+while not stop.exists() or done < 2 * len(keys):
+    for index in range(len(dataset)):
+        assert dataset[index].scenario_id == keys[index]
+        done += 1
+    time.sleep(0.2)
+print("read", done, flush=True)
+"""
+
+
+def _start(script: str) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
+    )
+
+
+def _wait_ready(process: subprocess.Popen[str], word: str = "ready") -> str:
+    line = process.stdout.readline() if process.stdout is not None else ""
+    if not line.startswith(word):
+        _, err = process.communicate(timeout=60)
+        pytest.fail(f"the helper process did not start: {line!r}\n{err}")
+    return line
+
+
+def _finish(process: subprocess.Popen[str]) -> tuple[int, str, str]:
+    out, err = process.communicate(timeout=180)
+    return process.returncode, out, err
+
+
+def _preprocess(*args: str, prelude: str = "") -> subprocess.CompletedProcess[str]:
+    """``gamdtp preprocess`` in a new process (``prelude``: Python run first, e.g. a version bump)."""
+    script = f"import sys\n{prelude}\nfrom gamdtp.cli import main\nsys.exit(main(['preprocess', *sys.argv[1:]]))"
+    return subprocess.run(
+        [sys.executable, "-c", script, *args], capture_output=True, text=True, env=ENV, timeout=300, check=False
+    )
+
+
+def test_two_preprocessing_runs_at_once_build_one_cache(tmp_path: Path) -> None:
+    """Released at the same moment, the second run waits for the first and converts nothing again."""
+    count, go, log = 12, tmp_path / "go", tmp_path / "log"
+    log.mkdir()
+    script = _BUILDER.format(
+        root=str(tmp_path), count=count, delay=0.2, log=str(log), variant=0, go=str(go), cache=str(tmp_path / "cache")
+    )
+    runs = [_start(script) for _ in range(2)]
+    for run in runs:
+        _wait_ready(run)
+    go.touch()
+    results = [_finish(run) for run in runs]
+    for code, _, err in results:
+        assert code == 0, err
+    written = [int(out.split()[1]) for _, out, _ in results]
+    assert sorted(written) == [0, count] and all(int(out.split()[2]) == count for _, out, _ in results)
+    assert sorted(reads(log)) == sorted(FakeSource(tmp_path, count=count).keys())  # each scenario read once
+    assert any("waiting for another preprocessing run" in err for _, _, err in results), "the runs did not overlap"
+    source = FakeSource(tmp_path, count=count)
+    directory = split_cache_dir(tmp_path / "cache", source)
+    manifest = json.loads((directory / cache.MANIFEST_NAME).read_text())
+    assert manifest["keys"] == source.keys()
+    for key in manifest["keys"]:
+        cache.load_scenario(directory / cache.file_name(key), manifest["fingerprint"])
+    assert not [name for name in os.listdir(directory) if cache.is_temporary(name)]
+
+
+def _fingerprint(directory: Path) -> str | None:
+    """The header's fingerprint; ``None`` while a rebuild replaces the header."""
+    try:
+        return json.loads((directory / cache.HEADER_NAME).read_text())["fingerprint"]
+    except FileNotFoundError:
+        return None
+
+
+def _snapshot(directory: Path) -> dict[str, tuple[int, int]]:
+    return {entry.name: (entry.stat().st_size, entry.stat().st_mtime_ns) for entry in os.scandir(directory)}
+
+
+def test_no_rebuild_under_a_running_reader(tmp_path: Path) -> None:
+    """``--force`` and a new cache version are refused while a training run reads the folder; it reads on."""
+    root, cache_dir, stop = tmp_path / "av2", tmp_path / "cache", tmp_path / "stop"
+    write_av2_scenario(root / "train", seed=0, num_other_agents=1)
+    source = make_source("av2", root, "train")
+    build_cache(source, cache_dir, quiet=True)
+    directory = split_cache_dir(cache_dir, source)
+    before = _snapshot(directory)
+    make_dataset = f"dataset = ScenarioDataset({str(root)!r}, 'av2', 'train', cache_dir={str(cache_dir)!r}, quiet=True)"
+    reader = _start(_READER.format(make_dataset=make_dataset, stop=str(stop), begin=str(root)))
+    _wait_ready(reader, "started")
+    assert _wait_ready(reader).split() == ["ready", "1"]
+
+    args = ("--dataset", "av2", "--root", str(root), "--split", "train", "--cache-dir", str(cache_dir), "--quiet")
+    forced = _preprocess(*args, "--force", "--num-workers", "0")
+    bump = f"import datamodules.cache as c\nc.CACHE_VERSION = {cache.CACHE_VERSION + 1}"
+    upgraded = _preprocess(*args, "--num-workers", "0", prelude=bump)
+    for result, why in ((forced, "a rebuild was requested"), (upgraded, f"cache_version {cache.CACHE_VERSION} ->")):
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 1 and len(lines) == 1, result.stderr
+        assert str(directory) in lines[0] and why in lines[0] and "another process is reading this cache" in lines[0]
+    assert _snapshot(directory) == before  # not one file touched
+
+    stop.touch()
+    code, out, err = _finish(reader)
+    assert code == 0 and out.split()[0] == "read" and int(out.split()[1]) >= 2, err
+    rebuilt = _preprocess(*args, "--num-workers", "0", prelude=bump)  # with the reader gone, it goes ahead
+    assert rebuilt.returncode == 0 and "rebuilt: cache_version" in rebuilt.stdout, rebuilt.stderr
+
+
+def test_a_reader_arriving_during_a_rebuild_waits_for_the_new_build(tmp_path: Path) -> None:
+    """A run that starts while another process rebuilds the folder reads the finished new build only."""
+    count, go, log = 6, tmp_path / "go", tmp_path / "log"
+    log.mkdir()
+    build_cache(FakeSource(tmp_path, count=count), tmp_path / "cache", quiet=True)  # the old build (variant 0)
+    directory = split_cache_dir(tmp_path / "cache", FakeSource(tmp_path))
+    old = _fingerprint(directory)
+    begin = tmp_path / "begin"
+    make_dataset = (
+        "from fake_source import FakeSource\n"
+        f"dataset = ScenarioDataset(None, FakeSource({str(tmp_path)!r}, count={count}, variant=1, log_dir={str(log)!r}), "
+        f"None, cache_dir={str(tmp_path / 'cache')!r}, quiet=True)"
+    )
+    reader = _start(_READER.format(make_dataset=make_dataset, stop=str(go), begin=str(begin)))
+    rebuild = _start(
+        _BUILDER.format(
+            root=str(tmp_path),
+            count=count,
+            delay=0.5,
+            log=str(log),
+            variant=1,
+            go=str(go),
+            cache=str(tmp_path / "cache"),
+        )
+    )
+    _wait_ready(rebuild)
+    _wait_ready(reader, "started")
+    go.touch()
+    deadline = time.monotonic() + 60
+    while _fingerprint(directory) in (old, None):
+        assert time.monotonic() < deadline and rebuild.poll() is None, "the rebuild did not start"
+        time.sleep(0.02)
+    assert not (directory / cache.MANIFEST_NAME).exists()  # mid-rebuild
+    begin.touch()
+    assert _wait_ready(reader).split() == ["ready", str(count)]
+    code, out, err = _finish(rebuild)
+    assert code == 0 and out.split()[1:] == [str(count), str(count)], err
+    code, out, err = _finish(reader)
+    assert code == 0 and out.split()[0] == "read", err
+    assert len(reads(log)) == count  # the reader converted nothing itself
+    assert "waiting for another preprocessing run" in err  # it came in while the rebuild ran
