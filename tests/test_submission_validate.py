@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import json
+import os
 import shutil
+import struct
+import subprocess
+import sys
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -246,3 +252,183 @@ def test_usage_errors(tmp_path: Path, capsys) -> None:
     pytest.importorskip("h5py")
     code, lines = _run(capsys, str(garbage))
     assert code == 1 and "not a readable h5 file" in lines[0]
+
+
+# ----------------------------------------------------------------------------- hostile files
+GIB = 2**30
+
+
+def _zip_bomb(path: Path, member: str, size: int) -> Path:
+    """A real zip bomb: one deflated member of ``size`` zero bytes (a multiple of 1 MiB, < 4 GiB), a few MiB
+    on disk. Each MiB of zeros is compressed after a full flush, so its compressed bytes repeat."""
+    block, count = bytes(2**20), size // 2**20
+    compressor = zlib.compressobj(9, zlib.DEFLATED, -15)
+    first = compressor.compress(block) + compressor.flush(zlib.Z_FULL_FLUSH)
+    repeated = compressor.compress(block) + compressor.flush(zlib.Z_FULL_FLUSH)
+    assert compressor.compress(block) + compressor.flush(zlib.Z_FULL_FLUSH) == repeated
+    data = first + repeated * (count - 1) + compressor.flush()
+    crc = 0
+    for _ in range(count):
+        crc = zlib.crc32(block, crc)
+    name = member.encode()
+    local = struct.pack("<4s5H3L2H", b"PK\x03\x04", 20, 0, 8, 0, 0x21, crc, len(data), size, len(name), 0)
+    central = struct.pack(
+        "<4s6H3L5H2L", b"PK\x01\x02", 20, 20, 0, 8, 0, 0x21, crc, len(data), size, len(name), 0, 0, 0, 0, 0, 0
+    )
+    offset = len(local) + len(name) + len(data)
+    end = struct.pack("<4s4H2LH", b"PK\x05\x06", 0, 0, 1, 1, len(central) + len(name), offset, 0)
+    path.write_bytes(local + name + data + central + name + end)
+    return path
+
+
+def _huge_parquet(path: Path, rows: int) -> Path:
+    """A parquet file of the submission's columns and types declaring ``rows`` rows (constant, empty
+    trajectories: a few KiB a million rows)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    chunk = 10**6
+    table = pa.table(
+        {
+            "scenario_id": pa.array(["s0"] * chunk),
+            "track_id": pa.array(["1"] * chunk),
+            "probability": pa.array(np.zeros(chunk)),
+            "predicted_trajectory_x": pa.array([[]] * chunk, type=pa.list_(pa.float64())),
+            "predicted_trajectory_y": pa.array([[]] * chunk, type=pa.list_(pa.float64())),
+        }
+    )
+    with pq.ParquetWriter(path, table.schema) as writer:
+        for _ in range(rows // chunk):
+            writer.write_table(table)
+    return path
+
+
+def _hostile_h5(folder: Path) -> dict[str, tuple[Path, str]]:
+    """h5 files that must be refused before reading, and the message of each."""
+    import h5py
+
+    secret = folder / "secret.bin"
+    secret.write_bytes(np.arange(32, dtype=np.float64).tobytes())
+    other = folder / "other.h5"
+    with h5py.File(other, "w") as file:
+        file.create_dataset("table", data=np.zeros((30, 4)))
+    makers = {
+        "huge_shape": (
+            lambda f: f.create_dataset(DATASET, shape=(2**34, 4), dtype="f8", chunks=(1024, 4)),
+            "dataset 'argoverse_forecasting' declares 524,288 MiB of data, more than the limit of 2,048 MiB",
+        ),
+        "strings": (
+            lambda f: f.create_dataset(DATASET, data=np.full((30, 4), b"1.0")),
+            "dataset 'argoverse_forecasting' has type |S3, expected plain numbers",
+        ),
+        "compound": (
+            lambda f: f.create_dataset(DATASET, data=np.zeros(30, dtype=[("a", "f8"), ("b", "f8")])),
+            "expected plain numbers",
+        ),
+        "external_storage": (
+            lambda f: f.create_dataset(DATASET, shape=(8, 4), dtype="f8", external=[(str(secret), 0, 256)]),
+            "takes its data from other files (virtual or external storage)",
+        ),
+        "external_link": (
+            lambda f: f.__setitem__(DATASET, h5py.ExternalLink(str(other), "table")),
+            "'argoverse_forecasting' is a ExternalLink, not a dataset stored in this file",
+        ),
+        "group": (lambda f: f.create_group(DATASET), "is a Group, not a dataset"),
+    }
+    files = {}
+    for name, (make, message) in makers.items():
+        path = folder / f"{name}.h5"
+        with h5py.File(path, "w") as file:
+            make(file)
+        files[name] = (path, message)
+    return files
+
+
+DATASET = "argoverse_forecasting"
+
+
+def test_hostile_zip_names_are_refused(tmp_path: Path, capsys) -> None:
+    good = write_interaction_zip(_interaction(), tmp_path / "sub.zip")
+    content = zipfile.ZipFile(good).read("DR_X_sub.csv")
+    cases = {
+        "/tmp/DR_X_sub.csv": "zip member '/tmp/DR_X_sub.csv' is an absolute path",
+        "../DR_X_sub.csv": "zip member '../DR_X_sub.csv' climbs out of the archive with '..'",
+        "a/../../DR_X_sub.csv": "climbs out of the archive with '..'",
+        "C:/DR_X_sub.csv": "is an absolute path",
+        "..\\DR_X_sub.csv": "contains a backslash",
+    }
+    for number, (member, message) in enumerate(cases.items()):
+        path = tmp_path / f"hostile{number}.zip"
+        with zipfile.ZipFile(path, "w") as archive:
+            archive.writestr(member, content)
+        code, lines = _run(capsys, str(path))
+        assert code == 1 and len(lines) == 1 and lines[0].startswith(f"{path}: ") and message in lines[0], lines
+    twice = tmp_path / "twice.zip"
+    with pytest.warns(UserWarning, match="Duplicate name"), zipfile.ZipFile(twice, "w") as archive:
+        archive.writestr("DR_X_sub.csv", content)
+        archive.writestr("DR_X_sub.csv", content)
+    assert _run(capsys, str(twice))[1] == [f"{twice}: zip member 'DR_X_sub.csv' appears more than once"]
+
+
+def test_hostile_parquet_types_are_refused(av2_file: Path, tmp_path: Path, capsys) -> None:
+    table = pd.read_parquet(av2_file)
+    cases = {
+        "string_probability": (table.assign(probability=table.probability.astype(str)), "column 'probability' has"),
+        "string_points": (
+            table.assign(predicted_trajectory_x=[[str(v) for v in row] for row in table.predicted_trajectory_x]),
+            "column 'predicted_trajectory_x' has type list<element: string>, expected float list",
+        ),
+        "extra_column": (table.assign(extra=1), "columns must be"),
+    }
+    for name, (broken, message) in cases.items():
+        path = tmp_path / f"{name}.parquet"
+        broken.to_parquet(path)
+        code, lines = _run(capsys, str(path))
+        assert code == 1 and len(lines) == 1 and message in lines[0], (name, lines)
+
+
+def test_hostile_h5_files_are_refused(tmp_path: Path, capsys) -> None:
+    pytest.importorskip("h5py")
+    for name, (path, message) in _hostile_h5(tmp_path).items():
+        code, lines = _run(capsys, str(path))
+        assert code == 1 and len(lines) == 1 and message in lines[0], (name, lines)
+        assert "0.0, 1.0" not in lines[0]  # nothing of the other file is shown
+
+
+_MEASURE = """
+import json, resource, sys, time
+resource.setrlimit(resource.RLIMIT_AS, (4 * 2**30, 4 * 2**30))  # without the checks, fail instead of swapping
+from gamdtp.submission.validate import main
+report = []
+for path in sys.argv[1:]:
+    start = time.perf_counter()
+    code = main([path])
+    report.append([path, code, time.perf_counter() - start, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss])
+print(json.dumps(report))
+"""
+
+
+def test_hostile_files_are_refused_quickly_in_bounded_memory(av1_file: Path, av2_file: Path, tmp_path: Path) -> None:
+    """One process checks good files of each format (every import done), then a 3 GiB zip bomb, an h5 dataset
+    declaring 512 GiB and a parquet file declaring 20 million rows: each is refused in under 2 s, and the
+    process's peak resident memory grows by less than 64 MiB over the good files'."""
+    good_zip = write_interaction_zip(_interaction(), tmp_path / "sub.zip")
+    bomb = _zip_bomb(tmp_path / "bomb.zip", "DR_X_sub.csv", 3 * GIB)
+    assert bomb.stat().st_size < 8 * 2**20 and zipfile.ZipFile(bomb).infolist()[0].file_size == 3 * GIB
+    huge_h5 = _hostile_h5(tmp_path)["huge_shape"][0]
+    huge_parquet = _huge_parquet(tmp_path / "huge.parquet", 20 * 10**6)
+    hostile = [bomb, huge_h5, huge_parquet]
+    result = subprocess.run(
+        [sys.executable, "-c", _MEASURE, str(av1_file), str(av2_file), str(good_zip), *map(str, hostile)],
+        capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    output, report = result.stdout.strip().splitlines()[:-1], json.loads(result.stdout.strip().splitlines()[-1])
+    assert [code for _, code, _, _ in report] == [0, 0, 0, 1, 1, 1], output
+    for path in hostile:
+        refused = [line for line in output if line.startswith(f"{path}: ")]
+        assert len(refused) == 1 and "more than the limit of 2,048 MiB" in refused[0], output
+    baseline_kib = report[2][3]
+    for path, _, seconds, peak_kib in report[3:]:
+        assert seconds < 2.0, (path, seconds)
+        assert peak_kib - baseline_kib < 64 * 1024, (path, peak_kib, baseline_kib)

@@ -12,6 +12,11 @@ Prints one line per problem (``FILE: problem``) and exits 1, or prints one ``OK`
   complete ``x_i, y_i, psi_rad_i`` triples for modes 1..K (K <= 6), finite values, frames 11-40 once
   each per agent, ``timestamp_ms = 100 * frame_id``, one ``interesting_agent`` per case.
 
+Files from others are checked before their data is read (:mod:`gamdtp.submission.untrusted`): a zip
+with unsafe, repeated or encrypted members, an h5 dataset that is not a plain numeric table stored in
+the file, a parquet file with other column types, or any file declaring more than ``--max-mib`` of
+data (a zip bomb, a huge declared shape) is refused with one line, without reading it.
+
 ``--expected`` compares the ids with the test inputs: an Argoverse 1 folder of ``<seq_id>.csv``,
 an Argoverse 2 folder of ``<scenario_id>/`` folders, or an INTERACTION folder of
 ``<location>_obs.csv`` files (every ``track_to_predict`` agent of every case, and the ego).
@@ -38,6 +43,14 @@ from gamdtp.submission.interaction import (
     SUFFIX,
     mode_columns,
     read_interaction_submission,
+)
+from gamdtp.submission.untrusted import (
+    DEFAULT_MAX_MIB,
+    RefusedFile,
+    check_file_sizes,
+    check_h5_table,
+    check_parquet,
+    check_zip,
 )
 
 DATASETS = ("argoverse1", "av2", "interaction")
@@ -66,18 +79,20 @@ def _id_problems(found: set, expected: set, what: str) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- Argoverse 1
-def check_argoverse1(path: Path, num_modes: int, expected: Path | None) -> tuple[list[str], str]:
+def check_argoverse1(
+    path: Path, num_modes: int, expected: Path | None, max_bytes: int = DEFAULT_MAX_MIB * 2**20
+) -> tuple[list[str], str]:
     """Problems of an Argoverse 1 h5 submission, and a summary."""
     h5py = require("h5py", "checking an Argoverse 1 submission")
     try:
         with h5py.File(path, "r") as file:
             if DATASET_NAME not in file:
-                return [f"no dataset {DATASET_NAME!r} in the file (found {sorted(file)})"], ""
-            table = np.asarray(file[DATASET_NAME][()], dtype=np.float64)
+                return [f"no dataset {DATASET_NAME!r} in the file (found {_few(sorted(file))})"], ""
+            table = np.asarray(
+                check_h5_table(file, DATASET_NAME, 4, "seq_id, x, y, probability", max_bytes)[()], dtype=np.float64
+            )
     except OSError as error:
         return [f"not a readable h5 file ({error})"], ""
-    if table.ndim != 2 or table.shape[1] != 4:
-        return [f"{DATASET_NAME} must have 4 columns (seq_id, x, y, probability), got shape {table.shape}"], ""
     problems = []
     if not np.isfinite(table).all():
         problems.append(f"{int((~np.isfinite(table)).any(1).sum())} rows have non-finite values")
@@ -146,12 +161,27 @@ def _av2_probability_problems(table: pd.DataFrame, num_modes: int) -> list[str]:
     return problems
 
 
-def check_av2(path: Path, num_modes: int, expected: Path | None) -> tuple[list[str], str]:
+_AV2_TYPES = {
+    "scenario_id": "string",
+    "track_id": "string",
+    "probability": "float",
+    "predicted_trajectory_x": "float list",
+    "predicted_trajectory_y": "float list",
+}
+
+
+def check_av2(
+    path: Path, num_modes: int, expected: Path | None, max_bytes: int = DEFAULT_MAX_MIB * 2**20
+) -> tuple[list[str], str]:
     """Problems of an Argoverse 2 parquet submission (ours, then the official loader's), and a summary."""
     submission = require("av2.datasets.motion_forecasting.eval.submission", "checking an Argoverse 2 submission")
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     try:
-        table = pd.read_parquet(path)
-    except Exception as error:  # pyarrow raises several types for a bad file
+        check_parquet(path, _AV2_TYPES, max_bytes)
+        table = pq.read_table(path).to_pandas(ignore_metadata=True)  # no pandas types named by the file
+    except (OSError, pa.ArrowException) as error:  # pyarrow raises several types for a bad file
         return [f"not a readable parquet file ({error})"], ""
     columns = list(submission.SUBMISSION_COL_NAMES)
     if sorted(table.columns) != sorted(columns):
@@ -274,15 +304,19 @@ def _expected_interaction(name: str, table: pd.DataFrame, inputs: Path) -> list[
     return problems
 
 
-def check_interaction(path: Path, num_modes: int | None, expected: Path | None) -> tuple[list[str], str]:
+def check_interaction(
+    path: Path, num_modes: int | None, expected: Path | None, max_bytes: int = DEFAULT_MAX_MIB * 2**20
+) -> tuple[list[str], str]:
     """Problems of an INTERACTION submission (zip, folder or csv), and a summary."""
     problems = []
     if zipfile.is_zipfile(path):
         with zipfile.ZipFile(path) as archive:
-            names = [n for n in archive.namelist() if not n.endswith("/")]
+            names = [info.filename for info in check_zip(archive, max_bytes)]
         nested = [n for n in names if "/" in n]
         if nested:
             problems.append(f"files inside folders of the zip (they must be at its top level): {_few(nested)}")
+    else:
+        check_file_sizes(sorted(path.glob(f"*{SUFFIX}")) if path.is_dir() else [path], max_bytes)
     try:
         tables = read_interaction_submission(path)
     except (OSError, ValueError, pd.errors.ParserError) as error:
@@ -326,6 +360,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--expected", type=Path, help="folder of the test inputs to compare the ids with (see below)")
     parser.add_argument("--max-problems", type=int, default=50, help="print at most this many problem lines")
+    parser.add_argument(
+        "--max-mib",
+        type=int,
+        default=DEFAULT_MAX_MIB,
+        help="refuse, before reading, a file declaring more data than this (MiB, decoded; default %(default)s)",
+    )
     return parser
 
 
@@ -345,8 +385,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     num_modes = args.num_modes if args.num_modes is not None else (None if dataset == "interaction" else 6)
     try:
-        problems, summary = CHECKS[dataset](path, num_modes, args.expected)
-    except MissingExtraError as error:
+        problems, summary = CHECKS[dataset](path, num_modes, args.expected, args.max_mib * 2**20)
+    except (MissingExtraError, RefusedFile) as error:
         print(f"{path}: {error}")
         return 1
     for line in problems[: args.max_problems]:
