@@ -30,17 +30,16 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal
 
 import torch
 from lightning.pytorch import LightningDataModule
-from torch.utils.data import Sampler
 from torch_geometric.loader import DataLoader
 from torch_geometric.transforms import BaseTransform, Compose
 
 from datamodules.dataset import ScenarioDataset, default_cache_dir, ensure_cache, read_manifest
+from datamodules.loader import ResumableDataLoader
 from datamodules.sources import SOURCES, ScenarioSource, make_source
 from datamodules.transforms import AgentOcclusion, HorizontalFlip, LaneOcclusion, TargetBuilder
 from gamdtp.distributed import UnrepeatedDistributedSampler
@@ -312,6 +311,7 @@ class GAMDTPDataModule(LightningDataModule):
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
             persistent_workers=self.persistent_workers and self.num_workers > 0,
+            generator=torch.Generator().manual_seed(0),  # workers' base seeds: the global generator is not drawn
         )
 
     def train_dataloader(self) -> DataLoader:
@@ -325,55 +325,3 @@ class GAMDTPDataModule(LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader("predict")
-
-
-class _ResumableBatchSampler(Sampler[list[int]]):
-    """Batches of a (shuffled) order drawn from its own generator; a pass can start after ``skip`` batches."""
-
-    def __init__(self, size: int, batch_size: int, shuffle: bool, seed: int) -> None:
-        self.size, self.batch_size, self.shuffle = size, batch_size, shuffle
-        self.generator = torch.Generator().manual_seed(seed)
-        self.pass_state = self.generator.get_state()
-        self.skip = 0
-
-    def __len__(self) -> int:
-        return -(-self.size // self.batch_size)
-
-    def __iter__(self) -> Iterator[list[int]]:
-        self.pass_state = self.generator.get_state()
-        order = torch.randperm(self.size, generator=self.generator) if self.shuffle else torch.arange(self.size)
-        skip, self.skip = self.skip, 0
-        for batch in order.split(self.batch_size)[skip:]:
-            yield batch.tolist()
-
-
-class ResumableDataLoader(DataLoader):
-    """The training loader, resumable mid-epoch (Lightning's ``state_dict`` / ``load_state_dict``).
-
-    The state is the shuffling generator at the start of the current pass and the number of batches
-    delivered in it (Lightning fetches a batch of a sized loader only when the loop runs it, so these
-    are the batches trained on when a checkpoint is written).
-    """
-
-    def __init__(self, dataset: Any, batch_size: int, shuffle: bool, **kwargs: Any) -> None:
-        seed = int(torch.randint(0, 2**62, ()))  # from the global seed (seed_everything)
-        self.resumable_sampler = _ResumableBatchSampler(len(dataset), batch_size, shuffle, seed)
-        super().__init__(dataset, batch_sampler=self.resumable_sampler, **kwargs)
-        self._delivered, self._exhausted = 0, False
-
-    def __iter__(self) -> Iterator[Any]:
-        self._delivered, self._exhausted = self.resumable_sampler.skip, False
-        for batch in super().__iter__():
-            self._delivered += 1
-            yield batch
-        self._exhausted = True
-
-    def state_dict(self) -> dict[str, Any]:
-        sampler = self.resumable_sampler
-        if self._exhausted or self._delivered >= len(sampler):  # the pass is over: the next one starts afresh
-            return {"generator": sampler.generator.get_state(), "consumed": 0}
-        return {"generator": sampler.pass_state, "consumed": self._delivered}
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.resumable_sampler.generator.set_state(state["generator"])
-        self.resumable_sampler.skip = int(state["consumed"])

@@ -12,6 +12,12 @@
   :class:`~gamdtp.submission.SubmissionWriter` callback, the dataset's writer is added, writing to
   ``<trainer.default_root_dir>/submission/<file>`` (Argoverse 1 ``.h5``, Argoverse 2 ``.parquet``,
   INTERACTION ``.zip``); the path is printed at the end.
+* Every run gets :class:`~gamdtp.random_state.RandomStateCheckpoint` (checkpoints carry the random
+  generators, so a resumed run draws what the uninterrupted one drew) and
+  :class:`~gamdtp.preemption.PreemptionCheckpoint`: on SIGTERM ``fit`` stops at the next batch boundary,
+  writes ``last.ckpt`` and exits with status 143 (:data:`~gamdtp.preemption.PREEMPTED_STATUS`).
+  ``--ckpt_path last`` resumes the newest ``last*.ckpt`` or SLURM ``hpc_ckpt_*.ckpt`` of
+  ``trainer.default_root_dir``.
 """
 
 from __future__ import annotations
@@ -24,11 +30,14 @@ from typing import Any
 from jsonargparse import set_parsing_settings
 from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ProgressBar, RichProgressBar
-from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+from lightning.pytorch.loggers import CSVLogger
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from datamodules.datamodule import GAMDTPDataModule
 from gamdtp.model import ForecastingModule
+from gamdtp.preemption import PREEMPTED_STATUS, PreemptionCheckpoint
+from gamdtp.random_state import RandomStateCheckpoint
 
 LINKED = ("dataset", "num_historical_steps", "num_future_steps")
 
@@ -50,6 +59,11 @@ class GAMDTPCLI(LightningCLI):
         given = given if isinstance(given, list) else [given]
         if config.get("enable_progress_bar") is not False and not any(isinstance(c, ProgressBar) for c in given):
             callbacks = [*callbacks, RichProgressBar()]  # a default that `enable_progress_bar: false` turns off
+        if not any(isinstance(c, RandomStateCheckpoint) for c in given):
+            callbacks = [*callbacks, RandomStateCheckpoint()]
+        checkpointing = config.get("enable_checkpointing") is not False
+        if checkpointing and not any(isinstance(c, PreemptionCheckpoint) for c in given):
+            callbacks = [*callbacks, PreemptionCheckpoint()]
         return super()._instantiate_trainer(config, callbacks)
 
     def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
@@ -94,8 +108,10 @@ class GAMDTPCLI(LightningCLI):
 
 
 def latest_last_checkpoint(root: str | Path) -> Path | None:
-    """The most recently written ``last*.ckpt`` anywhere under ``root``, or ``None``."""
-    found = [path for path in Path(root).glob("**/last*.ckpt") if path.is_file()]
+    """The most recently written ``last*.ckpt`` (or SLURM requeue ``hpc_ckpt_*.ckpt``) anywhere under
+    ``root``, or ``None``."""
+    found = [path for pattern in ("**/last*.ckpt", "**/hpc_ckpt_*.ckpt") for path in Path(root).glob(pattern)]
+    found = [path for path in found if path.is_file()]
     return max(found, key=lambda path: path.stat().st_mtime_ns, default=None)
 
 
@@ -127,7 +143,15 @@ def build(argv: Sequence[str]) -> GAMDTPCLI:
 
 
 def _main(command: str, argv: Sequence[str] | None) -> int:
-    run(command, list(sys.argv[2:] if argv is None else argv))
+    """Run the command; a run stopped by SIGTERM returns :data:`PREEMPTED_STATUS` (143)."""
+    try:
+        run(command, list(sys.argv[2:] if argv is None else argv))
+    except SIGTERMException:
+        print(
+            f"gamdtp {command}: stopped by SIGTERM; the state is saved, continue with --ckpt_path last",
+            file=sys.stderr,
+        )
+        return PREEMPTED_STATUS
     return 0
 
 

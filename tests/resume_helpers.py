@@ -9,23 +9,35 @@ from typing import Any
 from lightning.pytorch import Callback, LightningModule, Trainer
 
 
-class KillAtStep(Callback):
-    """SIGKILL this process when training is about to run the batch after ``step`` optimizer steps.
+class SignalAtStep(Callback):
+    """Send ``signals`` (names, in order) when training is about to run the batch after ``step`` optimizer steps.
 
     Lightning runs checkpoint callbacks after every other callback, so the checkpoint written at the
-    end of step ``step`` is complete on disk when this fires at the start of the next batch.
+    end of step ``step`` is complete on disk when this fires at the start of the next batch. With
+    ``process_group`` the signals go to the whole process group (loader workers included), as a
+    cluster scheduler sends them; otherwise to this process only.
     """
 
-    def __init__(self, step: int) -> None:
-        self.step = step
+    def __init__(self, step: int, signals: list[str], process_group: bool = False) -> None:
+        self.step, self.signals, self.process_group = step, signals, process_group
+        self.sent = False
 
     def on_train_batch_start(self, trainer: Trainer, pl_module: LightningModule, batch: Any, batch_idx: int) -> None:
-        if trainer.global_step == self.step:
-            os.kill(os.getpid(), signal.SIGKILL)
+        if trainer.global_step == self.step and not self.sent:
+            self.sent = True
+            for name in self.signals:
+                if self.process_group:
+                    os.killpg(os.getpgid(0), getattr(signal, name))
+                else:
+                    os.kill(os.getpid(), getattr(signal, name))
 
 
 class RecordBatches(Callback):
-    """Append ``<global step> <scenario ids>`` of every trained batch to the text file ``path``."""
+    """Append ``<global step> <scenario ids> <digest>`` of every trained batch to the text file ``path``.
+
+    The digest (sum of the agent positions, visible agent steps, visible lanes) differs between two
+    augmentations of a scene.
+    """
 
     def __init__(self, path: str) -> None:
         self.path = path
@@ -33,5 +45,8 @@ class RecordBatches(Callback):
     def on_train_batch_end(
         self, trainer: Trainer, pl_module: LightningModule, outputs: Any, batch: Any, batch_idx: int
     ) -> None:
+        agent, lane = batch["agent"], batch["lane"]
+        lanes = int(lane.visible_mask.sum()) if "visible_mask" in lane else lane.num_nodes
+        digest = f"{float(agent.position.double().sum()):.6f}/{int(agent.visible_mask.sum())}/{lanes}"
         with open(self.path, "a") as handle:
-            handle.write(f"{trainer.global_step} {' '.join(map(str, batch.scenario_id))}\n")
+            handle.write(f"{trainer.global_step} {','.join(map(str, batch.scenario_id))} {digest}\n")

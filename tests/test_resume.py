@@ -1,18 +1,26 @@
-"""Crash and resume: a training run and a preprocessing run are SIGKILLed halfway, then resumed.
+"""Crash, preemption and resume: training runs are SIGKILLed, SIGTERMed or requeued halfway, then resumed.
 
 Training: ``gamdtp fit`` runs in a subprocess on a few generated Argoverse 2 scenes with a tiny
-GAMDTP (no dropout, no augmentation, ``shuffle: false``, fixed seed, CPU). A test-only callback
-(:class:`resume_helpers.KillAtStep`) SIGKILLs the process at the start of the batch after global
-step ``KILL_STEP``, in the middle of an epoch, right after ``ModelCheckpoint(every_n_train_steps)``
-wrote that step's checkpoint. ``gamdtp fit --ckpt_path <checkpoint>`` then resumes it, and its final
-weights, optimizer state and logged validation metric must equal those of an uninterrupted run.
+GAMDTP (fixed seed, CPU). A test-only callback (:class:`resume_helpers.SignalAtStep`) signals the
+process at the start of the batch after global step ``KILL_STEP``, in the middle of an epoch, right
+after ``ModelCheckpoint(every_n_train_steps)`` wrote that step's checkpoint. ``gamdtp fit --ckpt_path
+<checkpoint>`` (or ``last``) then resumes it, and its final weights, optimizer state and logged
+validation metric must equal those of an uninterrupted run.
 
-Mid-epoch position: the training loader of :class:`~datamodules.datamodule.GAMDTPDataModule` is a
-``ResumableDataLoader`` (``state_dict`` / ``load_state_dict``: the shuffling generator and the
-batches delivered), so the resumed epoch trains exactly the batches after the checkpoint
-(:func:`test_resumed_epoch_trains_the_remaining_batches`, recorded scenario ids). Lightning
-checkpoints hold no RNG state, so with dropout or augmentation a resumed run is a different (equally
-valid) random draw, not the same run: these tests train without either.
+* Plain runs (no dropout, no augmentation, ``shuffle: false``): the mid-epoch position. The training
+  loader of :class:`~datamodules.datamodule.GAMDTPDataModule` is a ``ResumableDataLoader``
+  (``state_dict`` / ``load_state_dict``: the shuffling generator and the batches delivered), so the
+  resumed epoch trains exactly the batches after the checkpoint (recorded scenario ids).
+* Augmented runs (dropout, shuffling, flips, agent and lane occlusion): exact resume. The checkpoint
+  carries the global random generators (:class:`gamdtp.random_state.RandomStateCheckpoint`) and every
+  training sample is augmented under a seed of (seed, epoch, position) (:mod:`datamodules.loader`),
+  so a SIGKILLed run resumed with ``num_workers`` 0 or 2 trains the same augmented batches (recorded
+  digests) and ends with the uninterrupted run's weights.
+* SIGTERM (a scheduler's preemption, sent to the whole process group): ``fit`` finishes the batch,
+  writes ``last.ckpt`` and exits with status 143; ``--ckpt_path last`` continues it exactly.
+* SLURM requeue (``configs/slurm_requeue.yaml``, Lightning's ``SLURMEnvironment(auto_requeue=True)``):
+  SIGUSR1 makes Lightning save ``hpc_ckpt_1.ckpt`` and call ``scontrol requeue <job id>`` (a stand-in
+  ``scontrol`` records the call); the SIGTERM that follows stops the job; the requeued command resumes.
 
 Preprocessing: ``gamdtp preprocess`` (in this process, or with two worker processes) is killed
 with its whole process group while it writes the cache: no manifest, every visible cache file loads,
@@ -47,12 +55,17 @@ KILL_STEP = 4  # in epoch 1, after its first batch (epoch 0 ends at step 3)
 TIMEOUT = 300
 
 
-def _env() -> dict[str, str]:
+AUGMENTED = {"shuffle": True, "flip_p": 0.5, "agent_occlusion_ratio": 0.3, "lane_occlusion_ratio": 0.3}
+PLAIN = {"shuffle": False, "flip_p": 0.0, "agent_occlusion_ratio": 0.0, "lane_occlusion_ratio": 0.0}
+SLURM_JOB_ID = "4242"
+
+
+def _env(**extra: str) -> dict[str, str]:
     path = os.pathsep.join([str(TESTS), str(ROOT), os.environ.get("PYTHONPATH", "")])
-    return {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1", "GAMDTP_DEBUG": ""}
+    return {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1", "GAMDTP_DEBUG": "", **extra}
 
 
-def _config(tmp: Path, *extra_callbacks: dict) -> Path:
+def _config(tmp: Path, name: str, callbacks: list[dict], augmented: bool, num_workers: int) -> Path:
     overlay = {
         "seed_everything": 11,
         "trainer": {
@@ -63,13 +76,13 @@ def _config(tmp: Path, *extra_callbacks: dict) -> Path:
                     "class_path": "lightning.pytorch.callbacks.ModelCheckpoint",
                     "init_args": {"every_n_train_steps": CHECKPOINT_EVERY, "save_last": True, "save_top_k": -1},
                 },
-                *extra_callbacks,
+                *callbacks,
             ],
         },
         "model": {
             "init_args": {
                 "num_modes": 2,
-                "dropout": 0.0,
+                "dropout": 0.2 if augmented else 0.0,
                 "history_window": 8,
                 "prediction_window": 8,
                 "max_epochs": MAX_EPOCHS,
@@ -81,15 +94,12 @@ def _config(tmp: Path, *extra_callbacks: dict) -> Path:
             "num_future_steps": 8,
             "train_batch_size": 1,
             "val_batch_size": 1,
-            "shuffle": False,
-            "flip_p": 0.0,
-            "agent_occlusion_ratio": 0.0,
-            "lane_occlusion_ratio": 0.0,
+            "num_workers": num_workers,
             "preprocess_workers": 0,
+            **(AUGMENTED if augmented else PLAIN),
         },
     }
-    name = "kill" if extra_callbacks else "plain"
-    path = tmp / f"overlay_{name}_{len(extra_callbacks)}.yaml"
+    path = tmp / f"overlay_{name}.yaml"
     path.write_text(yaml.safe_dump(overlay))
     return path
 
@@ -105,18 +115,39 @@ class Runs:
         write_av2_scenario(self.root / "val", scenario_id="val0", seed=4, num_other_agents=2, num_lanes_across=1)
         self.batches = tmp / "batches"
         self.batches.mkdir()
+        self.bin = tmp / "bin"  # a stand-in `scontrol` that records its arguments
+        self.bin.mkdir()
+        scontrol = self.bin / "scontrol"
+        scontrol.write_text(f"#!/bin/sh\necho \"$@\" >> {tmp / 'scontrol.log'}\n")
+        scontrol.chmod(0o755)
 
-    def fit(self, run_dir: Path, *, kill: bool = False, ckpt_path: str | None = None, record: str = "") -> subprocess.CompletedProcess[str]:
+    def fit(
+        self,
+        run_dir: Path,
+        *,
+        signals: tuple[str, ...] = (),
+        process_group: bool = False,
+        ckpt_path: str | None = None,
+        record: str = "",
+        augmented: bool = False,
+        num_workers: int = 0,
+        slurm: bool = False,
+    ) -> subprocess.CompletedProcess[str]:
         callbacks = []
         if record:
             callbacks.append({"class_path": "resume_helpers.RecordBatches", "init_args": {"path": str(self.batches / record)}})
-        if kill:
-            callbacks.append({"class_path": "resume_helpers.KillAtStep", "init_args": {"step": KILL_STEP}})
+        if signals:
+            callbacks.append({
+                "class_path": "resume_helpers.SignalAtStep",
+                "init_args": {"step": KILL_STEP, "signals": list(signals), "process_group": process_group},
+            })  # fmt: skip
+        name = record or run_dir.name
         command = [
             sys.executable, "-m", "gamdtp", "fit",
             "--config", str(ROOT / "configs" / "av2.yaml"),
             "--config", str(ROOT / "configs" / "cpu_tiny.yaml"),
-            "--config", str(_config(self.tmp, *callbacks)),
+            *(["--config", str(ROOT / "configs" / "slurm_requeue.yaml")] if slurm else []),
+            "--config", str(_config(self.tmp, name, callbacks, augmented, num_workers)),
             "--data.root", str(self.root),
             "--data.cache_dir", str(self.tmp / "cache"),
             "--data.test_split", "val",
@@ -124,11 +155,23 @@ class Runs:
         ]  # fmt: skip
         if ckpt_path is not None:
             command += ["--ckpt_path", ckpt_path]
-        return subprocess.run(command, capture_output=True, text=True, env=_env(), timeout=TIMEOUT, cwd=self.tmp)
+        env = _env(**self.slurm_variables()) if slurm else _env()
+        return subprocess.run(
+            command, capture_output=True, text=True, env=env, timeout=TIMEOUT, cwd=self.tmp, start_new_session=True
+        )
 
-    def recorded(self, name: str) -> list[tuple[int, str]]:
+    def slurm_variables(self) -> dict[str, str]:
+        """What ``srun`` sets for a one-task job (Lightning detects SLURM from them), ``scontrol`` on the path."""
+        return {
+            "SLURM_NTASKS": "1", "SLURM_JOB_NAME": "gamdtp", "SLURM_JOB_ID": SLURM_JOB_ID, "SLURM_PROCID": "0",
+            "SLURM_LOCALID": "0", "SLURM_NODEID": "0", "SLURM_NODELIST": "localhost",
+            "PATH": f"{self.bin}{os.pathsep}{os.environ['PATH']}",
+        }  # fmt: skip
+
+    def recorded(self, name: str) -> list[tuple[int, str, str]]:
+        """``(global step, scenario ids, digest)`` of every batch a run trained."""
         lines = (self.batches / name).read_text().split("\n")
-        return [(int(step), scene) for step, scene in (line.split() for line in lines if line)]
+        return [(int(step), scene, digest) for step, scene, digest in (line.split() for line in lines if line)]
 
 
 def _checked(result: subprocess.CompletedProcess[str]) -> None:
@@ -152,8 +195,16 @@ def full_run(runs: Runs) -> Path:
 def killed_run(runs: Runs) -> Path:
     """A run SIGKILLed after ``KILL_STEP`` steps; a pristine copy is kept for every resume test."""
     run_dir = runs.tmp / "killed"
-    result = runs.fit(run_dir, kill=True, record="killed")
+    result = runs.fit(run_dir, signals=("SIGKILL",), record="killed")
     assert result.returncode == -signal.SIGKILL, result.stderr[-4000:]
+    return run_dir
+
+
+@pytest.fixture(scope="module")
+def augmented_run(runs: Runs) -> Path:
+    """The uninterrupted run with dropout, shuffling, flips and occlusions (``num_workers: 0``)."""
+    run_dir = runs.tmp / "augmented"
+    _checked(runs.fit(run_dir, record="augmented", augmented=True))
     return run_dir
 
 
@@ -197,32 +248,37 @@ def _max_difference(a: object, b: object) -> float:
     return 0.0
 
 
+def _assert_same_result(resumed: Path, full: Path) -> None:
+    """The resumed run's final checkpoint and logged metrics equal the uninterrupted run's (1e-6)."""
+    final, expected = _load(resumed / "checkpoints" / "last.ckpt"), _load(full / "checkpoints" / "last.ckpt")
+    assert (final["global_step"], final["epoch"]) == (expected["global_step"], expected["epoch"])
+    assert _max_difference(final["state_dict"], expected["state_dict"]) <= 1e-6
+    assert _max_difference(final["optimizer_states"], expected["optimizer_states"]) <= 1e-6
+    assert _max_difference(final["lr_schedulers"], expected["lr_schedulers"]) == 0.0
+
+    full_rows, resumed_rows = _metrics(full), _metrics(resumed)
+    step, value = _last_value(full_rows, "val_brier_minFDE")
+    assert _last_value(resumed_rows, "val_brier_minFDE") == pytest.approx((step, value), rel=1e-6)
+    full_loss = {int(r["step"]): float(r["train_loss"]) for r in full_rows if r.get("train_loss")}
+    resumed_loss = {int(r["step"]): float(r["train_loss"]) for r in resumed_rows if r.get("train_loss")}
+    assert resumed_loss and resumed_loss == pytest.approx({s: full_loss[s] for s in resumed_loss}, rel=1e-6)
+
+
 def test_killed_mid_epoch_run_resumes_to_the_uninterrupted_result(runs: Runs, full_run: Path, killed_run: Path) -> None:
     checkpoints = _version(killed_run, 0) / "checkpoints"
     killed_checkpoint = _load(checkpoints / "last.ckpt")
     assert killed_checkpoint["global_step"] == KILL_STEP
     assert 0 < KILL_STEP % NUM_TRAIN, "the kill must fall inside an epoch"
     assert not (checkpoints / f"epoch={MAX_EPOCHS - 1}-step={NUM_TRAIN * MAX_EPOCHS}.ckpt").exists()
-    assert max(step for step, _ in runs.recorded("killed")) == KILL_STEP
+    assert max(step for step, _, _ in runs.recorded("killed")) == KILL_STEP
 
     resumed = _copy(killed_run, "resumed")
     result = runs.fit(resumed, ckpt_path=str(_version(resumed, 0) / "checkpoints" / "last.ckpt"), record="resumed")
     _checked(result)
-    steps = [step for step, _ in runs.recorded("resumed")]
+    steps = [step for step, _, _ in runs.recorded("resumed")]
     assert steps == list(range(KILL_STEP + 1, NUM_TRAIN * MAX_EPOCHS + 1)), "the resumed run must continue at the next step"
 
-    final, expected = _load(_version(resumed, 1) / "checkpoints" / "last.ckpt"), _load(_version(full_run, 0) / "checkpoints" / "last.ckpt")
-    assert (final["global_step"], final["epoch"]) == (expected["global_step"], expected["epoch"])
-    assert _max_difference(final["state_dict"], expected["state_dict"]) <= 1e-6
-    assert _max_difference(final["optimizer_states"], expected["optimizer_states"]) <= 1e-6
-    assert _max_difference(final["lr_schedulers"], expected["lr_schedulers"]) == 0.0
-
-    full_rows, resumed_rows = _metrics(_version(full_run, 0)), _metrics(_version(resumed, 1))
-    step, value = _last_value(full_rows, "val_brier_minFDE")
-    assert _last_value(resumed_rows, "val_brier_minFDE") == pytest.approx((step, value), rel=1e-6)
-    full_loss = {int(r["step"]): float(r["train_loss"]) for r in full_rows if r.get("train_loss")}
-    resumed_loss = {int(r["step"]): float(r["train_loss"]) for r in resumed_rows if r.get("train_loss")}
-    assert resumed_loss and resumed_loss == pytest.approx({s: full_loss[s] for s in resumed_loss}, rel=1e-6)
+    _assert_same_result(_version(resumed, 1), _version(full_run, 0))
 
 
 def test_resumed_epoch_trains_the_remaining_batches(runs: Runs, full_run: Path, killed_run: Path) -> None:
@@ -239,6 +295,123 @@ def test_ckpt_path_last_resumes_the_killed_run(runs: Runs, killed_run: Path) -> 
     result = runs.fit(resumed, ckpt_path="last", record="resumed_last")
     _checked(result)
     assert runs.recorded("resumed_last")[0][0] == KILL_STEP + 1
+
+
+def _steps_after_kill(runs: Runs, name: str) -> list[tuple[int, str, str]]:
+    return [entry for entry in runs.recorded(name) if entry[0] > KILL_STEP]
+
+
+def test_augmented_run_draws_different_augmentations(runs: Runs, augmented_run: Path) -> None:
+    """The scenes are copies of one scene: different digests are different flips and occlusions."""
+    digests = [digest for _, _, digest in runs.recorded("augmented")]
+    assert len(digests) == NUM_TRAIN * MAX_EPOCHS and len(set(digests)) > NUM_TRAIN
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_killed_augmented_run_resumes_to_the_uninterrupted_weights(runs: Runs, augmented_run: Path, num_workers: int) -> None:
+    """SIGKILL with dropout, shuffling, flips, agent and lane occlusion on, resumed with ``--ckpt_path last``:
+    the same augmented batches and the same final weights as the uninterrupted run (``num_workers: 0``)."""
+    name = f"augmented_killed_{num_workers}"
+    run_dir = runs.tmp / name
+    result = runs.fit(run_dir, signals=("SIGKILL",), record=name, augmented=True, num_workers=num_workers)
+    assert result.returncode == -signal.SIGKILL, result.stderr[-4000:]
+    # the augmentations do not depend on the number of loader workers
+    assert runs.recorded(name) == [entry for entry in runs.recorded("augmented") if entry[0] <= KILL_STEP]
+
+    _checked(runs.fit(run_dir, ckpt_path="last", record=f"{name}_resumed", augmented=True, num_workers=num_workers))
+    assert runs.recorded(f"{name}_resumed") == _steps_after_kill(runs, "augmented")
+    _assert_same_result(_version(run_dir, 1), _version(augmented_run, 0))
+
+
+def test_sigterm_writes_a_checkpoint_exits_143_and_resumes(runs: Runs, augmented_run: Path) -> None:
+    """SIGTERM to the whole process group (two loader workers): the running batch finishes, ``last.ckpt``
+    holds it, the exit status is 143, and ``--ckpt_path last`` ends with the uninterrupted weights."""
+    from gamdtp.preemption import PREEMPTED_STATUS
+
+    run_dir = runs.tmp / "sigterm"
+    result = runs.fit(run_dir, signals=("SIGTERM",), process_group=True, record="sigterm", augmented=True, num_workers=2)
+    assert result.returncode == PREEMPTED_STATUS == 143, result.stderr[-4000:]
+    assert "gamdtp fit: stopped by SIGTERM; the state is saved, continue with --ckpt_path last" in result.stderr
+    assert max(step for step, _, _ in runs.recorded("sigterm")) == KILL_STEP + 1
+    assert _load(_version(run_dir, 0) / "checkpoints" / "last.ckpt")["global_step"] == KILL_STEP + 1
+
+    _checked(runs.fit(run_dir, ckpt_path="last", record="sigterm_resumed", augmented=True, num_workers=2))
+    assert runs.recorded("sigterm_resumed") == [e for e in runs.recorded("augmented") if e[0] > KILL_STEP + 1]
+    _assert_same_result(_version(run_dir, 1), _version(augmented_run, 0))
+
+
+def test_slurm_requeue_saves_requeues_and_resumes(runs: Runs, augmented_run: Path) -> None:
+    """``configs/slurm_requeue.yaml``: SIGUSR1 then SIGTERM (what SLURM sends with ``--signal=SIGUSR1@90`` and a
+    requeue); Lightning saves ``hpc_ckpt_1.ckpt`` and runs ``scontrol requeue <job id>``; the job exits with 143;
+    the requeued command (``--ckpt_path last``) resumes the newer ``last.ckpt`` and ends as the uninterrupted run."""
+    run_dir = runs.tmp / "slurm"
+    result = runs.fit(run_dir, signals=("SIGUSR1", "SIGTERM"), record="slurm", augmented=True, slurm=True)
+    assert result.returncode == 143, result.stderr[-4000:]
+    assert (runs.tmp / "scontrol.log").read_text().split() == ["requeue", SLURM_JOB_ID]
+    assert _load(run_dir / "hpc_ckpt_1.ckpt")["global_step"] == KILL_STEP
+    last = _version(run_dir, 0) / "checkpoints" / "last.ckpt"
+    assert _load(last)["global_step"] == KILL_STEP + 1
+
+    _checked(runs.fit(run_dir, ckpt_path="last", record="slurm_resumed", augmented=True, slurm=True))
+    assert runs.recorded("slurm_resumed")[0][0] == KILL_STEP + 2
+    _assert_same_result(_version(run_dir, 1), _version(augmented_run, 0))
+
+
+def test_random_state_survives_a_weights_only_checkpoint(tmp_path: Path) -> None:
+    """The generators' states go through ``torch.save`` / ``torch.load(weights_only=True)`` and are put back at
+    the first training batch: the draws after it equal the draws after the save."""
+    import random
+
+    import numpy as np
+
+    from gamdtp.random_state import RandomStateCheckpoint
+
+    callback = RandomStateCheckpoint()
+    torch.save({"state": callback.state_dict()}, tmp_path / "state.pt")
+    expected = (random.random(), float(np.random.rand()), np.random.randn(3).tolist(), torch.rand(4))
+    loaded = RandomStateCheckpoint()
+    loaded.load_state_dict(torch.load(tmp_path / "state.pt", weights_only=True)["state"])
+    random.random(), np.random.rand(), torch.rand(2)  # set-up draws a resumed run makes before its first batch
+    loaded.on_train_batch_start(None, None, None, 0)
+    again = (random.random(), float(np.random.rand()), np.random.randn(3).tolist(), torch.rand(4))
+    assert again[:3] == expected[:3] and torch.equal(again[3], expected[3])
+
+
+class _Draws(torch.utils.data.Dataset):
+    """Item ``i`` is ``i`` and one draw of each global generator (as an augmentation makes)."""
+
+    def __len__(self) -> int:
+        return 6
+
+    def __getitem__(self, index: int) -> torch.Tensor:
+        import random
+
+        import numpy as np
+
+        return torch.tensor([index, float(torch.rand(())), random.random(), float(np.random.rand())], dtype=torch.float64)
+
+
+def test_loader_seeds_each_sample_from_seed_epoch_and_position() -> None:
+    """The training loader's samples are drawn under per-sample seeds: the same for 0 and 2 workers, other in the
+    next epoch, the same after a mid-epoch resume, and the global generator of the training process is untouched."""
+    from datamodules.loader import ResumableDataLoader
+
+    def loader(num_workers: int) -> ResumableDataLoader:
+        torch.manual_seed(5)
+        return ResumableDataLoader(_Draws(), batch_size=2, shuffle=True, num_workers=num_workers, collate_fn=torch.stack)
+
+    single = loader(0)
+    state = torch.get_rng_state()
+    epochs = [torch.cat(list(single)), torch.cat(list(single))]
+    assert torch.equal(torch.get_rng_state(), state), "iterating must not draw from the global generator"
+    assert not torch.equal(epochs[0][:, 1:], epochs[1][:, 1:]), "each epoch draws new augmentations"
+    assert torch.equal(torch.cat(list(loader(2))), epochs[0])
+
+    resumed, interrupted = loader(0), loader(0)
+    batches = iter(interrupted)
+    next(batches)
+    resumed.load_state_dict(interrupted.state_dict())
+    assert torch.equal(torch.cat(list(resumed)), epochs[0][2:])
 
 
 # ------------------------------------------------------------------------------------------

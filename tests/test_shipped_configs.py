@@ -16,7 +16,8 @@ from gamdtp.model import GAMDTPModule
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
-DATASET_CONFIGS = sorted(p for p in CONFIGS.glob("*.yaml") if p.name != "cpu_tiny.yaml")
+OVERLAYS = ("cpu_tiny.yaml", "slurm_requeue.yaml")  # layered after a dataset config
+DATASET_CONFIGS = sorted(p for p in CONFIGS.glob("*.yaml") if p.name not in OVERLAYS)
 ABLATIONS = sorted((CONFIGS / "ablation").glob("*.yaml"))
 
 
@@ -35,6 +36,19 @@ def test_dataset_config_builds(config: Path, tmp_path: Path) -> None:
     assert isinstance(cli.model, GAMDTPModule)
     assert cli.model.dataset == cli.datamodule.dataset
     assert cli.model.num_historical_steps == cli.datamodule.num_historical_steps
+
+
+def test_slurm_requeue_overlay_builds(tmp_path: Path) -> None:
+    """``configs/slurm_requeue.yaml`` gives the trainer Lightning's SLURM environment with requeue on SIGUSR1
+    (the requeue itself runs in ``tests/test_resume.py``)."""
+    import signal
+
+    from lightning.fabric.plugins.environments import SLURMEnvironment
+
+    cli = _build([CONFIGS / "av2.yaml", CONFIGS / "slurm_requeue.yaml"], tmp_path)
+    environment = cli.trainer._accelerator_connector.cluster_environment
+    assert isinstance(environment, SLURMEnvironment)
+    assert environment.auto_requeue and environment.requeue_signal == signal.SIGUSR1
 
 
 @pytest.mark.parametrize("base", ["interaction.yaml", "interaction_ep0_cpu.yaml"])

@@ -1,0 +1,127 @@
+"""The training loader: resumable mid-epoch, with augmentation seeded per sample.
+
+:class:`ResumableDataLoader` is what :class:`~datamodules.datamodule.GAMDTPDataModule` trains with
+on one device. Two things make a resumed run draw exactly the batches and augmentations of the
+uninterrupted one:
+
+* **Order and position.** A :class:`_ResumableBatchSampler` shuffles from its own generator; the
+  loader's ``state_dict`` (which Lightning stores in the checkpoint) holds that generator at the start
+  of the current pass and the number of batches delivered in it.
+* **Augmentation draws.** Every pass draws a pass seed from the same generator, and sample ``i`` of
+  the pass is transformed under the seed :func:`sample_seed` ``(pass seed, i)``: Python's ``random``,
+  NumPy's and torch's global generators are seeded with it for that one ``dataset[index]`` call and put
+  back afterwards (:class:`SeededSamples`). A sample's flips and occlusions therefore depend on
+  ``(seed, epoch, position)`` alone: not on which worker process loads it, on ``num_workers``, or on
+  what ran before, and the global generators of the training process (dropout) are not touched.
+
+The loader also passes its own generator to the ``DataLoader``, so starting a pass (which draws the
+workers' base seed) does not advance the global torch generator either.
+"""
+
+from __future__ import annotations
+
+import random
+import signal
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+from torch_geometric.loader import DataLoader
+
+
+def sample_seed(pass_seed: int, position: int) -> int:
+    """A 64-bit seed for sample ``position`` of a pass, well mixed from both numbers (NumPy's SeedSequence)."""
+    return int(np.random.SeedSequence([pass_seed, position]).generate_state(1, np.uint64)[0])
+
+
+class SeededSamples(Dataset):
+    """``dataset[index]`` under a given seed: ``samples[(index, seed)]``.
+
+    The global Python, NumPy and torch (CPU) generators are seeded with ``seed`` for the call and
+    restored after it, so the transform's draws are a function of the seed alone.
+    """
+
+    def __init__(self, dataset: Any) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, key: tuple[int, int]) -> Any:
+        index, seed = key
+        python_state, numpy_state = random.getstate(), np.random.get_state()
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            random.seed(seed)
+            np.random.seed(seed % 2**32)
+            try:
+                return self.dataset[index]
+            finally:
+                random.setstate(python_state)
+                np.random.set_state(numpy_state)
+
+
+class _ResumableBatchSampler(Sampler[list[tuple[int, int]]]):
+    """Batches of ``(index, seed)`` of a (shuffled) order drawn from its own generator; a pass can start
+    after ``skip`` batches."""
+
+    def __init__(self, size: int, batch_size: int, shuffle: bool, seed: int) -> None:
+        self.size, self.batch_size, self.shuffle = size, batch_size, shuffle
+        self.generator = torch.Generator().manual_seed(seed)
+        self.pass_state = self.generator.get_state()
+        self.skip = 0
+
+    def __len__(self) -> int:
+        return -(-self.size // self.batch_size)
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        self.pass_state = self.generator.get_state()
+        order = torch.randperm(self.size, generator=self.generator) if self.shuffle else torch.arange(self.size)
+        pass_seed = int(torch.randint(0, 2**62, (), generator=self.generator))
+        skip, self.skip = self.skip, 0
+        for number, batch in enumerate(order.split(self.batch_size)[skip:], start=skip):
+            start = number * self.batch_size
+            yield [(index, sample_seed(pass_seed, start + j)) for j, index in enumerate(batch.tolist())]
+
+
+def _ignore_sigterm(worker_id: int) -> None:
+    """Loader workers leave SIGTERM to the training process, which stops at the next batch boundary
+    (a scheduler signals the whole process group; a worker dying of it would fail the running batch)."""
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+class ResumableDataLoader(DataLoader):
+    """The training loader, resumable mid-epoch (Lightning's ``state_dict`` / ``load_state_dict``).
+
+    The state is the shuffling generator at the start of the current pass and the number of batches
+    delivered in it (Lightning fetches a batch of a sized loader only when the loop runs it, so these
+    are the batches trained on when a checkpoint is written). Samples are transformed under per-sample
+    seeds (see the module docstring).
+    """
+
+    def __init__(self, dataset: Any, batch_size: int, shuffle: bool, **kwargs: Any) -> None:
+        seed = int(torch.randint(0, 2**62, ()))  # from the global seed (seed_everything)
+        self.resumable_sampler = _ResumableBatchSampler(len(dataset), batch_size, shuffle, seed)
+        kwargs.setdefault("generator", torch.Generator().manual_seed(seed))
+        kwargs.setdefault("worker_init_fn", _ignore_sigterm)
+        super().__init__(SeededSamples(dataset), batch_sampler=self.resumable_sampler, **kwargs)
+        self._delivered, self._exhausted = 0, False
+
+    def __iter__(self) -> Iterator[Any]:
+        self._delivered, self._exhausted = self.resumable_sampler.skip, False
+        for batch in super().__iter__():
+            self._delivered += 1
+            yield batch
+        self._exhausted = True
+
+    def state_dict(self) -> dict[str, Any]:
+        sampler = self.resumable_sampler
+        if self._exhausted or self._delivered >= len(sampler):  # the pass is over: the next one starts afresh
+            return {"generator": sampler.generator.get_state(), "consumed": 0}
+        return {"generator": sampler.pass_state, "consumed": self._delivered}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.resumable_sampler.generator.set_state(state["generator"])
+        self.resumable_sampler.skip = int(state["consumed"])
