@@ -30,10 +30,20 @@ import torch
 from torch.utils.data import Dataset, Sampler
 from torch_geometric.loader import DataLoader
 
+_MASK64 = 2**64 - 1
+
+
+def _splitmix64(value: int) -> int:
+    """SplitMix64's output function: a bijection of 64-bit integers that mixes every input bit into every output bit."""
+    value = (value + 0x9E3779B97F4A7C15) & _MASK64
+    value = ((value ^ (value >> 30)) * 0xBF58476D1CE4E5B9) & _MASK64
+    value = ((value ^ (value >> 27)) * 0x94D049BB133111EB) & _MASK64
+    return value ^ (value >> 31)
+
 
 def sample_seed(pass_seed: int, position: int) -> int:
-    """A 64-bit seed for sample ``position`` of a pass, well mixed from both numbers (NumPy's SeedSequence)."""
-    return int(np.random.SeedSequence([pass_seed, position]).generate_state(1, np.uint64)[0])
+    """A 64-bit seed for sample ``position`` of a pass, well mixed from both numbers (two SplitMix64 rounds)."""
+    return _splitmix64((_splitmix64(pass_seed & _MASK64) + position) & _MASK64)
 
 
 class SeededSamples(Dataset):
@@ -51,16 +61,17 @@ class SeededSamples(Dataset):
 
     def __getitem__(self, key: tuple[int, int]) -> Any:
         index, seed = key
-        python_state, numpy_state = random.getstate(), np.random.get_state()
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(seed)
-            random.seed(seed)
-            np.random.seed(seed % 2**32)
-            try:
-                return self.dataset[index]
-            finally:
-                random.setstate(python_state)
-                np.random.set_state(numpy_state)
+        generator = torch.default_generator  # only the CPU generator (torch.manual_seed also seeds every device)
+        states = generator.get_state(), random.getstate(), np.random.get_state()
+        generator.manual_seed(seed)
+        random.seed(seed)
+        np.random.seed(seed % 2**32)
+        try:
+            return self.dataset[index]
+        finally:
+            generator.set_state(states[0])
+            random.setstate(states[1])
+            np.random.set_state(states[2])
 
 
 class _ResumableBatchSampler(Sampler[list[tuple[int, int]]]):

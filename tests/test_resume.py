@@ -377,6 +377,19 @@ def test_random_state_survives_a_weights_only_checkpoint(tmp_path: Path) -> None
     assert again[:3] == expected[:3] and torch.equal(again[3], expected[3])
 
 
+def test_sample_seeds_are_splitmix64() -> None:
+    """SplitMix64 against the first outputs of Vigna's reference generator seeded with 1234567; the seeds of
+    100 passes x 1000 positions are all different."""
+    from datamodules.loader import _splitmix64, sample_seed
+
+    state, outputs = 1234567, []
+    for _ in range(3):
+        outputs.append(_splitmix64(state))
+        state = (state + 0x9E3779B97F4A7C15) % 2**64
+    assert outputs == [6457827717110365317, 3203168211198807973, 9817491932198370423]
+    assert len({sample_seed(pass_seed, i) for pass_seed in range(100) for i in range(1000)}) == 100_000
+
+
 class _Draws(torch.utils.data.Dataset):
     """Item ``i`` is ``i`` and one draw of each global generator (as an augmentation makes)."""
 
