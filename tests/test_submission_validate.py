@@ -430,5 +430,7 @@ def test_hostile_files_are_refused_quickly_in_bounded_memory(av1_file: Path, av2
         assert len(refused) == 1 and "more than the limit of 2,048 MiB" in refused[0], output
     baseline_kib = report[2][3]
     for path, _, seconds, peak_kib in report[3:]:
+        growth_mib = (peak_kib - baseline_kib) / 1024
+        print(f"{Path(path).name}: refused in {1e3 * seconds:.1f} ms, peak RSS +{growth_mib:.1f} MiB")
         assert seconds < 2.0, (path, seconds)
         assert peak_kib - baseline_kib < 64 * 1024, (path, peak_kib, baseline_kib)
