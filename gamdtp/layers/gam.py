@@ -53,6 +53,17 @@ def sequences_from_ids(seq_id: Tensor, position: Tensor | None = None) -> Tensor
     return sequences  # [S, L]
 
 
+def scatter_sequence_outputs(y: Tensor, sequences: Tensor, like: Tensor) -> Tensor:
+    """The outputs ``y [S, L, D]`` of the entries of ``sequences [S, L]`` (``-1`` padded) written back
+    to their nodes: ``[N, D]`` like ``like [N, D]`` (its dtype), zeros for nodes in no sequence.
+
+    Index arithmetic only (padding entries go to an extra row that is dropped), so it also exports."""
+    num_nodes = like.size(0)
+    index = torch.where(sequences >= 0, sequences, num_nodes).flatten()  # [S * L]
+    out = like.new_zeros(num_nodes + 1, like.size(-1)).index_add_(0, index, y.flatten(0, 1).to(like.dtype))
+    return out[:num_nodes]
+
+
 class GAMLayer(nn.Module):
     r"""Graph Attention Mamba layer: graph attention and a Mamba2 sequence model fused by a gate.
 
@@ -250,6 +261,12 @@ class GAMLayer(nn.Module):
         num_nodes = h.size(0)
         if sequences is None:
             return self.mamba(h.unsqueeze(1)).squeeze(1), None  # [N, D], every node a length-1 sequence
+        if torch.compiler.is_exporting():  # every node in one right-padded row (as gamdtp.export builds them)
+            y = self.mamba(
+                h[sequences.clamp(min=0)], mask=sequences >= 0, initial_state=state, return_state=return_state
+            )
+            y, state = y if return_state else (y, None)
+            return scatter_sequence_outputs(y, sequences, h), state
         _check_sequences(sequences, num_nodes)
         valid = sequences >= 0  # [S, L]
         members = sequences[valid]  # [N_seq]

@@ -22,6 +22,7 @@ Mamba branch along time, causally.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -67,6 +68,10 @@ class StageContext:
     temporal_sequences: Tensor  # [S, L] queries along time per (n, k)
     agent_sequences: Tensor  # [S, L] queries along agents per (scene, t, k)
     mode_sequences: Tensor  # [P, K]
+    # the radius searches, with the signatures of edges.grouped_radius / grouped_radius_graph (None: those);
+    # an export replaces them by a search the exporters can trace (gamdtp.export.search)
+    radius: Callable[..., Tensor] | None = None
+    radius_graph: Callable[..., Tensor] | None = None
 
 
 @dataclass
@@ -159,7 +164,7 @@ class PredictionStage(nn.Module):
         history = rows.relation(
             history, self.history_edge_encoder(geometry, delta_t), ctx.temporal_sequences, source_is_row=False
         )
-        lanes = grouped_radius(
+        lanes = (ctx.radius or grouped_radius)(
             ctx.lane_position, ctx.lane_scene, poses.position, rows.scene, self.lane_radius, self.max_num_neighbors
         )  # [2, E]
         src, dst = lanes
@@ -185,7 +190,8 @@ class PredictionStage(nn.Module):
             extra = (source[2][src] - time[dst]).unsqueeze(-1) if timed else None  # [E, 1]
             return rows.relation(edge_index, encoder(geometry, extra), sequences)
 
-        agent = grouped_radius_graph(poses.position, rows.group, self.agent_radius, self.max_num_neighbors)  # [2, E]
+        search = ctx.radius_graph or grouped_radius_graph
+        agent = search(poses.position, rows.group, self.agent_radius, self.max_num_neighbors)  # [2, E]
         historical = rows.from_pair_edges(ctx.historical_edges)  # [2, E]
         modes = mode_edges(layout.num_pairs, layout.num_modes, poses.position.device)  # [2, E] query level
         src, dst = modes
