@@ -251,25 +251,32 @@ class _Wrapped(nn.Module):
         return self.op(self.inner(x))
 
 
-def test_an_unsupported_operator_names_the_module(tmp_path) -> None:
+def test_an_operator_torch_export_cannot_trace_names_the_module() -> None:
     torch.manual_seed(0)
-    model = GAMDTP(GAMDTPConfig(**{**TINY, "use_score": False})).eval()
-    data = _scene(3, 3, 2)
-    head = model.probability_head.mlp
-    model.probability_head.mlp = _Wrapped(head, _opaque)
+    model = GAMDTP(GAMDTPConfig(**TINY)).eval()
+    model.agent_encoder.mlp = _Wrapped(model.agent_encoder.mlp, _opaque)  # the first module traced: fails fast
+    with pytest.raises(ExportError, match=r"torch\.export cannot export module agent_encoder\.mlp \(_Wrapped\)"):
+        export_program(model, prepare(model, _scene(3, 3, 2)))
+
+
+def test_an_operator_onnx_lacks_names_the_module_and_leaves_no_file(tmp_path) -> None:
+    """The same path as a network export (save of an exported program), on a small module: ONNX has no
+    translation of the operator, which torch.export traced."""
+
+    class Net(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.encoder = nn.Linear(3, 3)
+            self.head = _Wrapped(nn.Linear(3, 3), _traceable)
+
+        def forward(self, x: Tensor) -> Tensor:
+            return self.head(self.encoder(x))
+
+    program = torch.export.export(Net(), (torch.randn(4, 3),))
     with pytest.raises(
-        ExportError,
-        match=r"torch\.export cannot export module probability_head\.mlp \(_Wrapped\)",
+        ExportError, match=r"ONNX exporter cannot export module head \(_Wrapped\), operator gamdtp_test"
     ):
-        export_program(model, prepare(model, data))
-    model.probability_head.mlp = _Wrapped(head, _traceable)
-    program = export_program(model, prepare(model, data))
-    target = tmp_path / "model.onnx"
-    with pytest.raises(
-        ExportError,
-        match=r"ONNX exporter cannot export module probability_head\.mlp .*gamdtp_test",
-    ):
-        save(program, model, target, "onnx")
+        save(program, GAMDTP(GAMDTPConfig(**TINY)), tmp_path / "model.onnx", "onnx")
     assert not list(tmp_path.iterdir()), "a failed export left a file behind"
 
 

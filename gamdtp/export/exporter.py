@@ -206,4 +206,4 @@ def _failing_module(where: nn.Module | torch.export.ExportedProgram, error: Base
 
 def _strip(path: str) -> str:
     """``model.proposal.backbone`` (SceneGraph's attribute) -> ``proposal.backbone``, the network's name."""
-    return re.sub(r"^(L\['self'\]\.)?model\.", "", path)
+    return re.sub(r"^(L\['self'\]\.)?(model\.)?", "", path)
