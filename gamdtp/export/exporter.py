@@ -52,9 +52,7 @@ def export_program(model: nn.Module, inputs: dict[str, Tensor]) -> torch.export.
     """``torch.export`` of the network on the example ``inputs`` (one scene from ``prepare``)."""
     graph = SceneGraph(model).eval()
     args = tuple(inputs[name] for name in INPUT_NAMES)
-    dims = tuple(
-        {axis: torch.export.Dim.DYNAMIC for axis in dynamic_axes(name, value)} for name, value in inputs.items()
-    )
+    dims = tuple({axis: torch.export.Dim.DYNAMIC for axis in dynamic_axes(name, inputs[name])} for name in INPUT_NAMES)
     import torch.fx.experimental._config as fx_config
 
     # backed_size_oblivious: sizes 0 and 1 (one agent, no lane, no edge) are not specialised away
@@ -132,7 +130,7 @@ class Runner:
             metadata = package.get_metadata()
             self.input_names = tuple(json.loads(metadata["inputs"]))
             self.output_names = tuple(json.loads(metadata["outputs"]))
-            self._run = lambda x: package(*(x[name] for name in self.input_names))
+            self._run = lambda x: package(*(x[name].contiguous() for name in self.input_names))
 
     def __call__(self, inputs: dict[str, Tensor]) -> dict[str, Tensor]:
         return dict(zip(self.output_names, self._run(inputs), strict=True))
@@ -140,7 +138,7 @@ class Runner:
 
 def _numpy_inputs(inputs: dict[str, Tensor], names: tuple[str, ...]) -> dict[str, Any]:
     """The ONNX graph keeps only the inputs it reads (an unused one is dropped)."""
-    return {name: inputs[name].numpy() for name in names}
+    return {name: inputs[name].contiguous().numpy() for name in names}
 
 
 @contextlib.contextmanager

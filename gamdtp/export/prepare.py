@@ -106,4 +106,5 @@ def prepare(model: GAMDTP, data: HeteroData) -> dict[str, Tensor]:
         "lane_hop": hop,
         "lane_keep": visible_lanes.nonzero().flatten(),
     }
-    return {name: out[name] for name in INPUT_NAMES}
+    # contiguous: slices like [:, :H] would hand the compiled PT2 kernels the strides of this scene
+    return {name: out[name].contiguous() for name in INPUT_NAMES}
