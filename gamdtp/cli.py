@@ -34,7 +34,6 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "validate-submission": ("gamdtp.submission.validate:main", "check a leaderboard file before upload"),
     "demo": ("gamdtp.demo:main", "run the end-to-end demo"),
     "plot": ("gamdtp.viz.cli:main", "draw scenes and predictions into PNG files"),
-    "export": ("gamdtp.export.cli:main", "export a checkpoint as ONNX or AOTInductor for onboard inference"),
 }
 LIGHTNING_COMMANDS = frozenset({"fit", "validate", "test", "predict"})
 DEBUG_VARIABLE = "GAMDTP_DEBUG"

@@ -71,9 +71,4 @@ def causal_depthwise_conv1d(x: Tensor, weight: Tensor, bias: Tensor | None = Non
         )
     if bias is not None and bias.shape != (x.shape[-1],):
         raise ValueError(f"causal_depthwise_conv1d: bias must be [{x.shape[-1]}], got {tuple(bias.shape)}")
-    if torch.compiler.is_exporting():  # the same sum over a zero-padded copy: no in-place op, any length
-        taps, length = weight.shape[1], x.shape[1]
-        padded = torch.nn.functional.pad(x, (0, 0, taps - 1, 0))  # [B, d - 1 + L, C]
-        y = sum(padded[:, i : i + length] * weight[:, i] for i in range(taps))  # [B, L, C]
-        return y if bias is None else y + bias
     return _CausalDepthwiseConv1d.apply(x, weight, bias)

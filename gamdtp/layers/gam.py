@@ -82,17 +82,6 @@ def neighbourhood_sequences(edge_index: Tensor, distance: Tensor, num_nodes: int
     return rows  # [N, L]
 
 
-def scatter_sequence_outputs(y: Tensor, sequences: Tensor, like: Tensor) -> Tensor:
-    """The outputs ``y [S, L, D]`` of the entries of ``sequences [S, L]`` (``-1`` padded) written back
-    to their nodes: ``[N, D]`` like ``like [N, D]`` (its dtype), zeros for nodes in no sequence.
-
-    Index arithmetic only (padding entries go to an extra row that is dropped), so it also exports."""
-    num_nodes = like.size(0)
-    index = torch.where(sequences >= 0, sequences, num_nodes).flatten()  # [S * L]
-    out = like.new_zeros(num_nodes + 1, like.size(-1)).index_add_(0, index, y.flatten(0, 1).to(like.dtype))
-    return out[:num_nodes]
-
-
 class GAMLayer(nn.Module):
     r"""Graph Attention Mamba layer: graph attention and a Mamba2 sequence model fused by a gate.
 
@@ -292,7 +281,7 @@ class GAMLayer(nn.Module):
             else:
                 mixed, state = self._mamba_along(self.mamba, h, sequences, mamba_state, return_mamba_state)  # [N, D]
             if self.mamba_backward is not None:
-                backward = None if sequences is None else _reversed_rows(sequences)  # [S, L] each row reversed
+                backward = None if sequences is None else sequences.flip(1)  # [S, L] each row reversed
                 mixed = 0.5 * (mixed + self._mamba_along(self.mamba_backward, h, backward, None, False)[0])
             p_mamba = x + mixed  # eq. 5
         out = self._fuse(x, p_attention, p_mamba)  # [N, D]
@@ -347,10 +336,6 @@ class GAMLayer(nn.Module):
         num_nodes = h.size(0)
         if sequences is None:
             return mamba(h.unsqueeze(1)).squeeze(1), None  # [N, D], every node a length-1 sequence
-        if torch.compiler.is_exporting():  # every node in one right-padded row (as gamdtp.export builds them)
-            y = mamba(h[sequences.clamp(min=0)], mask=sequences >= 0, initial_state=state, return_state=return_state)
-            y, state = y if return_state else (y, None)
-            return scatter_sequence_outputs(y, sequences, h), state
         _check_sequences(sequences, num_nodes)
         valid = sequences >= 0  # [S, L]
         members = sequences[valid]  # [N_seq]
@@ -381,18 +366,6 @@ class GAMLayer(nn.Module):
         if index:
             out = out.index_copy(0, torch.cat(index), torch.cat(values))  # [N, D]
         return out, state if return_state else None
-
-
-def _reversed_rows(sequences: Tensor) -> Tensor:
-    """Each row of ``sequences [S, L]`` with its valid entries in reverse order, right-padded with
-    ``-1`` (what the exported Mamba2 needs, which does not compact masks). Eagerly, rows padded
-    anywhere are first compacted; under export they are right-padded already."""
-    if not torch.compiler.is_exporting():
-        order = torch.sort((sequences < 0).to(torch.uint8), dim=1, stable=True).indices  # valid entries first
-        sequences = sequences.gather(1, order)  # [S, L]
-    lengths = (sequences >= 0).sum(dim=1, keepdim=True)  # [S, 1]
-    source = lengths - 1 - torch.arange(sequences.size(1), device=sequences.device)  # [S, L]
-    return torch.where(source >= 0, sequences.gather(1, source.clamp(min=0)), -1)  # [S, L]
 
 
 def _length_buckets(sequences: Tensor, valid: Tensor, max_buckets: int = 4) -> list[Tensor]:

@@ -220,7 +220,7 @@ class Mamba2(nn.Module):
             state = self.allocate_state(x.shape[0], x.device, x.dtype) if initial_state is None else initial_state
             return (x.new_zeros(x.shape), state) if return_state else x.new_zeros(x.shape)
         order = None
-        if mask is not None and not torch.compiler.is_exporting():  # exported: the mask must be right-padded
+        if mask is not None:
             if bool(mask.all()):
                 mask = None
             elif not bool((mask[:, 1:] <= mask[:, :-1]).all()):  # not right-padded: compact valid steps first

@@ -144,8 +144,6 @@ def ssd_scan(
     groups, d_state = B.shape[2:]
     rep = heads // groups  # heads per group
     cdtype = _compute_dtype(x.dtype)
-    if torch.compiler.is_exporting():  # one chunk: a loop over chunks would fix the (dynamic) length
-        chunk_size = length
 
     dt = dt.to(cdtype)  # [b, L, H]
     if mask is not None:

@@ -70,7 +70,7 @@ class QueryLayout:
 
     @property
     def num_pairs(self) -> int:
-        return self.agent.numel()  # no int(): a symbolic size under torch.export
+        return int(self.agent.numel())
 
     @property
     def num_queries(self) -> int:
@@ -120,15 +120,13 @@ def temporal_pair_edges(layout: QueryLayout, min_offset: int, max_offset: int) -
 
 
 def mode_edges(num_pairs: int, num_modes: int, device: torch.device | None = None) -> Tensor:
-    """Complete graph without self-loops among the ``K`` queries of each pair: ``[2, P*K*(K-1)]``.
-
-    Per pair, by source mode then destination mode (index arithmetic only: no data-dependent size,
-    so the graph exports)."""
-    k_src = torch.arange(num_modes, device=device).repeat_interleave(num_modes - 1)  # [K(K-1)]
-    other = torch.arange(num_modes - 1, device=device).repeat(num_modes)  # [K(K-1)] 0..K-2 per source
-    k_dst = other + (other >= k_src).long()  # [K(K-1)] skips the source mode
+    """Complete graph without self-loops among the ``K`` queries of each pair: ``[2, P*K*(K-1)]``."""
+    k_src, k_dst = torch.meshgrid(
+        torch.arange(num_modes, device=device), torch.arange(num_modes, device=device), indexing="ij"
+    )
+    off = k_src != k_dst  # [K, K]
     base = torch.arange(num_pairs, device=device).view(-1, 1) * num_modes  # [P, 1]
-    return torch.stack([(base + k_src).reshape(-1), (base + k_dst).reshape(-1)])  # [2, E]
+    return torch.stack([(base + k_src[off]).reshape(-1), (base + k_dst[off]).reshape(-1)])  # [2, E]
 
 
 def grouped_radius_graph(position: Tensor, group: Tensor, r: float, max_num_neighbors: int | None = None) -> Tensor:

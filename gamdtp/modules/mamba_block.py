@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
 from torch import Tensor, nn
 
-from gamdtp.layers.gam import scatter_sequence_outputs
 from gamdtp.layers.mamba2 import Mamba2
 from gamdtp.modules.memory import StreamMemory, run_mamba_streaming
 
@@ -17,8 +17,11 @@ def run_along_sequences(layer: nn.Module, x: Tensor, sequences: Tensor) -> Tenso
     ``sequences [S, L]`` holds node indices with ``-1`` padding (passed to the layer as its mask).
     Returns ``[Q, D]``; nodes listed in no sequence get zeros.
     """
-    y = layer(x[sequences.clamp(min=0)], sequences >= 0)  # [S, L, D]
-    return scatter_sequence_outputs(y, sequences, x)  # [Q, D]
+    mask = sequences >= 0  # [S, L]
+    y = layer(x[sequences.clamp(min=0)], mask)  # [S, L, D]
+    out = torch.zeros_like(x)  # [Q, D]
+    out[sequences[mask]] = y[mask].to(out.dtype)
+    return out
 
 
 class MambaBlock(nn.Module):

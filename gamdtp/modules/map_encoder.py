@@ -11,8 +11,6 @@ Occluded lanes (``lane.visible_mask`` false) send no message.
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 from torch import Tensor, nn
 from torch_geometric.data import HeteroData
@@ -40,37 +38,29 @@ class MapEncoder(nn.Module):
         self.lane_to_lane = GAMLayer(hidden_dim, **kwargs)
 
     def forward(self, data: HeteroData) -> Tensor:
-        edge_index, relation, hop = self.lane_edges(data)
-        piece_edges = data["lane_piece", "to", "lane"].edge_index  # [2, E]
-        return self.embed(data["lane"], data["lane_piece"], piece_edges, edge_index, relation, hop)  # [M, D]
-
-    def embed(
-        self, lane: Any, piece: Any, piece_edges: Tensor, lane_edges: Tensor, relation: Tensor, hop: Tensor
-    ) -> Tensor:
-        """Lane embeddings ``[M, D]`` from the ``lane`` / ``piece`` attributes (a store or any object
-        with them), the piece -> lane edges ``[2, E]`` and the lane -> lane edges of :meth:`lane_edges`."""
+        lane = data["lane"]
         x_lane = self.lane_encoder(
             lane.length, [lane.type, lane.is_intersection, lane.turn_direction, lane.traffic_control]
         )  # [M, D]
+        x_lane = self._pieces_to_lanes(data, x_lane)  # [M, D]
+        edge_index, edge_attr = self._lane_edges(data)
+        return self.lane_to_lane(x_lane, edge_index, edge_attr=edge_attr)  # [M, D]
+
+    def _pieces_to_lanes(self, data: HeteroData, x_lane: Tensor) -> Tensor:
+        piece, lane = data["lane_piece"], data["lane"]
+        edge_index = data["lane_piece", "to", "lane"].edge_index  # [2, E]
         x_piece = self.piece_encoder(piece.length, piece.side)  # [S, D]
         geometry = relative_pose(
-            piece.position[piece_edges[0]],
-            piece.heading[piece_edges[0]],
-            lane.position[piece_edges[1]],
-            lane.heading[piece_edges[1]],
+            piece.position[edge_index[0]],
+            piece.heading[edge_index[0]],
+            lane.position[edge_index[1]],
+            lane.heading[edge_index[1]],
         )  # [E, 3]
-        x_lane = self.piece_to_lane(
-            x_lane, piece_edges, edge_attr=self.piece_edge_encoder(geometry), x_src=x_piece
+        return self.piece_to_lane(
+            x_lane, edge_index, edge_attr=self.piece_edge_encoder(geometry), x_src=x_piece
         )  # [M, D]
-        src, dst = lane_edges
-        geometry = relative_pose(lane.position[src], lane.heading[src], lane.position[dst], lane.heading[dst])  # [E, 3]
-        one_hot = torch.nn.functional.one_hot(relation, len(LANE_RELATIONS)).to(geometry.dtype)  # [E, R]
-        extra = torch.cat([hop.to(geometry.dtype).unsqueeze(-1), one_hot], dim=-1)  # [E, 1 + R]
-        return self.lane_to_lane(x_lane, lane_edges, edge_attr=self.lane_edge_encoder(geometry, extra))  # [M, D]
 
-    def lane_edges(self, data: HeteroData) -> tuple[Tensor, Tensor, Tensor]:
-        """The lane -> lane edges ``[2, E]`` of the scene, their relation ``[E]`` (index into
-        ``LANE_RELATIONS``) and hop count ``[E]``; occluded lanes send none."""
+    def _lane_edges(self, data: HeteroData) -> tuple[Tensor, Tensor]:
         lane = data["lane"]
         relations = [data["lane", name, "lane"].edge_index for name in LANE_RELATIONS]
         hops = [1, 1, self.lane_hops, self.lane_hops]
@@ -78,4 +68,8 @@ class MapEncoder(nn.Module):
         if "visible_mask" in lane:
             keep = lane.visible_mask[edge_index[0]]  # [E]
             edge_index, relation, hop = edge_index[:, keep], relation[keep], hop[keep]
-        return edge_index, relation, hop
+        src, dst = edge_index
+        geometry = relative_pose(lane.position[src], lane.heading[src], lane.position[dst], lane.heading[dst])  # [E, 3]
+        one_hot = torch.nn.functional.one_hot(relation, len(LANE_RELATIONS)).to(geometry.dtype)  # [E, R]
+        extra = torch.cat([hop.to(geometry.dtype).unsqueeze(-1), one_hot], dim=-1)  # [E, 1 + R]
+        return edge_index, self.lane_edge_encoder(geometry, extra)

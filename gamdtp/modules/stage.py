@@ -23,7 +23,6 @@ context GAM layers also run their Mamba branch along time, causally.
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -70,10 +69,6 @@ class StageContext:
     temporal_sequences: Tensor  # [S, L] queries along time per (n, k)
     agent_sequences: Tensor | None  # [S, L] queries along agents per (scene, t, k); None: per-query neighbourhoods
     mode_sequences: Tensor | None  # [P, K]; None: per-query neighbourhoods
-    # the radius searches, with the signatures of edges.grouped_radius / grouped_radius_graph (None: those);
-    # an export replaces them by a search the exporters can trace (gamdtp.export.search)
-    radius: Callable[..., Tensor] | None = None
-    radius_graph: Callable[..., Tensor] | None = None
 
 
 @dataclass
@@ -171,7 +166,7 @@ class PredictionStage(nn.Module):
         history = rows.relation(
             history, self.history_edge_encoder(geometry, delta_t), ctx.temporal_sequences, source_is_row=False
         )
-        lanes = (ctx.radius or grouped_radius)(
+        lanes = grouped_radius(
             ctx.lane_position, ctx.lane_scene, poses.position, rows.scene, self.lane_radius, self.max_num_neighbors
         )  # [2, E]
         src, dst = lanes
@@ -197,8 +192,7 @@ class PredictionStage(nn.Module):
             extra = (source[2][src] - time[dst]).unsqueeze(-1) if timed else None  # [E, 1]
             return rows.relation(edge_index, encoder(geometry, extra), sequences)
 
-        search = ctx.radius_graph or grouped_radius_graph
-        agent = search(poses.position, rows.group, self.agent_radius, self.max_num_neighbors)  # [2, E]
+        agent = grouped_radius_graph(poses.position, rows.group, self.agent_radius, self.max_num_neighbors)  # [2, E]
         historical = rows.from_pair_edges(ctx.historical_edges)  # [2, E]
         modes = mode_edges(layout.num_pairs, layout.num_modes, poses.position.device)  # [2, E] query level
         src, dst = modes
