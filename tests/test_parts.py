@@ -195,12 +195,15 @@ def test_two_site_config_never_validates_on_training_data(sample_data: Path, tmp
         "--data.cache_dir", str(tmp_path / "cache"), "--trainer.default_root_dir", str(tmp_path / "run"),
     ])  # fmt: skip
     module = cli.datamodule
+    case_part = module.parts("train")[1]
+    gl_csv = root / case_part.split / f"{case_part.options['files'][0]}.csv"  # the file the config names
+    if not gl_csv.is_file():
+        pytest.skip(f"the two-site config's case file {gl_csv} is not in this data folder")
     keys = {
         role: [module.part_source(part).keys() for part in module.parts(role)] for role in ("train", "val")
     }
     ep0_train, gl_train = keys["train"]
     ep0_val, gl_val = keys["val"]
-    gl_csv = root / "train" / "DR_USA_Intersection_GL_train.csv"
     case_ids = sorted(set(pd.read_csv(gl_csv, usecols=["case_id"])["case_id"].astype(int)))
     (low, high), (val_low, val_high) = (part.options["case_range"] for part in (module.parts("train")[1], module.parts("val")[1]))
     assert [int(k.rpartition("-")[2]) for k in gl_train] == [c for c in case_ids if low <= c <= high]
