@@ -37,7 +37,13 @@ from gamdtp.losses import GAMDTPLoss  # noqa: E402
 from gamdtp.network import GAMDTP, GAMDTPConfig  # noqa: E402
 
 AREA_PER_AGENT = 1500.0  # m^2: about pi * 50^2 / 1500 = 5 agents within the 50 m radius
-MODEL = {"hidden_dim": 32, "num_heads": 4, "num_modes": 6, "num_rep": 1, "mamba_kwargs": {"d_state": 16, "head_dim": 16}}
+MODEL = {
+    "hidden_dim": 32,
+    "num_heads": 4,
+    "num_modes": 6,
+    "num_rep": 1,
+    "mamba_kwargs": {"d_state": 16, "head_dim": 16},
+}
 
 
 def count_edges(net: GAMDTP) -> list[int]:

@@ -47,6 +47,8 @@ def _libc() -> ctypes.CDLL | None:
         return libc
     except (OSError, AttributeError):
         return None
+
+
 _CLEAR_REFS = Path("/proc/self/clear_refs")
 
 

@@ -153,7 +153,9 @@ def execute(runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time:
             (run.folder / "budget.yaml").write_text(yaml.safe_dump(budget_overlay(recipe, cpu_time, run.folder)))
             log = (run.folder / "fit.log").open("wb")
             print(f"start {run.variant} seed {run.seed}: {shlex.join(run.command)}", flush=True)
-            active.append((run, subprocess.Popen(run.command, stdout=log, stderr=subprocess.STDOUT, env=env), time.time()))
+            active.append(
+                (run, subprocess.Popen(run.command, stdout=log, stderr=subprocess.STDOUT, env=env), time.time())
+            )
         time.sleep(5)
         for item in list(active):
             run, process, started = item
@@ -166,7 +168,10 @@ def execute(runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time:
             result = {**read_metrics(run.folder, monitor), "command": shlex.join(run.command)}
             result["wall_s"] = round(time.time() - started, 1)
             run.result_file.write_text(json.dumps(result, indent=1))
-            print(f"done {run.variant} seed {run.seed}: {result['last'].get(monitor)} ({result['steps']} steps)", flush=True)
+            print(
+                f"done {run.variant} seed {run.seed}: {result['last'].get(monitor)} ({result['steps']} steps)",
+                flush=True,
+            )
 
 
 def mean_std(values: list[float], digits: int = 3) -> str:

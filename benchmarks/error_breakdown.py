@@ -94,7 +94,10 @@ def main(argv: list[str] | None = None) -> None:
             current = agent.target.size(1) - 1
             scene, _ = scene_index(agent.batch, counted)  # [A]
             joint, marginal, scene_min = joint_and_marginal_fde(
-                trajectories[rows].double(), agent.target[rows, current].double(), agent.target_mask[rows, current], scene
+                trajectories[rows].double(),
+                agent.target[rows, current].double(),
+                agent.target_mask[rows, current],
+                scene,
             )
             scene_minima.append(scene_min)
             for j, row in enumerate(rows.tolist()):

@@ -428,9 +428,7 @@ def _parse_parts(parts: dict[str, list[dict[str, Any]]] | None) -> dict[Role, li
         for i, entry in enumerate(entries):
             unknown = set(entry) - {"name", "split", "options"}
             if unknown or "name" not in entry or "split" not in entry:
-                raise ValueError(
-                    f"data.parts.{role}[{i}] must be {{name, split, options}}, got keys {sorted(entry)}"
-                )
+                raise ValueError(f"data.parts.{role}[{i}] must be {{name, split, options}}, got keys {sorted(entry)}")
             if not PART_NAME.match(str(entry["name"])):
                 raise ValueError(f"data.parts.{role}[{i}].name {entry['name']!r}: use letters and digits only")
             items.append(Part(str(entry["name"]), str(entry["split"]), dict(entry.get("options") or {})))

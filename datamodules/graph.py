@@ -159,7 +159,9 @@ class ScenarioData(HeteroData):
     default would also offset any edge attribute whose name merely contains ``"index"``).
     """
 
-    def __inc__(self, key: str, value: Any, store: NodeStorage | EdgeStorage | None = None, *args: Any, **kwargs: Any) -> Any:
+    def __inc__(
+        self, key: str, value: Any, store: NodeStorage | EdgeStorage | None = None, *args: Any, **kwargs: Any
+    ) -> Any:
         if isinstance(store, EdgeStorage) and key == "edge_index":
             return torch.tensor(store.size()).view(2, 1)
         return 0
@@ -334,7 +336,9 @@ def _check_plain(where: str, value: Any) -> None:
         for item in value:
             _check_plain(where, item)
     elif not isinstance(value, _PLAIN):
-        raise TypeError(f"{where} is a {type(value).__name__}; a cached graph holds only tensors, numbers, strings and lists")
+        raise TypeError(
+            f"{where} is a {type(value).__name__}; a cached graph holds only tensors, numbers, strings and lists"
+        )
 
 
 def graph_to_dict(data: HeteroData) -> dict[Any, Any]:

@@ -94,7 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--train-fraction", type=float, help="interaction recordings: 'train' keeps the last share of its frames"
     )
     parser.add_argument(
-        "--files", nargs="+", metavar="STEM", help="interaction case files: only these csv stems (a data.parts selection)"
+        "--files",
+        nargs="+",
+        metavar="STEM",
+        help="interaction case files: only these csv stems (a data.parts selection)",
     )
     parser.add_argument(
         "--case-range", nargs=2, type=int, metavar=("FIRST", "LAST"),

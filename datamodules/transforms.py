@@ -21,8 +21,12 @@ from torch_geometric.transforms import BaseTransform
 from datamodules.graph import AGENT, LANE, LANE_PIECE, LANE_RELATIONS, ScenarioData
 from datamodules.scenario import POLYLINE_SIDES, TURN_DIRECTIONS
 
-_MIRRORED_SIDE = torch.tensor([POLYLINE_SIDES.index({"left": "right", "right": "left"}.get(s, s)) for s in POLYLINE_SIDES])
-_MIRRORED_TURN = torch.tensor([TURN_DIRECTIONS.index({"left": "right", "right": "left"}.get(t, t)) for t in TURN_DIRECTIONS])
+_MIRRORED_SIDE = torch.tensor(
+    [POLYLINE_SIDES.index({"left": "right", "right": "left"}.get(s, s)) for s in POLYLINE_SIDES]
+)
+_MIRRORED_TURN = torch.tensor(
+    [TURN_DIRECTIONS.index({"left": "right", "right": "left"}.get(t, t)) for t in TURN_DIRECTIONS]
+)
 
 
 def wrap_angle(angle: Tensor) -> Tensor:

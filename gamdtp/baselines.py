@@ -117,6 +117,8 @@ class ConstantAcceleration(_PhysicsBaseline):
         else:
             accel = (velocity - earlier) / span * earlier_visible[:, None]  # [N, 2]
             trajectories = (
-                position[:, None] + tau[None, :, None] * velocity[:, None] + 0.5 * tau.square()[None, :, None] * accel[:, None]
+                position[:, None]
+                + tau[None, :, None] * velocity[:, None]
+                + 0.5 * tau.square()[None, :, None] * accel[:, None]
             )  # [N, F, 2]
         return self._finish(trajectories, visible)

@@ -133,7 +133,9 @@ class Evaluator(nn.Module):
         shape = dict(yaw=yaw, length=agent.length[rows], width=agent.width[rows])
         extra = {"minJointMR": ground_truth, "CCR": shape, "consistent_minJointMR": {**ground_truth, **shape}}
         for name, metric in self.metrics.items(keep_base=True):
-            metric.update(pred, target, prob, valid, batch=batch, exclude_mask=agent.av_mask[rows], **extra.get(name, {}))
+            metric.update(
+                pred, target, prob, valid, batch=batch, exclude_mask=agent.av_mask[rows], **extra.get(name, {})
+            )
         return int(rows.numel())
 
     def compute(self) -> dict[str, Tensor]:

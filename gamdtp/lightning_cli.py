@@ -46,7 +46,11 @@ from gamdtp.random_state import RandomStateCheckpoint
 LINKED = ("dataset", "num_historical_steps", "num_future_steps")
 
 
-SUBMISSION_FILES = {"argoverse1": "argoverse1_submission.h5", "av2": "av2_submission.parquet", "interaction": "interaction_submission.zip"}
+SUBMISSION_FILES = {
+    "argoverse1": "argoverse1_submission.h5",
+    "av2": "av2_submission.parquet",
+    "interaction": "interaction_submission.zip",
+}
 
 
 class GAMDTPCLI(LightningCLI):

@@ -26,7 +26,6 @@ from gamdtp.network import GAMDTP, GAMDTPConfig
 from gamdtp.optim import parameter_groups, warmup_cosine, warmup_cosine_over_time
 from gamdtp.prediction import Predictions, predictions_at_step
 
-
 LOSS_AGENTS = ("all", "scored")
 
 
@@ -147,11 +146,19 @@ class ForecastingModule(LightningModule):
         trajectories, probabilities = self.forecast(data)
         return self.to_predictions(data, trajectories, probabilities, self.submitted_agents(data))
 
-    def to_predictions(self, data: HeteroData, trajectories: Tensor, probabilities: Tensor, agent_mask: Tensor) -> Predictions:
+    def to_predictions(
+        self, data: HeteroData, trajectories: Tensor, probabilities: Tensor, agent_mask: Tensor
+    ) -> Predictions:
         """World-frame :class:`Predictions` of the agents in ``agent_mask [N]`` (see
         :func:`gamdtp.prediction.predictions_at_step`), with this module's submission yaw."""
         return predictions_at_step(
-            data, trajectories, probabilities, agent_mask, self.num_historical_steps - 1, self.submission_yaw, self.dataset
+            data,
+            trajectories,
+            probabilities,
+            agent_mask,
+            self.num_historical_steps - 1,
+            self.submission_yaw,
+            self.dataset,
         )
 
 

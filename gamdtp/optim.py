@@ -6,8 +6,8 @@ import math
 from collections.abc import Callable
 
 from torch import nn
-from torch.optim.lr_scheduler import LambdaLR
 from torch.optim import Optimizer
+from torch.optim.lr_scheduler import LambdaLR
 
 _NO_DECAY_MODULES = (
     nn.LayerNorm,

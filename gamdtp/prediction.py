@@ -41,7 +41,9 @@ class Predictions:
         if two != 2:
             raise ValueError(f"trajectories must be [A, K, F, 2], got {tuple(self.trajectories.shape)}")
         if len(self.track_ids) != a or self.batch.shape != (a,):
-            raise ValueError(f"track_ids ({len(self.track_ids)}) and batch {tuple(self.batch.shape)} must have {a} rows")
+            raise ValueError(
+                f"track_ids ({len(self.track_ids)}) and batch {tuple(self.batch.shape)} must have {a} rows"
+            )
         if self.probabilities.shape != (a, k):
             raise ValueError(f"probabilities must be [{a}, {k}], got {tuple(self.probabilities.shape)}")
         if self.focal_mask.shape != (a,) or self.ego_mask.shape != (a,):

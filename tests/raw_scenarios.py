@@ -79,7 +79,9 @@ def hand_made_raw() -> RawScenario:
         agent_velocity=velocity,
         agent_visible=visible,
         agent_type=np.array([AGENT_TYPES.index(name) for name in ("vehicle", "vehicle", "bus", "pedestrian")]),
-        agent_category=np.array([AGENT_CATEGORIES.index(name) for name in ("focal", "unscored", "scored", "track_fragment")]),
+        agent_category=np.array(
+            [AGENT_CATEGORIES.index(name) for name in ("focal", "unscored", "scored", "track_fragment")]
+        ),
         agent_length=np.array([4.5, NAN, 10.0, NAN]),
         agent_width=np.array([2.0, NAN, 3.0, 0.5]),
         focal_index=0,

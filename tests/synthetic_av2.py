@@ -70,7 +70,9 @@ def _map(num_lanes_across: int, num_segments_along: int, rotation: float, origin
         for along in range(num_segments_along):
             x0, x1 = along * SEGMENT_LENGTH, (along + 1) * SEGMENT_LENGTH
             y = across * LANE_WIDTH
-            left = np.array([[x0, y + LANE_WIDTH / 2], [(x0 + x1) / 2, y + LANE_WIDTH / 2 + 0.1], [x1, y + LANE_WIDTH / 2]])
+            left = np.array(
+                [[x0, y + LANE_WIDTH / 2], [(x0 + x1) / 2, y + LANE_WIDTH / 2 + 0.1], [x1, y + LANE_WIDTH / 2]]
+            )
             right = np.array([[x0, y - LANE_WIDTH / 2], [x1, y - LANE_WIDTH / 2]])
             centre = np.stack([np.linspace(x0, x1, 10), np.full(10, y)], axis=-1)
             lane_id = _lane_id(across, along)
@@ -92,21 +94,37 @@ def _map(num_lanes_across: int, num_segments_along: int, rotation: float, origin
             }
     length = num_segments_along * SEGMENT_LENGTH
     half = LANE_WIDTH / 2
-    area = np.array([[0, -half], [length, -half], [length, num_lanes_across * LANE_WIDTH - half], [0, num_lanes_across * LANE_WIDTH - half]])
+    area = np.array(
+        [
+            [0, -half],
+            [length, -half],
+            [length, num_lanes_across * LANE_WIDTH - half],
+            [0, num_lanes_across * LANE_WIDTH - half],
+        ]
+    )
     crossing_x = SEGMENT_LENGTH / 2
     edge1 = np.array([[crossing_x, -half], [crossing_x, num_lanes_across * LANE_WIDTH - half]])
     return {
         "drivable_areas": {"1": {"area_boundary": _points(_rotate(area, rotation, origin), 1.5), "id": 1}},
         "lane_segments": lanes,
         "pedestrian_crossings": {
-            "2": {"edge1": _points(_rotate(edge1, rotation, origin), 1.5), "edge2": _points(_rotate(edge1 + (3.0, 0.0), rotation, origin), 1.5), "id": 2}
+            "2": {
+                "edge1": _points(_rotate(edge1, rotation, origin), 1.5),
+                "edge2": _points(_rotate(edge1 + (3.0, 0.0), rotation, origin), 1.5),
+                "id": 2,
+            }
         },
     }
 
 
-def _tracks(rng: np.random.Generator, num_other_agents: int, num_lanes_across: int, road_length: float, test: bool) -> list[_Track]:
+def _tracks(
+    rng: np.random.Generator, num_other_agents: int, num_lanes_across: int, road_length: float, test: bool
+) -> list[_Track]:
     last_step = NUM_HISTORICAL_STEPS if test else NUM_STEPS
-    specs: list[tuple[str, str, int, int, int]] = [("AV", "vehicle", 1, 0, last_step), ("focal", "vehicle", 3, 0, last_step)]
+    specs: list[tuple[str, str, int, int, int]] = [
+        ("AV", "vehicle", 1, 0, last_step),
+        ("focal", "vehicle", 3, 0, last_step),
+    ]
     for number in range(num_other_agents):
         kind = _OTHER_TYPES[number % len(_OTHER_TYPES)]
         specs.append((f"other{number}", kind, _OTHER_CATEGORIES[number % len(_OTHER_CATEGORIES)], 0, last_step))
@@ -127,7 +145,9 @@ def _tracks(rng: np.random.Generator, num_other_agents: int, num_lanes_across: i
             start = np.array([rng.uniform(0.0, road_length / 3), LANE_WIDTH * rng.integers(0, num_lanes_across)])
             velocity = np.array([rng.uniform(3.0, 12.0), 0.0])
         position = start + seconds[:, None] * velocity
-        heading = np.full(len(steps), np.arctan2(velocity[1], velocity[0]) if velocity.any() else rng.uniform(-np.pi, np.pi))
+        heading = np.full(
+            len(steps), np.arctan2(velocity[1], velocity[0]) if velocity.any() else rng.uniform(-np.pi, np.pi)
+        )
         track_id = name if name == "AV" else str(10_000 + 37 * number)
         tracks.append(_Track(track_id, kind, category, steps, position, heading, np.tile(velocity, (len(steps), 1))))
     return tracks
@@ -201,7 +221,9 @@ def write_av2_scenario(
     table["num_timestamps"] = np.int64(NUM_STEPS)
     table["focal_track_id"] = tracks[1].track_id
     table["city"] = city
-    pq.write_table(pa.Table.from_pandas(table, schema=_SCHEMA, preserve_index=False), folder / f"scenario_{scenario_id}.parquet")
+    pq.write_table(
+        pa.Table.from_pandas(table, schema=_SCHEMA, preserve_index=False), folder / f"scenario_{scenario_id}.parquet"
+    )
     archive = _map(num_lanes_across, num_segments_along, rotation, origin)
     (folder / f"log_map_archive_{scenario_id}.json").write_text(json.dumps(archive))
     return folder

@@ -60,7 +60,12 @@ def _check_against_raw_files(folder: Path, raw: RawScenario, split: str) -> None
     segments = json.loads(archive.read_text())["lane_segments"]
     lane_ids = sorted(int(key) for key in segments)
     assert raw.lane_ids.tolist() == lane_ids
-    expected_edges: dict[str, set[tuple[int, int]]] = {"left": set(), "right": set(), "predecessor": set(), "successor": set()}
+    expected_edges: dict[str, set[tuple[int, int]]] = {
+        "left": set(),
+        "right": set(),
+        "predecessor": set(),
+        "successor": set(),
+    }
     for lane_id in lane_ids:
         segment = segments[str(lane_id)]
         for relation, others in (
@@ -96,7 +101,10 @@ def _check_against_raw_files(folder: Path, raw: RawScenario, split: str) -> None
     observed_tracks = table[table["timestep"] < H]["track_id"].nunique()
     assert data[AGENT].num_nodes == observed_tracks
     assert data[LANE].num_nodes == len(lane_ids)
-    assert data[AGENT].focal_mask.sum() == 1 and data[AGENT].track_id[int(data[AGENT].focal_mask.nonzero())] == raw.agent_track_ids[raw.focal_index]
+    assert (
+        data[AGENT].focal_mask.sum() == 1
+        and data[AGENT].track_id[int(data[AGENT].focal_mask.nonzero())] == raw.agent_track_ids[raw.focal_index]
+    )
 
 
 def _check_against_av2_api(folder: Path, raw: RawScenario) -> None:
@@ -127,7 +135,12 @@ def _check_against_av2_api(folder: Path, raw: RawScenario) -> None:
 
 
 def _sample_folders(sample_data: Path) -> list[tuple[str, Path]]:
-    folders = [(split, folder) for split in ("train", "val", "test") for folder in sorted((sample_data / "av2" / split).glob("*")) if folder.is_dir()]
+    folders = [
+        (split, folder)
+        for split in ("train", "val", "test")
+        for folder in sorted((sample_data / "av2" / split).glob("*"))
+        if folder.is_dir()
+    ]
     assert {split for split, _ in folders} == {"train", "val", "test"}, "the samples should hold all three splits"
     return folders
 
@@ -161,7 +174,7 @@ def test_parquet_path_reads_like_the_folder(tmp_path: Path) -> None:
 def test_test_split_hides_the_future_of_a_full_file(tmp_path: Path) -> None:
     folder = write_av2_scenario(tmp_path, seed=5, split="train")
     raw = read_av2_scenario(folder, split="test")
-    assert raw.agent_visible[:, : H].any() and not raw.agent_visible[:, H:].any()
+    assert raw.agent_visible[:, :H].any() and not raw.agent_visible[:, H:].any()
     assert np.isnan(raw.agent_position[:, H:]).all()
 
 
@@ -229,7 +242,9 @@ def test_map_archive_without_lane_segments_key(folder: Path) -> None:
 
 
 def test_map_archive_with_a_broken_lane_segment(folder: Path) -> None:
-    archive = _edit_archive(folder, lambda content: next(iter(content["lane_segments"].values())).update(lane_type="TRAIN"))
+    archive = _edit_archive(
+        folder, lambda content: next(iter(content["lane_segments"].values())).update(lane_type="TRAIN")
+    )
     _raises(archive, folder, "cannot parse the map archive")
 
 
@@ -250,13 +265,21 @@ def test_nan_coordinate(folder: Path) -> None:
 
     parquet = _rewrite(folder, change)
     table = pd.read_parquet(parquet)
-    _raises(parquet, folder, f"track '{table.loc[5, 'track_id']}' has a non-finite position_y at timestep {table.loc[5, 'timestep']}")
+    _raises(
+        parquet,
+        folder,
+        f"track '{table.loc[5, 'track_id']}' has a non-finite position_y at timestep {table.loc[5, 'timestep']}",
+    )
 
 
 def test_duplicate_track_timestep(folder: Path) -> None:
     parquet = _rewrite(folder, lambda table: pd.concat([table, table.iloc[[3]]], ignore_index=True))
     table = pd.read_parquet(parquet)
-    _raises(parquet, folder, f"track '{table.loc[3, 'track_id']}' has duplicate rows for timestep {table.loc[3, 'timestep']}")
+    _raises(
+        parquet,
+        folder,
+        f"track '{table.loc[3, 'track_id']}' has duplicate rows for timestep {table.loc[3, 'timestep']}",
+    )
 
 
 def test_timestep_outside_the_scenario(folder: Path) -> None:

@@ -13,10 +13,14 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_build_links_data_values_into_the_model(tmp_path: Path) -> None:
     cli = build(
         [
-            "--config", str(ROOT / "configs" / "interaction.yaml"),
-            "--config", str(ROOT / "configs" / "cpu_tiny.yaml"),
-            "--data.root", str(tmp_path),
-            "--data.num_historical_steps", "7",
+            "--config",
+            str(ROOT / "configs" / "interaction.yaml"),
+            "--config",
+            str(ROOT / "configs" / "cpu_tiny.yaml"),
+            "--data.root",
+            str(tmp_path),
+            "--data.num_historical_steps",
+            "7",
         ]
     )
     assert isinstance(cli.model, GAMDTPModule)
@@ -27,9 +31,12 @@ def test_build_links_data_values_into_the_model(tmp_path: Path) -> None:
 def test_build_takes_a_baseline_model(tmp_path: Path) -> None:
     cli = build(
         [
-            "--config", str(ROOT / "configs" / "av2.yaml"),
-            "--data.root", str(tmp_path),
-            "--model", "gamdtp.baselines.ConstantVelocity",
+            "--config",
+            str(ROOT / "configs" / "av2.yaml"),
+            "--data.root",
+            str(tmp_path),
+            "--model",
+            "gamdtp.baselines.ConstantVelocity",
         ]
     )
     assert type(cli.model).__name__ == "ConstantVelocity" and cli.model.num_future_steps == 60

@@ -39,11 +39,16 @@ def _metrics(run_dir: Path) -> list[dict[str, str]]:
 def test_fit_validate_test_predict(dataset: str, sample_data: Path, tmp_path: Path) -> None:
     config, folder, extra = CASES[dataset]
     common = [
-        "--config", str(ROOT / "configs" / config),
-        "--config", str(ROOT / "configs" / "cpu_tiny.yaml"),
-        "--data.root", str(sample_data / folder),
-        "--data.cache_dir", str(tmp_path / "cache"),
-        "--trainer.default_root_dir", str(tmp_path / "run"),
+        "--config",
+        str(ROOT / "configs" / config),
+        "--config",
+        str(ROOT / "configs" / "cpu_tiny.yaml"),
+        "--data.root",
+        str(sample_data / folder),
+        "--data.cache_dir",
+        str(tmp_path / "cache"),
+        "--trainer.default_root_dir",
+        str(tmp_path / "run"),
         *extra,
     ]
     limits = ["--trainer.limit_train_batches", "2", "--trainer.limit_val_batches", "1", "--trainer.max_epochs", "1"]

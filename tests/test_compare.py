@@ -51,7 +51,9 @@ def test_budget_overlay_replaces_the_recipes_budget_and_builds(recipe: str, tmp_
     budgets = [c for c in cli.trainer.callbacks if isinstance(c, CPUTimeBudget)]
     assert [b.duration for b in budgets] == [300.0]
     assert cli.model.hparams.schedule_interval == "time"
-    kept = [c for c in yaml.safe_load(path.read_text())["trainer"]["callbacks"] if "CPUTimeBudget" not in c["class_path"]]
+    kept = [
+        c for c in yaml.safe_load(path.read_text())["trainer"]["callbacks"] if "CPUTimeBudget" not in c["class_path"]
+    ]
     assert [c for c in overlay["trainer"]["callbacks"] if "CPUTimeBudget" not in c["class_path"]] == kept
     assert overlay["trainer"]["max_time"] is None
 

@@ -50,9 +50,13 @@ class _DataModule(GAMDTPDataModule):
         loader = super().val_dataloader()
         trainer = self.trainer
         if self.sampler == "unrepeated" or trainer is None or trainer.world_size == 1:
-            assert trainer is None or trainer.world_size == 1 or isinstance(loader.sampler, UnrepeatedDistributedSampler)
+            assert (
+                trainer is None or trainer.world_size == 1 or isinstance(loader.sampler, UnrepeatedDistributedSampler)
+            )
             return loader
-        sampler = DistributedSampler(loader.dataset, num_replicas=trainer.world_size, rank=trainer.global_rank, shuffle=False)
+        sampler = DistributedSampler(
+            loader.dataset, num_replicas=trainer.world_size, rank=trainer.global_rank, shuffle=False
+        )
         return type(loader)(loader.dataset, batch_size=loader.batch_size, sampler=sampler)
 
 

@@ -13,7 +13,9 @@ def test_hand_case() -> None:
     misses a by 1 m and b by 4 m. Joint: mode 0 (mean 1.5 < 2.5); marginal: a's best is mode 1."""
     target = torch.zeros(2, 1, 2)
     pred = torch.tensor([[[[3.0, 0.0]], [[1.0, 0.0]]], [[[0.0, 0.0]], [[0.0, 4.0]]]])  # [2, 2, 1, 2]
-    joint, marginal, scene_min = joint_and_marginal_fde(pred, target, torch.ones(2, 1, dtype=torch.bool), torch.zeros(2, dtype=torch.long))
+    joint, marginal, scene_min = joint_and_marginal_fde(
+        pred, target, torch.ones(2, 1, dtype=torch.bool), torch.zeros(2, dtype=torch.long)
+    )
     assert joint.tolist() == [3.0, 0.0] and marginal.tolist() == [1.0, 0.0] and scene_min.tolist() == [1.5]
 
 

@@ -32,7 +32,13 @@ def _close(actual: torch.Tensor, expected: list | float) -> None:
 def test_hand_made_scene_graph_level() -> None:
     data = build_graph(hand_made_raw())
     assert isinstance(data, ScenarioData)
-    assert (data.dataset, data.split, data.scenario_id, data.city, data.case_id) == ("av2", "val", "hand-made", "nowhere", -1)
+    assert (data.dataset, data.split, data.scenario_id, data.city, data.case_id) == (
+        "av2",
+        "val",
+        "hand-made",
+        "nowhere",
+        -1,
+    )
     assert data.origin.dtype == torch.float64
     _close(data.origin, [[12.0, 20.0]])
     assert (data.num_historical_steps, data.num_future_steps) == (3, 2)
@@ -105,7 +111,11 @@ def test_builder_is_deterministic() -> None:
     for key, value in first.items():
         if isinstance(value, dict):
             for name, item in value.items():
-                assert torch.equal(item, second[key][name]) if isinstance(item, torch.Tensor) else item == second[key][name]
+                assert (
+                    torch.equal(item, second[key][name])
+                    if isinstance(item, torch.Tensor)
+                    else item == second[key][name]
+                )
 
 
 def test_short_centerline_is_an_error_naming_the_lane() -> None:
@@ -125,7 +135,9 @@ def _endpoints(graphs: list[ScenarioData]) -> dict[tuple[str, str, str], torch.T
             edge_index = data[edge_type].edge_index  # [2, E]
             graph = torch.full((edge_index.shape[1], 2), float(number))
             rows[edge_type].append(
-                torch.cat([_node_key(data[source])[edge_index[0]], _node_key(data[target])[edge_index[1]], graph], dim=1)
+                torch.cat(
+                    [_node_key(data[source])[edge_index[0]], _node_key(data[target])[edge_index[1]], graph], dim=1
+                )
             )
     return {edge_type: torch.cat(value) for edge_type, value in rows.items()}
 

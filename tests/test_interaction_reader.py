@@ -238,7 +238,12 @@ def test_recording_is_cut_into_renumbered_cases(root: Path) -> None:
     assert result.skipped == []
     assert [s.case_id for s in result.scenarios] == [1, 2, 3, 4, 5, 6, 7]
     s = result.scenarios[2]  # frames 21..60
-    assert (s.scenario_id, s.city, s.extras["start_frame"], s.extras["stride"]) == ("SYN_Road_vehicle_tracks_000_f21", "SYN_Road", 21, 10)
+    assert (s.scenario_id, s.city, s.extras["start_frame"], s.extras["stride"]) == (
+        "SYN_Road_vehicle_tracks_000_f21",
+        "SYN_Road",
+        21,
+        10,
+    )
     # renumbered in order of first appearance in the window: 3 (frame 21), P1 (21), 300 (25), P2 (30)
     assert s.agent_track_ids == ["3", "P1", "300", "P2"]
     assert s.agent_ids.tolist() == [1, 2, 3, 4]

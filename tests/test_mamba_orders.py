@@ -90,7 +90,9 @@ def test_neighbourhood_sequences_match_a_python_loop() -> None:
 
 def _layer(direction: str = "forward") -> GAMLayer:
     torch.manual_seed(0)
-    layer = GAMLayer(16, num_heads=2, fusion="mamba", ffn=False, direction=direction, mamba_kwargs={"d_state": 4, "head_dim": 8})
+    layer = GAMLayer(
+        16, num_heads=2, fusion="mamba", ffn=False, direction=direction, mamba_kwargs={"d_state": 4, "head_dim": 8}
+    )
     return layer.double().eval()
 
 

@@ -41,8 +41,7 @@ def test_fused_scan_refuses_cpu_tensors_clearly() -> None:
 
 @pytest.mark.skipif(
     not mamba_ssm_available(),
-    reason="needs a CUDA GPU and mamba-ssm (pip install mamba-ssm); "
-    f"CUDA available: {torch.cuda.is_available()}",
+    reason=f"needs a CUDA GPU and mamba-ssm (pip install mamba-ssm); CUDA available: {torch.cuda.is_available()}",
 )
 @pytest.mark.parametrize("masked", [False, True])
 def test_fused_scan_matches_the_pure_torch_scan(masked: bool) -> None:

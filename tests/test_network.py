@@ -17,7 +17,7 @@ from datamodules.graph import build_graph
 from datamodules.scenario import RawScenario
 from datamodules.transforms import TargetBuilder
 from gamdtp.losses import GAMDTPLoss
-from gamdtp.network import MAMBA_DEFAULTS, GAMDTP, GAMDTPConfig, GAMDTPOutput
+from gamdtp.network import GAMDTP, MAMBA_DEFAULTS, GAMDTPConfig, GAMDTPOutput
 from gamdtp.optim import parameter_groups
 
 H, F, K = 6, 4, 3
@@ -397,6 +397,8 @@ def test_gam_residual_reaches_every_fused_layer() -> None:
     from gamdtp.layers import GAMLayer
 
     for residual in ("paper", "single"):
-        net = GAMDTP(hidden_dim=16, num_heads=2, num_rep=1, gam_residual=residual, mamba_kwargs={"d_state": 8, "head_dim": 8})
+        net = GAMDTP(
+            hidden_dim=16, num_heads=2, num_rep=1, gam_residual=residual, mamba_kwargs={"d_state": 8, "head_dim": 8}
+        )
         fused = [m for m in net.modules() if isinstance(m, GAMLayer) and m.fusion != "attention"]
         assert fused and all(m.residual == residual for m in fused)

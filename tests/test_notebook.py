@@ -25,9 +25,7 @@ pytest.importorskip(
     "ipykernel",
     reason="the notebook test needs ipykernel: pip install 'gamdtp[notebook]'",
 )
-pytest.importorskip(
-    "matplotlib", reason="the notebook draws plots: pip install 'gamdtp[notebook]'"
-)
+pytest.importorskip("matplotlib", reason="the notebook draws plots: pip install 'gamdtp[notebook]'")
 pytest.importorskip(
     "av2",
     reason="the notebook reads an Argoverse 2 scenario: pip install 'gamdtp[av2]'",
@@ -42,32 +40,22 @@ CELL_TIMEOUT_S = 300
 
 def _outputs_text(cell: dict) -> str:
     return "".join(
-        output.get("text", "")
-        for output in cell.get("outputs", [])
-        if output.get("output_type") == "stream"
+        output.get("text", "") for output in cell.get("outputs", []) if output.get("output_type") == "stream"
     )
 
 
 @pytest.mark.slow
-def test_quickstart_notebook_runs(
-    sample_layout: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_quickstart_notebook_runs(sample_layout: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """On the samples and on a copy with other scenes and file names: the notebook names no sample file."""
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     code_cells = [cell for cell in notebook.cells if cell.cell_type == "code"]
     assert code_cells, f"{NOTEBOOK} has no code cell"
-    assert all(not cell.get("outputs") for cell in code_cells), (
-        "commit the notebook without outputs"
-    )
+    assert all(not cell.get("outputs") for cell in code_cells), "commit the notebook without outputs"
 
     # The kernel inherits this process's environment.
     monkeypatch.setenv(SAMPLE_DATA_VARIABLE, str(sample_layout))
-    monkeypatch.delenv(
-        "MPLBACKEND", raising=False
-    )  # ipykernel then uses its inline backend (no display needed)
-    monkeypatch.setenv(
-        "OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1")
-    )  # small tensors: threads only cost
+    monkeypatch.delenv("MPLBACKEND", raising=False)  # ipykernel then uses its inline backend (no display needed)
+    monkeypatch.setenv("OMP_NUM_THREADS", os.environ.get("OMP_NUM_THREADS", "1"))  # small tensors: threads only cost
     monkeypatch.setenv(
         "PYTHONPATH",
         os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
@@ -88,13 +76,6 @@ def test_quickstart_notebook_runs(
 
     text = "\n".join(_outputs_text(cell) for cell in code_cells)
     assert "MSE: first steps" in text, "the GAMLayer toy cell printed no losses"
-    images = sum(
-        1
-        for cell in code_cells
-        for output in cell.outputs
-        if "image/png" in output.get("data", {})
-    )
-    assert images >= 3, (
-        f"expected the three figures (predictions, scenes, toy loss), got {images} images"
-    )
+    images = sum(1 for cell in code_cells for output in cell.outputs if "image/png" in output.get("data", {}))
+    assert images >= 3, f"expected the three figures (predictions, scenes, toy loss), got {images} images"
     print(f"{NOTEBOOK.name} executed in {seconds:.1f} s")

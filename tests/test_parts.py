@@ -45,7 +45,11 @@ def _parts(first_val_case: int = 5) -> dict:
     return {
         "train": [
             {"name": "rec", "split": "recorded", "options": {"windows": "train"}},
-            {"name": "cases", "split": "cases", "options": {"files": ["LOC_train"], "case_range": [1, first_val_case - 1]}},
+            {
+                "name": "cases",
+                "split": "cases",
+                "options": {"files": ["LOC_train"], "case_range": [1, first_val_case - 1]},
+            },
         ],
         "val": [
             {"name": "rec", "split": "recorded", "options": {"windows": "val"}},
@@ -199,13 +203,13 @@ def test_two_site_config_never_validates_on_training_data(sample_data: Path, tmp
     gl_csv = root / case_part.split / f"{case_part.options['files'][0]}.csv"  # the file the config names
     if not gl_csv.is_file():
         pytest.skip(f"the two-site config's case file {gl_csv} is not in this data folder")
-    keys = {
-        role: [module.part_source(part).keys() for part in module.parts(role)] for role in ("train", "val")
-    }
+    keys = {role: [module.part_source(part).keys() for part in module.parts(role)] for role in ("train", "val")}
     ep0_train, gl_train = keys["train"]
     ep0_val, gl_val = keys["val"]
     case_ids = sorted(set(pd.read_csv(gl_csv, usecols=["case_id"])["case_id"].astype(int)))
-    (low, high), (val_low, val_high) = (part.options["case_range"] for part in (module.parts("train")[1], module.parts("val")[1]))
+    (low, high), (val_low, val_high) = (
+        part.options["case_range"] for part in (module.parts("train")[1], module.parts("val")[1])
+    )
     assert [int(k.rpartition("-")[2]) for k in gl_train] == [c for c in case_ids if low <= c <= high]
     assert [int(k.rpartition("-")[2]) for k in gl_val] == [c for c in case_ids if val_low <= c <= val_high]
     assert not set(gl_train) & set(gl_val) and not set(ep0_train) & set(ep0_val)

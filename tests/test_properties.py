@@ -19,6 +19,7 @@ import pytest
 import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from scene_strategies import every_visibility_pattern, make_scenario, raw_scenarios
 from torch_geometric.data import Batch
 from torch_geometric.transforms import Compose
 
@@ -26,7 +27,6 @@ from datamodules.graph import build_graph
 from datamodules.transforms import AgentOcclusion, HorizontalFlip, LaneOcclusion, TargetBuilder
 from gamdtp.losses import GAMDTPLoss, LossOutput
 from gamdtp.network import GAMDTP, GAMDTPConfig, GAMDTPOutput
-from scene_strategies import every_visibility_pattern, make_scenario, raw_scenarios
 
 H, F = 4, 3
 CONFIG = {
@@ -56,7 +56,12 @@ MODEL = _model()
 
 def _transform(flip: bool, agent_occlusion: float, lane_occlusion: float) -> Compose:
     return Compose(
-        [HorizontalFlip(1.0 if flip else 0.0), AgentOcclusion(agent_occlusion), LaneOcclusion(lane_occlusion), TargetBuilder(2)]
+        [
+            HorizontalFlip(1.0 if flip else 0.0),
+            AgentOcclusion(agent_occlusion),
+            LaneOcclusion(lane_occlusion),
+            TargetBuilder(2),
+        ]
     )
 
 
@@ -122,7 +127,9 @@ def test_500_agents(seed: int, centre: str) -> None:
     visible = rng.random((500, 3)) < 0.7
     visible[:, 1] = True
     raw = make_scenario(visible, 2, num_lanes=2, centre=centre, seed=seed)
-    model = _model(num_historical_steps=2, num_future_steps=1, history_window=2, prediction_window=2, num_modes=2).train()
+    model = _model(
+        num_historical_steps=2, num_future_steps=1, history_window=2, prediction_window=2, num_modes=2
+    ).train()
     data = Batch.from_data_list([TargetBuilder(1)(build_graph(raw))])
     assert data["agent"].num_nodes == 500
     _assert_finite_step(model, data)

@@ -43,7 +43,6 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
-
 from synthetic_av2 import write_av2_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -111,14 +110,16 @@ class Runs:
         self.tmp = tmp
         self.root = tmp / "av2"
         for i in range(NUM_TRAIN):  # copies of one scene (see the module docstring)
-            write_av2_scenario(self.root / "train", scenario_id=f"scene{i}", seed=3, num_other_agents=2, num_lanes_across=1)
+            write_av2_scenario(
+                self.root / "train", scenario_id=f"scene{i}", seed=3, num_other_agents=2, num_lanes_across=1
+            )
         write_av2_scenario(self.root / "val", scenario_id="val0", seed=4, num_other_agents=2, num_lanes_across=1)
         self.batches = tmp / "batches"
         self.batches.mkdir()
         self.bin = tmp / "bin"  # a stand-in `scontrol` that records its arguments
         self.bin.mkdir()
         scontrol = self.bin / "scontrol"
-        scontrol.write_text(f"#!/bin/sh\necho \"$@\" >> {tmp / 'scontrol.log'}\n")
+        scontrol.write_text(f'#!/bin/sh\necho "$@" >> {tmp / "scontrol.log"}\n')
         scontrol.chmod(0o755)
 
     def fit(
@@ -135,7 +136,9 @@ class Runs:
     ) -> subprocess.CompletedProcess[str]:
         callbacks = []
         if record:
-            callbacks.append({"class_path": "resume_helpers.RecordBatches", "init_args": {"path": str(self.batches / record)}})
+            callbacks.append(
+                {"class_path": "resume_helpers.RecordBatches", "init_args": {"path": str(self.batches / record)}}
+            )
         if signals:
             callbacks.append({
                 "class_path": "resume_helpers.SignalAtStep",
@@ -276,7 +279,9 @@ def test_killed_mid_epoch_run_resumes_to_the_uninterrupted_result(runs: Runs, fu
     result = runs.fit(resumed, ckpt_path=str(_version(resumed, 0) / "checkpoints" / "last.ckpt"), record="resumed")
     _checked(result)
     steps = [step for step, _, _ in runs.recorded("resumed")]
-    assert steps == list(range(KILL_STEP + 1, NUM_TRAIN * MAX_EPOCHS + 1)), "the resumed run must continue at the next step"
+    assert steps == list(range(KILL_STEP + 1, NUM_TRAIN * MAX_EPOCHS + 1)), (
+        "the resumed run must continue at the next step"
+    )
 
     _assert_same_result(_version(resumed, 1), _version(full_run, 0))
 
@@ -308,7 +313,9 @@ def test_augmented_run_draws_different_augmentations(runs: Runs, augmented_run: 
 
 
 @pytest.mark.parametrize("num_workers", [0, 2])
-def test_killed_augmented_run_resumes_to_the_uninterrupted_weights(runs: Runs, augmented_run: Path, num_workers: int) -> None:
+def test_killed_augmented_run_resumes_to_the_uninterrupted_weights(
+    runs: Runs, augmented_run: Path, num_workers: int
+) -> None:
     """SIGKILL with dropout, shuffling, flips, agent and lane occlusion on, resumed with ``--ckpt_path last``:
     the same augmented batches and the same final weights as the uninterrupted run (``num_workers: 0``)."""
     name = f"augmented_killed_{num_workers}"
@@ -329,7 +336,9 @@ def test_sigterm_writes_a_checkpoint_exits_143_and_resumes(runs: Runs, augmented
     from gamdtp.preemption import PREEMPTED_STATUS
 
     run_dir = runs.tmp / "sigterm"
-    result = runs.fit(run_dir, signals=("SIGTERM",), process_group=True, record="sigterm", augmented=True, num_workers=2)
+    result = runs.fit(
+        run_dir, signals=("SIGTERM",), process_group=True, record="sigterm", augmented=True, num_workers=2
+    )
     assert result.returncode == PREEMPTED_STATUS == 143, result.stderr[-4000:]
     assert "gamdtp fit: stopped by SIGTERM; the state is saved, continue with --ckpt_path last" in result.stderr
     assert max(step for step, _, _ in runs.recorded("sigterm")) == KILL_STEP + 1
@@ -401,7 +410,9 @@ class _Draws(torch.utils.data.Dataset):
 
         import numpy as np
 
-        return torch.tensor([index, float(torch.rand(())), random.random(), float(np.random.rand())], dtype=torch.float64)
+        return torch.tensor(
+            [index, float(torch.rand(())), random.random(), float(np.random.rand())], dtype=torch.float64
+        )
 
 
 def test_loader_seeds_each_sample_from_seed_epoch_and_position() -> None:
@@ -411,7 +422,9 @@ def test_loader_seeds_each_sample_from_seed_epoch_and_position() -> None:
 
     def loader(num_workers: int) -> ResumableDataLoader:
         torch.manual_seed(5)
-        return ResumableDataLoader(_Draws(), batch_size=2, shuffle=True, num_workers=num_workers, collate_fn=torch.stack)
+        return ResumableDataLoader(
+            _Draws(), batch_size=2, shuffle=True, num_workers=num_workers, collate_fn=torch.stack
+        )
 
     single = loader(0)
     state = torch.get_rng_state()
@@ -458,7 +471,14 @@ def test_killed_preprocessing_leaves_no_partial_file_and_resumes(num_workers: in
 
     root, cache = tmp_path / "av2", tmp_path / "cache"
     for i in range(NUM_SCENES):
-        write_av2_scenario(root / "train", scenario_id=f"s{i:03d}", seed=i, num_other_agents=1, num_lanes_across=1, num_segments_along=1)
+        write_av2_scenario(
+            root / "train",
+            scenario_id=f"s{i:03d}",
+            seed=i,
+            num_other_agents=1,
+            num_lanes_across=1,
+            num_segments_along=1,
+        )
     folder = cache / "av2_train"
     process = subprocess.Popen(
         _preprocess_command(root, cache, num_workers),
@@ -471,7 +491,9 @@ def test_killed_preprocessing_leaves_no_partial_file_and_resumes(num_workers: in
             break
         time.sleep(0.002)
     stdout, stderr = process.communicate(timeout=TIMEOUT)
-    assert process.returncode == -signal.SIGKILL, f"preprocessing finished before it could be killed:\n{stdout.decode()}{stderr.decode()}"
+    assert process.returncode == -signal.SIGKILL, (
+        f"preprocessing finished before it could be killed:\n{stdout.decode()}{stderr.decode()}"
+    )
 
     finished = _scenario_files(folder)
     assert 3 <= len(finished) < NUM_SCENES
@@ -494,6 +516,8 @@ def test_killed_preprocessing_leaves_no_partial_file_and_resumes(num_workers: in
     assert len(after) == NUM_SCENES
     assert {name: after[name] for name in finished} == finished, "finished files were converted again"
     assert not [name for name in os.listdir(folder) if name.endswith(".tmp")], "a temporary file was left behind"
-    dataset = ScenarioDataset(root, "av2", "train", cache_dir=cache, build=False, num_historical_steps=8, num_future_steps=8)
+    dataset = ScenarioDataset(
+        root, "av2", "train", cache_dir=cache, build=False, num_historical_steps=8, num_future_steps=8
+    )
     assert sorted(dataset.keys) == sorted(name[: -len(".pt")] for name in after)
     assert all(dataset[i]["agent"].num_nodes > 0 for i in range(len(dataset)))

@@ -97,7 +97,9 @@ def test_last_checkpoint_is_the_latest_state(config: Path, tmp_path: Path) -> No
         assert callbacks[1].filename == "last" and not callbacks[1].save_last and callbacks[1].save_top_k == 1
         return
     for split in ("train", "val"):
-        write_av2_scenario(tmp_path / "av2" / split, scenario_id=f"{split}0", seed=3, num_other_agents=1, num_lanes_across=1)
+        write_av2_scenario(
+            tmp_path / "av2" / split, scenario_id=f"{split}0", seed=3, num_other_agents=1, num_lanes_across=1
+        )
     args = [
         "--config", str(config), "--config", str(CONFIGS / "cpu_tiny.yaml"),
         "--data.root", str(tmp_path / "av2"), "--data.cache_dir", str(tmp_path / "cache"),

@@ -31,7 +31,9 @@ def test_grid_equals_all_pairs(monkeypatch: pytest.MonkeyPatch, dims: int, max_n
     assert grid.size(1) > 0
     assert torch.equal(grid, _all_pairs(monkeypatch, radius, *args))
     graph = radius_graph(x, 2.5, batch_x, max_num_neighbors=max_num_neighbors, pair_block_size=50)
-    assert torch.equal(graph, _all_pairs(monkeypatch, radius_graph, x, 2.5, batch_x, max_num_neighbors=max_num_neighbors))
+    assert torch.equal(
+        graph, _all_pairs(monkeypatch, radius_graph, x, 2.5, batch_x, max_num_neighbors=max_num_neighbors)
+    )
 
 
 def test_grid_candidates_grow_with_the_edges_not_the_pairs() -> None:

@@ -9,9 +9,25 @@ import pytest
 import torch
 from raw_scenarios import hand_made_raw, random_raw
 
-from datamodules.graph import AGENT, EDGE_TYPES, LANE, LANE_PIECE, LANE_RELATIONS, PIECE_TO_LANE, ScenarioData, build_graph
+from datamodules.graph import (
+    AGENT,
+    EDGE_TYPES,
+    LANE,
+    LANE_PIECE,
+    LANE_RELATIONS,
+    PIECE_TO_LANE,
+    ScenarioData,
+    build_graph,
+)
 from datamodules.scenario import POLYLINE_SIDES
-from datamodules.transforms import AgentOcclusion, HorizontalFlip, LaneOcclusion, TargetBuilder, horizontal_flip, wrap_angle
+from datamodules.transforms import (
+    AgentOcclusion,
+    HorizontalFlip,
+    LaneOcclusion,
+    TargetBuilder,
+    horizontal_flip,
+    wrap_angle,
+)
 
 LEFT, RIGHT = POLYLINE_SIDES.index("left"), POLYLINE_SIDES.index("right")
 

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from synthetic_av2 import write_av2_scenario
 
 from datamodules import cache
 from datamodules.cache import CacheFileError, load_scenario
 from datamodules.dataset import ScenarioDataset
 from gamdtp.cli import main
-from synthetic_av2 import write_av2_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -84,7 +84,9 @@ def _crafted_checkpoint(path: Path, marker: Path) -> None:
 
 
 @pytest.mark.parametrize("command", ["fit", "validate", "test", "predict"])
-def test_crafted_checkpoint_is_refused_by_the_cli(command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_crafted_checkpoint_is_refused_by_the_cli(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     marker, ckpt = tmp_path / "ran", tmp_path / "model.ckpt"
     _crafted_checkpoint(ckpt, marker)
     configs = ["--config", str(ROOT / "configs" / "av2.yaml"), "--config", str(ROOT / "configs" / "cpu_tiny.yaml")]
@@ -126,7 +128,12 @@ def test_every_checkpoint_load_is_weights_only(
         return original(*a, **kw)
 
     monkeypatch.setattr(torch, "load", spy)
-    assert main(["validate", *args, "--ckpt_path", str(ckpt), "--weights_only", "false", "--trainer.limit_val_batches", "1"]) == 0
+    assert (
+        main(
+            ["validate", *args, "--ckpt_path", str(ckpt), "--weights_only", "false", "--trainer.limit_val_batches", "1"]
+        )
+        == 0
+    )
     assert calls and all(value is True for value in calls), calls
 
 

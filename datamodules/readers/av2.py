@@ -161,7 +161,9 @@ def _track_attribute(parquet: Path, table: Any, codes: np.ndarray, track_ids: li
     per_track = values[first_row]  # [n]
     varying = np.flatnonzero(values != per_track[codes])
     if len(varying):
-        raise ScenarioReadError(parquet, f"track {track_ids[codes[varying[0]]]!r} has several values in column {column}")
+        raise ScenarioReadError(
+            parquet, f"track {track_ids[codes[varying[0]]]!r} has several values in column {column}"
+        )
     return per_track
 
 
@@ -182,21 +184,29 @@ def _read_agents(parquet: Path, split: str, num_historical_steps: int, num_steps
     if len(outside):
         row = outside[0]
         raise ScenarioReadError(
-            parquet, f"track {track_ids[codes[row]]!r} has timestep {steps[row]} outside the scenario's {num_timestamps} steps"
+            parquet,
+            f"track {track_ids[codes[row]]!r} has timestep {steps[row]} outside the scenario's {num_timestamps} steps",
         )
     cell = codes * num_timestamps + steps  # [R]
     _, first_row, counts = np.unique(cell, return_index=True, return_counts=True)
     if np.any(counts > 1):
         row = first_row[np.argmax(counts > 1)]
-        raise ScenarioReadError(parquet, f"track {track_ids[codes[row]]!r} has duplicate rows for timestep {steps[row]}")
+        raise ScenarioReadError(
+            parquet, f"track {track_ids[codes[row]]!r} has duplicate rows for timestep {steps[row]}"
+        )
     bad = np.argwhere(~np.isfinite(values))  # [B, 2]
     if len(bad):
         row, column = bad[0]
         raise ScenarioReadError(
-            parquet, f"track {track_ids[codes[row]]!r} has a non-finite {_STATE_COLUMNS[column]} at timestep {steps[row]}"
+            parquet,
+            f"track {track_ids[codes[row]]!r} has a non-finite {_STATE_COLUMNS[column]} at timestep {steps[row]}",
         )
-    agent_type = _agent_types(parquet, schema, track_ids, _track_attribute(parquet, table, codes, track_ids, "object_type"))
-    category = _categories(parquet, schema, track_ids, _track_attribute(parquet, table, codes, track_ids, "object_category"))
+    agent_type = _agent_types(
+        parquet, schema, track_ids, _track_attribute(parquet, table, codes, track_ids, "object_type")
+    )
+    category = _categories(
+        parquet, schema, track_ids, _track_attribute(parquet, table, codes, track_ids, "object_category")
+    )
     keep = steps < (num_historical_steps if split == "test" else num_steps)  # [R]
     agent, step = codes[keep], steps[keep]
     position = np.full((n, num_steps, 2), np.nan)
@@ -324,7 +334,9 @@ def _load_map(archive: Path) -> Any:
     except KeyError as error:
         raise ScenarioReadError(archive, f"missing key {error} in the map archive") from error
     except (ValueError, TypeError, AttributeError, IndexError) as error:
-        raise ScenarioReadError(archive, f"av2 cannot parse the map archive ({type(error).__name__}: {error})") from error
+        raise ScenarioReadError(
+            archive, f"av2 cannot parse the map archive ({type(error).__name__}: {error})"
+        ) from error
 
 
 def read_av2_scenario(

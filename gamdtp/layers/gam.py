@@ -385,8 +385,10 @@ def _length_buckets(sequences: Tensor, valid: Tensor, max_buckets: int = 4) -> l
     while start < len(sorted_lengths) and sorted_lengths[start] > 0:
         longest = sorted_lengths[start]
         stop = start + 1
-        while stop < len(sorted_lengths) and sorted_lengths[stop] > 0 and (
-            2 * sorted_lengths[stop] > longest or len(buckets) == max_buckets - 1
+        while (
+            stop < len(sorted_lengths)
+            and sorted_lengths[stop] > 0
+            and (2 * sorted_lengths[stop] > longest or len(buckets) == max_buckets - 1)
         ):
             stop += 1
         buckets.append(sequences[by_length[start:stop], :longest])

@@ -301,9 +301,10 @@ def _grid_candidates(
         block_count = count[first:stop].reshape(-1)  # [T * 3^F]
         block_start = start[first:stop].reshape(-1)  # [T * 3^F]
         cell_of_pair = torch.repeat_interleave(torch.arange(block_count.numel(), device=x.device), block_count)
-        rank = torch.arange(cell_of_pair.numel(), device=x.device) - (torch.cumsum(block_count, 0) - block_count)[
-            cell_of_pair
-        ]  # [P] position inside the cell's run of sources
+        rank = (
+            torch.arange(cell_of_pair.numel(), device=x.device)
+            - (torch.cumsum(block_count, 0) - block_count)[cell_of_pair]
+        )  # [P] position inside the cell's run of sources
         src = source_order[block_start[cell_of_pair] + rank]  # [P]
         tgt = first + torch.div(cell_of_pair, offsets.size(0), rounding_mode="floor")  # [P]
         blocks.append((src, tgt))

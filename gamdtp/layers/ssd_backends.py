@@ -96,5 +96,13 @@ def ssd_scan_auto(
     """The fused scan where it applies (CUDA, fp32/bf16/fp16, mamba-ssm), else the pure-PyTorch one."""
     scan = ssd_scan_mamba_ssm if x.is_cuda and x.dtype in _FUSED_DTYPES and mamba_ssm_available() else ssd_scan
     return scan(
-        x, dt, A, B, C, chunk_size=chunk_size, initial_state=initial_state, mask=mask, return_final_state=return_final_state
+        x,
+        dt,
+        A,
+        B,
+        C,
+        chunk_size=chunk_size,
+        initial_state=initial_state,
+        mask=mask,
+        return_final_state=return_final_state,
     )

@@ -248,7 +248,9 @@ class _Rows:
         """Pair-level edges ``[2, E]`` at row level (expanded over the modes when rows are queries)."""
         return edge_index if self.shared else expand_over_modes(edge_index, self.k, source_is_row)
 
-    def relation(self, edge_index: Tensor, edge_attr: Tensor, sequences: Tensor, source_is_row: bool = True) -> Relation:
+    def relation(
+        self, edge_index: Tensor, edge_attr: Tensor, sequences: Tensor, source_is_row: bool = True
+    ) -> Relation:
         """Row-level edges and attributes as a relation between queries: when rows are pairs, the
         edges are shared by the ``K`` mode queries of each pair (``group_size = K``), which gives
         the same attention as repeating them over the modes at a ``K``-th of the edge work."""

@@ -1,0 +1,15 @@
+# Screening of the Mamba orders and of the supervised agents on the EP0 recipe: two seeds, a shorter
+# budget (8 CPU-minutes); the options that win here go on to the final three-seed rows.
+#   python benchmarks/compare.py benchmarks/plans/ep0_screen.yaml --root $D --cache-dir <cache> \
+#       --out runs/compare/ep0_screen
+recipe: configs/interaction_ep0_cpu.yaml
+cpu_time: "00:00:08:00"
+seeds: [0, 1]
+monitor: val_minJointFDE
+variants:
+  hpnet: {configs: [configs/ablation/hpnet.yaml]}
+  gamdtp: {}
+  reverse: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse]}
+  bidirectional: {args: [--model.init_args.agent_order, bidirectional, --model.init_args.mode_order, bidirectional]}
+  neighbourhood: {args: [--model.init_args.agent_order, neighbourhood, --model.init_args.mode_order, neighbourhood]}
+  scored: {args: [--model.init_args.loss_agents, scored]}
