@@ -1,7 +1,11 @@
-"""GAMDTP against the attention-only configuration (``fusion="attention"``, the HPNet backbone).
+"""GAMDTP against the HPNet configuration and against its attention-only GAMs.
 
-Both networks are built from the same seed and run on the same batches in this one process, round
-robin, so the ratios are meaningful on a loaded machine even where absolute times are not. For each
+Three networks, built from the same seed and run on the same batches in this one process, round
+robin, so the ratios are meaningful on a loaded machine even where absolute times are not:
+``gamdtp`` (gated GAMs, Mamba block, quality score), ``attention_only`` (``fusion="attention"``:
+Mamba block and score kept, Table 3 row 3) and ``hpnet`` (``configs/ablation/hpnet.yaml``: attention
+in every module, no Mamba block, no score; the baseline of the ratios and of the targets, GAMDTP
+<= 1.15x HPNet's training step and peak memory, <= 1.10x its inference). For each
 configuration and batch: a **training step** (forward, GAMDTP loss, backward, AdamW step) and an
 **inference** forward (``eval``, ``torch.no_grad``); the time is the minimum over the repeats and
 the peak memory the resident high-water mark above the resident size before the call; the
@@ -14,7 +18,8 @@ scenes otherwise.
 
 Usage::
 
-    GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset av1
+    GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset av1 --repeats 5
+    GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset interaction --size ep0
     python benchmarks/bench_model.py --quick            # generated scenes, small model, 2 repeats
     python benchmarks/bench_model.py --quick --profile
 """
@@ -47,9 +52,31 @@ QUICK = {
     "prediction_window": 10,
     "mamba_kwargs": {"d_state": 16, "head_dim": 16},
 }
+EP0 = {  # the model of configs/interaction_ep0_cpu.yaml
+    "hidden_dim": 64,
+    "num_heads": 4,
+    "num_modes": 6,
+    "num_rep": 1,
+    "lane_radius": 30.0,
+    "agent_radius": 30.0,
+    "history_window": 10,
+    "prediction_window": 10,
+    "gam_residual": "single",
+    "mode_anchor_std": 2.0,
+    "mamba_kwargs": {"d_state": 16, "head_dim": 16, "expand": 2},
+}
+SIZES = {"full": FULL, "quick": QUICK, "ep0": EP0}
+CONFIGURATIONS: dict[str, dict[str, Any]] = {
+    "gamdtp": {"fusion": "gate"},
+    "attention_only": {"fusion": "attention"},
+    "hpnet": {"fusion": "attention", "num_mamba_layers": 0, "use_score": False},
+}
+TARGETS = {"train": 1.15, "infer": 1.10, "memory": 1.15}  # GAMDTP / HPNet
 
 
-def build(fusion: str, config: dict[str, Any], h: int, f: int, seed: int) -> tuple[GAMDTP, torch.optim.Optimizer]:
+def build(
+    overrides: dict[str, Any], config: dict[str, Any], h: int, f: int, seed: int
+) -> tuple[GAMDTP, torch.optim.Optimizer]:
     torch.manual_seed(seed)
     window = min(h, config.get("history_window", h))
     net = GAMDTP(
@@ -57,7 +84,7 @@ def build(fusion: str, config: dict[str, Any], h: int, f: int, seed: int) -> tup
             **{**config, "history_window": window, "prediction_window": min(h, config.get("prediction_window", h))},
             num_historical_steps=h,
             num_future_steps=f,
-            fusion=fusion,
+            **overrides,
         )
     )
     return net, torch.optim.AdamW(net.parameters(), lr=1e-4)
@@ -105,10 +132,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--quick", action="store_true", help="small model, 2 scenes, 2 repeats")
+    parser.add_argument(
+        "--size", choices=sorted(SIZES), default="full", help="model size (full: D 128, ep0: the recipe)"
+    )
     parser.add_argument("--profile", action="store_true", help="print an operator profile of one GAMDTP step")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    config = QUICK if args.quick else FULL
+    config = QUICK if args.quick else SIZES[args.size]
     count, repeats = (2, 2) if args.quick else (args.scenes, args.repeats)
     raws, source = scenarios(args.dataset, count)
     h, f = raws[0].num_historical_steps, raws[0].num_future_steps
@@ -117,9 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, {args.threads} thread(s)")
     print(f"scenes: {num_scenes} {source}, H={h}, F={f}, batch size {args.batch_size}; model {config}")
     loss_fn = GAMDTPLoss(joint=raws[0].dataset == "interaction")
-    models = {fusion: build(fusion, config, h, f, seed=0) for fusion in ("gate", "attention")}
+    models = {name: build(overrides, config, h, f, seed=0) for name, overrides in CONFIGURATIONS.items()}
     if args.profile:
-        profile(*models["gate"], loss_fn, data[0], top=25)
+        profile(*models["gamdtp"], loss_fn, data[0], top=25)
         return 0
     for net, optimizer in models.values():  # warm-up (allocator, lazy inits)
         train_step(net, optimizer, loss_fn, data[0])
@@ -139,17 +169,21 @@ def main(argv: list[str] | None = None) -> int:
         time_ms[fusion, mode] += value
     for (fusion, mode, _), case in cases.items():  # memory after all timings (benchmarks.common.peak_memory_mib)
         memory[fusion, mode] = max(memory[fusion, mode], peak_memory_mib(case))
-    params = {fusion: sum(p.numel() for p in net.parameters()) for fusion, (net, _) in models.items()}
-    print(f"parameters: gate {params['gate']:,}, attention {params['attention']:,}")
-    print(f"{'mode':<6} {'config':<10} {'scenes/s':>9} {'peak MiB':>9}")
+    params = {name: sum(p.numel() for p in net.parameters()) for name, (net, _) in models.items()}
+    print("parameters: " + ", ".join(f"{name} {count:,}" for name, count in params.items()))
+    print(f"{'mode':<6} {'config':<15} {'scenes/s':>9} {'peak MiB':>9} {'time / hpnet':>13} {'memory / hpnet':>15}")
     for mode in ("train", "infer"):
-        for fusion in models:
-            print(f"{mode:<6} {fusion:<10} {1e3 * num_scenes / time_ms[fusion, mode]:9.2f} {memory[fusion, mode]:9.1f}")
+        for name in models:
+            t = time_ms[name, mode] / time_ms["hpnet", mode]
+            m = memory[name, mode] / max(memory["hpnet", mode], 1e-9)
+            rate = 1e3 * num_scenes / time_ms[name, mode]
+            print(f"{mode:<6} {name:<15} {rate:9.2f} {memory[name, mode]:9.1f} {t:12.2f}x {m:14.2f}x")
     for mode in ("train", "infer"):
-        t = time_ms["gate", mode] / time_ms["attention", mode]
-        m = memory["gate", mode] / max(memory["attention", mode], 1e-9)
-        verdict = "ok" if t <= 1.5 else "ABOVE the 1.5x target"
-        print(f"{mode}: GAMDTP / attention-only time {t:.2f}x ({verdict}), peak memory {m:.2f}x")
+        t = time_ms["gamdtp", mode] / time_ms["hpnet", mode]
+        m = memory["gamdtp", mode] / max(memory["hpnet", mode], 1e-9)
+        verdict = "ok" if t <= TARGETS[mode] else f"ABOVE the {TARGETS[mode]}x target"
+        memory_verdict = "ok" if m <= TARGETS["memory"] else f"ABOVE the {TARGETS['memory']}x target"
+        print(f"{mode}: GAMDTP / HPNet time {t:.2f}x ({verdict}), peak memory {m:.2f}x ({memory_verdict})")
     return 0
 
 

@@ -9,7 +9,10 @@ budget (the learning rate reaches 0 when the budget ends, whatever the configura
 so a faster configuration makes more steps, not steps at learning rate 0. Each run logs to a CSV file; from it the runner reads, for every validation metric,
 the value at the **end** of the run (the last validation, no checkpoint selection) and at the **best**
 validation of the monitored metric (the checkpoint ``ModelCheckpoint`` keeps, chosen on those same
-validation cases). Finished runs are kept (``result.json`` per run), so the command can be re-run to
+validation cases). ``--at-steps N ...`` adds, per variant, the monitored metric at the last validation
+at or before each step count ``N`` (read from the CSV logs): the same runs compared at equal numbers of
+optimiser steps instead of equal compute, which separates what a step learns from how fast a
+configuration makes steps. Finished runs are kept (``result.json`` per run), so the command can be re-run to
 add seeds or variants, and ``--table-only`` re-prints the table.
 
 A plan is a YAML file::
@@ -122,16 +125,21 @@ def plan_runs(plan: dict[str, Any], out: Path, root: str | None, cache_dir: str 
     return runs
 
 
-def read_metrics(folder: Path, monitor: str) -> dict[str, Any]:
-    """The end-of-run and best-by-``monitor`` validation metrics and the step count of one run's CSV log."""
+def _log_rows(folder: Path) -> tuple[Path, list[dict[str, str]]]:
+    """The newest CSV log of one run and its rows."""
     files = sorted(folder.glob("csv/version_*/metrics.csv"))
     if not files:
         raise FileNotFoundError(f"{folder}: no csv/version_*/metrics.csv (did the run start?)")
     with files[-1].open() as handle:
-        rows = list(csv.DictReader(handle))
+        return files[-1], list(csv.DictReader(handle))
+
+
+def read_metrics(folder: Path, monitor: str) -> dict[str, Any]:
+    """The end-of-run and best-by-``monitor`` validation metrics and the step count of one run's CSV log."""
+    path, rows = _log_rows(folder)
     validations = [row for row in rows if row.get(monitor) not in (None, "")]
     if not validations:
-        raise ValueError(f"{files[-1]}: no validation logged {monitor}")
+        raise ValueError(f"{path}: no validation logged {monitor}")
 
     def metrics(row: dict[str, str]) -> dict[str, float]:
         return {key: float(value) for key, value in row.items() if key.startswith("val_") and value != ""}
@@ -139,6 +147,14 @@ def read_metrics(folder: Path, monitor: str) -> dict[str, Any]:
     best = min(validations, key=lambda row: float(row[monitor]))
     steps = max(int(row["step"]) for row in rows if row.get("step"))
     return {"last": metrics(validations[-1]), "best": metrics(best), "best_step": int(best["step"]), "steps": steps}
+
+
+def metric_at_step(folder: Path, monitor: str, step: int) -> float | None:
+    """``monitor`` at the last validation logged at or before optimiser step ``step`` (``None``: none yet)."""
+    _, rows = _log_rows(folder)
+    values = [(int(row["step"]), float(row[monitor])) for row in rows if row.get(monitor) not in (None, "")]
+    earlier = [value for at, value in values if at <= step]
+    return earlier[-1] if earlier else None
 
 
 def execute(runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time: str) -> None:
@@ -185,14 +201,20 @@ def mean_std(values: list[float], digits: int = 3) -> str:
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
-def table(runs: list[Run], columns: list[str], prefixes: list[str]) -> str:
+def table(
+    runs: list[Run], columns: list[str], prefixes: list[str], monitor: str = "", at_steps: tuple[int, ...] = ()
+) -> str:
     """Markdown: one row per variant, ``mean ± std`` over its finished seeds (sample standard deviation),
-    the end-of-run value first and the best-checkpoint value in brackets."""
+    the end-of-run value first and the best-checkpoint value in brackets; then ``monitor`` at each of
+    ``at_steps`` (:func:`metric_at_step`, over the seeds that had validated by then)."""
     results: dict[str, list[dict[str, Any]]] = {}
+    folders: dict[str, list[Path]] = {}
     for run in runs:
         if run.result_file.is_file():
             results.setdefault(run.variant, []).append(json.loads(run.result_file.read_text()))
+            folders.setdefault(run.variant, []).append(run.folder)
     header = ["variant", "seeds", "steps"] + [f"{p}{c}" for p in prefixes for c in columns]
+    header += [f"{monitor} at step {step}" for step in at_steps]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for variant, items in results.items():
         cells = [variant, str(len(items)), mean_std([float(r["steps"]) for r in items], digits=0)]
@@ -202,6 +224,9 @@ def table(runs: list[Run], columns: list[str], prefixes: list[str]) -> str:
                 last = mean_std([r["last"][key] for r in items if key in r["last"]])
                 best = mean_std([r["best"][key] for r in items if key in r["best"]])
                 cells.append(f"{last} ({best})")
+        for step in at_steps:
+            values = [metric_at_step(folder, monitor, step) for folder in folders[variant]]
+            cells.append(mean_std([value for value in values if value is not None]))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -219,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--table-only", action="store_true", help="print the table of the finished runs")
     parser.add_argument("--columns", nargs="*", default=list(DEFAULT_COLUMNS))
     parser.add_argument("--parts", nargs="*", default=[""], help="metric prefixes after val_, e.g. '' ep0_ gl_")
+    parser.add_argument("--at-steps", nargs="*", type=int, default=[], help="also the monitor at these step counts")
     args = parser.parse_args(argv)
     plan = load_plan(args.plan)
     plan["cpu_time"] = args.cpu_time or plan["cpu_time"]
@@ -228,7 +254,7 @@ def main(argv: list[str] | None = None) -> int:
         runs = [run for run in runs if run.variant in args.only]
     if not args.table_only:
         execute(runs, args.parallel, plan["monitor"], plan["recipe"], plan["cpu_time"])
-    text = table(runs, args.columns, [f"val_{part}" for part in args.parts])
+    text = table(runs, args.columns, [f"val_{part}" for part in args.parts], plan["monitor"], tuple(args.at_steps))
     commands = [json.loads(r.result_file.read_text())["command"] for r in runs if r.result_file.is_file()]
     args.out.mkdir(parents=True, exist_ok=True)
     report = f"{text}\n\nEnd of run (brackets: best validation checkpoint); budget {plan['cpu_time']} of CPU time per run.\n\n"

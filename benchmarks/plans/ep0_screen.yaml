@@ -13,3 +13,4 @@ variants:
   bidirectional: {args: [--model.init_args.agent_order, bidirectional, --model.init_args.mode_order, bidirectional]}
   neighbourhood: {args: [--model.init_args.agent_order, neighbourhood, --model.init_args.mode_order, neighbourhood]}
   scored: {args: [--model.init_args.loss_agents, scored]}
+  expand1: {args: [--model.init_args.mamba_kwargs, "{d_state: 16, head_dim: 16, expand: 1}"]}
