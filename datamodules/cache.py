@@ -11,7 +11,7 @@ Every file is written to a hidden temporary file in the same folder, flushed to 
 ``fsync`` and moved into place with ``os.replace``, so a reader never sees a half-written file:
 after a crash a scenario file is either complete or absent (a leftover ``.*.tmp`` is removed on the
 next run). A folder that cannot be written (full, read-only, a file in its place) stops the run with
-:class:`~gamdtp.atomic.UnwritableFolderError`, one line naming the folder, and leaves nothing
+:class:`~datamodules.atomic.UnwritableFolderError`, one line naming the folder, and leaves nothing
 half-written. ``manifest.json`` exists only once every key has been converted or counted as a skip,
 so a split's length is known without looking at the raw files again.
 
@@ -43,8 +43,8 @@ from typing import Any
 
 import torch
 
-from gamdtp import atomic
-from gamdtp.atomic import TMP_MARK, atomic_path
+from datamodules import atomic
+from datamodules.atomic import TMP_MARK, atomic_path
 
 CACHE_VERSION = 1
 """Version of the cached scenario layout; bump it when graph.py's output or this format changes."""
@@ -56,7 +56,7 @@ MANIFEST_NAME = "manifest.json"
 SUFFIX = ".pt"
 TMP_SUFFIX = TMP_MARK
 WHAT = "the scenario cache"
-"""What the cache writes, in :class:`~gamdtp.atomic.UnwritableFolderError` messages."""
+"""What the cache writes, in :class:`~datamodules.atomic.UnwritableFolderError` messages."""
 
 
 class CacheFileError(ValueError):
@@ -97,7 +97,7 @@ def fingerprint(dataset: str, split: str, options: Mapping[str, Any]) -> str:
 
 
 def atomic_write(path: Path, write: Any) -> int:
-    """Write ``path`` atomically (:func:`gamdtp.atomic.atomic_path`): ``write(file)`` fills a buffer
+    """Write ``path`` atomically (:func:`datamodules.atomic.atomic_path`): ``write(file)`` fills a buffer
     whose bytes go to a temporary file in the same folder that then replaces ``path``; returns the
     number of bytes. (The buffer first: ``torch.save`` into a file that fails to grow reports a vague
     ``RuntimeError``, a plain write the ``OSError`` itself.)

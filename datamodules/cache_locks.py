@@ -30,8 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
+from datamodules.atomic import UnwritableFolderError, make_folder, unwritable
 from datamodules.cache import WHAT
-from gamdtp.atomic import UnwritableFolderError, make_folder, unwritable
 
 try:
     import fcntl

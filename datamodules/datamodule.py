@@ -55,9 +55,9 @@ from torch_geometric.transforms import BaseTransform, Compose
 
 from datamodules.dataset import ScenarioDataset, default_cache_dir, ensure_cache, read_manifest
 from datamodules.loader import ResumableDataLoader
+from datamodules.samplers import UnrepeatedDistributedSampler
 from datamodules.sources import SOURCES, ScenarioSource, make_source
 from datamodules.transforms import AgentOcclusion, HorizontalFlip, LaneOcclusion, TargetBuilder
-from gamdtp.distributed import UnrepeatedDistributedSampler
 
 log = logging.getLogger(__name__)
 

@@ -38,10 +38,10 @@ import torch
 from torch_geometric.data import Dataset
 
 from datamodules import cache
+from datamodules.atomic import UnwritableFolderError, make_folder, unwritable
 from datamodules.cache_locks import ReaderLease, acquire_reader, building, rebuilding, release_reader
 from datamodules.errors import ScenarioReadError, ScenarioSkipped
 from datamodules.sources import ScenarioSource, check_key, make_source
-from gamdtp.atomic import UnwritableFolderError, make_folder, unwritable
 
 log = logging.getLogger(__name__)
 

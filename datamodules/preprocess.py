@@ -31,12 +31,12 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from datamodules.atomic import UnwritableFolderError
 from datamodules.cache import CacheFileError
 from datamodules.cache_locks import CacheBusyError
 from datamodules.dataset import default_cache_dir, ensure_cache, split_cache_dir
 from datamodules.errors import ScenarioReadError
 from datamodules.sources import SOURCES, make_source
-from gamdtp.atomic import UnwritableFolderError
 
 # option -> the datasets whose source takes it
 _SOURCE_OPTIONS: dict[str, tuple[str, ...]] = {

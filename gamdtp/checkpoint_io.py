@@ -7,9 +7,9 @@ full disk leaves a truncated file under the checkpoint's final name (measured wi
 disk: a 1000-byte ``epoch=0-step=3.ckpt``; the copy truncates an existing ``last.ckpt`` the same
 way), and the error is a traceback.
 :class:`AtomicCheckpointIO` writes the temporary file next to the checkpoint
-(:func:`gamdtp.atomic.atomic_path`: ``fsync``, ``os.replace``): the earlier checkpoint stays intact
+(:func:`datamodules.atomic.atomic_path`: ``fsync``, ``os.replace``): the earlier checkpoint stays intact
 until the new one is complete, and a folder that cannot be written raises
-:class:`~gamdtp.atomic.UnwritableFolderError` naming it. ``gamdtp fit`` installs it unless the config
+:class:`~datamodules.atomic.UnwritableFolderError` naming it. ``gamdtp fit`` installs it unless the config
 gives a checkpoint plugin of its own; remote paths (``s3://`` ...) keep Lightning's writer.
 """
 
@@ -23,7 +23,7 @@ import torch
 from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.fabric.utilities.types import _PATH
 
-from gamdtp.atomic import atomic_path
+from datamodules.atomic import atomic_path
 
 WHAT = "the checkpoint"
 

@@ -160,8 +160,8 @@ def _raising_parse_errors() -> Iterator[None]:
 
 def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
     """The :class:`UserError` for a known user error raised by a command, else ``None``."""
-    from gamdtp._optional import MissingExtraError
-    from gamdtp.atomic import UnwritableFolderError
+    from datamodules._optional import MissingExtraError
+    from datamodules.atomic import UnwritableFolderError
 
     if isinstance(error, UserError):
         return error

@@ -40,7 +40,7 @@ from typing import Any
 
 import torch
 
-from gamdtp._optional import MissingExtraError, require
+from datamodules._optional import MissingExtraError, require
 
 METRICS: tuple[tuple[str, str], ...] = (
     ("minADE", "minADE"),

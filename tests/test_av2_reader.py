@@ -11,11 +11,11 @@ import pandas as pd
 import pytest
 from synthetic_av2 import write_av2_scenario
 
+from datamodules._optional import MissingExtraError
 from datamodules.errors import ScenarioReadError
 from datamodules.graph import AGENT, LANE, build_graph
 from datamodules.readers.av2 import read_av2_scenario
 from datamodules.scenario import AGENT_CATEGORIES, AGENT_TYPES, LANE_TYPES, POLYLINE_SIDES, RawScenario
-from gamdtp._optional import MissingExtraError
 
 pytest.importorskip("av2")
 

@@ -22,7 +22,7 @@ from lightning import Trainer
 from torch.utils.data import DistributedSampler
 
 from datamodules.datamodule import GAMDTPDataModule
-from gamdtp.distributed import UnrepeatedDistributedSampler
+from datamodules.samplers import UnrepeatedDistributedSampler
 from gamdtp.model import GAMDTPModule
 
 H, F = 20, 30

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from datamodules._optional import MissingExtraError
 from gamdtp import demo
-from gamdtp._optional import MissingExtraError
 
 pytest.importorskip("av2")
 

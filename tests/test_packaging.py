@@ -32,7 +32,7 @@ def test_cli_lists_commands_and_rejects_unknown() -> None:
 
 
 def test_missing_extra_names_the_extra() -> None:
-    from gamdtp._optional import MissingExtraError, require
+    from datamodules._optional import MissingExtraError, require
 
     try:
         require("gamdtp_no_such_module", "the test")

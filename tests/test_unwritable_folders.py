@@ -21,8 +21,8 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from test_submission_writers import make_predictions
 
 from datamodules import cache
+from datamodules.atomic import UnwritableFolderError, is_temporary
 from datamodules.dataset import ScenarioDataset, build_cache, split_cache_dir
-from gamdtp.atomic import UnwritableFolderError, is_temporary
 from gamdtp.checkpoint_io import AtomicCheckpointIO
 from gamdtp.cli import _user_error
 from gamdtp.cli import main as gamdtp_main

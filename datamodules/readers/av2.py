@@ -59,9 +59,9 @@ from typing import Any
 
 import numpy as np
 
+from datamodules._optional import require
 from datamodules.errors import ScenarioReadError
 from datamodules.scenario import AGENT_CATEGORIES, AGENT_TYPES, LANE_TYPES, POLYLINE_SIDES, UNKNOWN, RawScenario
-from gamdtp._optional import require
 
 REQUIRED_COLUMNS: tuple[str, ...] = (
     "track_id",
@@ -358,7 +358,7 @@ def read_av2_scenario(
 
     Raises:
         ScenarioReadError: the files are missing, unreadable or inconsistent (names file and problem).
-        gamdtp._optional.MissingExtraError: the ``av2`` extra is not installed.
+        datamodules._optional.MissingExtraError: the ``av2`` extra is not installed.
     """
     parquet, archive = _scenario_files(Path(directory_or_parquet))
     agents = _read_agents(parquet, split, num_historical_steps, num_historical_steps + num_future_steps)

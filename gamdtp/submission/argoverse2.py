@@ -22,8 +22,8 @@ from typing import Literal
 
 import numpy as np
 
-from gamdtp._optional import require
-from gamdtp.atomic import atomic_path
+from datamodules._optional import require
+from datamodules.atomic import atomic_path
 from gamdtp.prediction import Predictions
 from gamdtp.submission.parts import SUBMISSION, focal_rows, scenario_rows
 

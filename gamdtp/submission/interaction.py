@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from gamdtp.atomic import atomic_path
+from datamodules.atomic import atomic_path
 from gamdtp.metrics.yaw import trajectory_yaw
 from gamdtp.prediction import Predictions
 from gamdtp.submission.parts import SUBMISSION, scenario_rows

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gamdtp.atomic import atomic_path
+from datamodules.atomic import atomic_path
 from gamdtp.prediction import Predictions
 
 SUBMISSION = "the submission file"
-"""What the format writers write, in :class:`~gamdtp.atomic.UnwritableFolderError` messages."""
+"""What the format writers write, in :class:`~datamodules.atomic.UnwritableFolderError` messages."""
 
 _FIELDS = ("batch", "trajectories", "probabilities", "focal_mask", "ego_mask")
 

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from gamdtp._optional import MissingExtraError, require
+from datamodules._optional import MissingExtraError, require
 from gamdtp.submission.argoverse1 import DATASET_NAME
 from gamdtp.submission.argoverse1 import FUTURE_STEPS as AV1_STEPS
 from gamdtp.submission.argoverse2 import FUTURE_STEPS as AV2_STEPS

@@ -27,7 +27,7 @@ from typing import Any
 import torch
 from torch_geometric.data import Batch, HeteroData
 
-from gamdtp._optional import MissingExtraError, require
+from datamodules._optional import MissingExtraError, require
 
 DEFAULT_NUM_SCENARIOS = 3
 NUM_VISIBLE_STEPS = {"av2": 2, "argoverse1": 2, "interaction": 3}

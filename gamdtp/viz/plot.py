@@ -31,8 +31,8 @@ import torch
 from torch import Tensor
 from torch_geometric.data import Batch, HeteroData
 
+from datamodules._optional import require
 from datamodules.scenario import POLYLINE_SIDES
-from gamdtp._optional import require
 from gamdtp.prediction import Predictions
 
 if TYPE_CHECKING:

@@ -1,4 +1,4 @@
-"""Distributed evaluation helpers.
+"""Samplers of the evaluation loaders under DDP (the training loader's own is in :mod:`datamodules.loader`).
 
 :class:`UnrepeatedDistributedSampler`: PyTorch's ``DistributedSampler`` (which Lightning puts on
 every loader under DDP) pads the dataset with repeated samples until every rank has the same
