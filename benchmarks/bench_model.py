@@ -34,6 +34,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import batches, min_time_ms, peak_memory_mib, scenarios  # noqa: E402
+from gamdtp.benchmarks import benchmark  # noqa: E402
 from gamdtp.losses import GAMDTPLoss  # noqa: E402
 from gamdtp.network import GAMDTP, GAMDTPConfig  # noqa: E402
 
@@ -116,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     num_scenes = len(raws)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, {args.threads} thread(s)")
     print(f"scenes: {num_scenes} {source}, H={h}, F={f}, batch size {args.batch_size}; model {config}")
-    loss_fn = GAMDTPLoss(joint=raws[0].dataset == "interaction")
+    loss_fn = GAMDTPLoss(joint=benchmark(raws[0].dataset).joint)
     models = {fusion: build(fusion, config, h, f, seed=0) for fusion in ("gate", "attention")}
     if args.profile:
         profile(*models["gate"], loss_fn, data[0], top=25)

@@ -35,10 +35,11 @@ from typing import Any
 import torch
 
 from datamodules import cache
+from datamodules.benchmarks import make_source
 from datamodules.dataset import build_cache
 from datamodules.errors import ScenarioReadError, ScenarioSkipped
 from datamodules.graph import build_graph, graph_from_dict, graph_to_dict
-from datamodules.sources import ScenarioSource, make_source
+from datamodules.sources import ScenarioSource
 
 AV2_TARGET_PER_WORKER = 200_000 / 3600 / 16
 

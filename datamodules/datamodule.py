@@ -53,10 +53,11 @@ from torch.utils.data import ConcatDataset
 from torch_geometric.loader import DataLoader
 from torch_geometric.transforms import BaseTransform, Compose
 
+from datamodules.benchmarks import BENCHMARKS, make_source
 from datamodules.dataset import ScenarioDataset, default_cache_dir, ensure_cache, read_manifest
 from datamodules.loader import ResumableDataLoader
 from datamodules.samplers import UnrepeatedDistributedSampler
-from datamodules.sources import SOURCES, ScenarioSource, make_source
+from datamodules.sources import ScenarioSource
 from datamodules.transforms import AgentOcclusion, HorizontalFlip, LaneOcclusion, TargetBuilder
 
 log = logging.getLogger(__name__)
@@ -150,8 +151,8 @@ class GAMDTPDataModule(LightningDataModule):
         parts: dict[str, list[dict[str, Any]]] | None = None,
     ) -> None:
         super().__init__()
-        if dataset not in SOURCES:
-            raise ValueError(f"data.dataset must be one of {sorted(SOURCES)}, got {dataset!r}")
+        if dataset not in BENCHMARKS:
+            raise ValueError(f"data.dataset must be one of {sorted(BENCHMARKS)}, got {dataset!r}")
         unknown_roles = set(split_options or {}) - set(ROLES)
         if unknown_roles:
             raise ValueError(f"data.split_options keys must be among {ROLES}, got {sorted(unknown_roles)}")

@@ -39,9 +39,10 @@ from torch_geometric.data import Dataset
 
 from datamodules import cache
 from datamodules.atomic import UnwritableFolderError, make_folder, unwritable
+from datamodules.benchmarks import make_source
 from datamodules.cache_locks import ReaderLease, acquire_reader, building, rebuilding, release_reader
 from datamodules.errors import ScenarioReadError, ScenarioSkipped
-from datamodules.sources import ScenarioSource, check_key, make_source
+from datamodules.sources import ScenarioSource, check_key
 
 log = logging.getLogger(__name__)
 

@@ -32,26 +32,20 @@ from collections.abc import Sequence
 from typing import Any
 
 from datamodules.atomic import UnwritableFolderError
+from datamodules.benchmarks import BENCHMARKS, STEP_OPTIONS, make_source
 from datamodules.cache import CacheFileError
 from datamodules.cache_locks import CacheBusyError
 from datamodules.dataset import default_cache_dir, ensure_cache, split_cache_dir
 from datamodules.errors import ScenarioReadError
-from datamodules.sources import SOURCES, make_source
 
-# option -> the datasets whose source takes it
-_SOURCE_OPTIONS: dict[str, tuple[str, ...]] = {
-    "num_historical_steps": ("av2", "argoverse1", "interaction"),
-    "num_future_steps": ("av2", "argoverse1", "interaction"),
-    "map_dir": ("argoverse1", "interaction"),
-    "map_radius": ("argoverse1",),
-    "window_stride": ("interaction",),
-    "windows": ("interaction",),
-    "val_fraction": ("interaction",),
-    "gap_frames": ("interaction",),
-    "train_fraction": ("interaction",),
-    "files": ("interaction",),
-    "case_range": ("interaction",),
-}
+
+def _option_datasets() -> dict[str, tuple[str, ...]]:
+    """Source option -> the datasets whose source takes it (from :data:`~datamodules.benchmarks.BENCHMARKS`)."""
+    found: dict[str, list[str]] = {}
+    for benchmark in BENCHMARKS.values():
+        for name in (*STEP_OPTIONS, *benchmark.source_options):
+            found.setdefault(name, []).append(benchmark.name)
+    return {name: tuple(datasets) for name, datasets in found.items()}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="gamdtp preprocess",
         description="Convert raw scenarios into the graph cache (parallel, resumable).",
     )
-    parser.add_argument("--dataset", required=True, choices=sorted(SOURCES), help="which dataset the root holds")
+    parser.add_argument("--dataset", required=True, choices=sorted(BENCHMARKS), help="which dataset the root holds")
     parser.add_argument("--root", required=True, help="the dataset folder (holding the split folders)")
     parser.add_argument(
         "--split", required=True, action="append", help="a split folder under the root; repeat for several"
@@ -108,7 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _source_options(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, Any]:
     options = {}
-    for name, datasets in _SOURCE_OPTIONS.items():
+    for name, datasets in _option_datasets().items():
         value = getattr(args, name)
         if value is None:
             continue

@@ -496,20 +496,6 @@ def _natural(name: str) -> tuple[int, int | str]:
     return (0, int(name)) if name.isdigit() else (1, name)
 
 
-SOURCES: dict[str, type[ScenarioSource]] = {
-    AV2Source.dataset: AV2Source,
-    Argoverse1Source.dataset: Argoverse1Source,
-    InteractionSource.dataset: InteractionSource,
-}
-
-
-def make_source(dataset: str, root: str | Path, split: str, **options: Any) -> ScenarioSource:
-    """The source of ``dataset`` (``av2``, ``argoverse1``, ``interaction``) for one split."""
-    if dataset not in SOURCES:
-        raise ValueError(f"unknown dataset {dataset!r}: choose one of {sorted(SOURCES)}")
-    return SOURCES[dataset](root, split, **options)
-
-
 def check_key(key: str) -> str:
     """Return ``key`` if it is usable as a cache file name, else raise ``ValueError``."""
     if not _SAFE_KEY.match(key) or len(key) > 200:

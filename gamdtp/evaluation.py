@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from torch_geometric.data import HeteroData
 from torchmetrics import Metric, MetricCollection
 
+from gamdtp.benchmarks import benchmark, load
 from gamdtp.metrics import (
     BrierMinFDE,
     ConsistentMinJointMR,
@@ -38,21 +39,20 @@ from gamdtp.metrics import (
     trajectory_yaw,
 )
 
-DATASETS = ("av2", "argoverse1", "interaction")
-JOINT_DATASETS = frozenset({"interaction"})
+
+def joint_metrics() -> dict[str, Metric]:
+    """The metrics of a joint benchmark (INTERACTION multi-agent): six joint modes per scene."""
+    return {
+        "minJointADE": MinJointADE(max_guesses=6),
+        "minJointFDE": MinJointFDE(max_guesses=6),
+        "minJointMR": MinJointMR(max_guesses=6),
+        "CCR": CrossCollisionRate(max_guesses=6),
+        "consistent_minJointMR": ConsistentMinJointMR(max_guesses=6),
+    }
 
 
-def _metrics(dataset: str) -> dict[str, Metric]:
-    if dataset not in DATASETS:
-        raise ValueError(f"unknown dataset {dataset!r}; expected one of {DATASETS}")
-    if dataset in JOINT_DATASETS:
-        return {
-            "minJointADE": MinJointADE(max_guesses=6),
-            "minJointFDE": MinJointFDE(max_guesses=6),
-            "minJointMR": MinJointMR(max_guesses=6),
-            "CCR": CrossCollisionRate(max_guesses=6),
-            "consistent_minJointMR": ConsistentMinJointMR(max_guesses=6),
-        }
+def single_agent_metrics() -> dict[str, Metric]:
+    """The metrics of a single-agent benchmark (Argoverse 1 / 2): K = 6 and K = 1."""
     return {
         "minADE": MinADE(max_guesses=6),
         "minFDE": MinFDE(max_guesses=6),
@@ -84,7 +84,7 @@ def evaluated_agents(data: HeteroData, dataset: str, rule: str = "current") -> T
     agent = data["agent"]
     h = int(agent.target_mask.size(1)) if "target_mask" in agent else None
     current = agent.visible_mask[:, (h or agent.visible_mask.size(1)) - 1]  # [N]
-    chosen = agent.scored_mask if dataset in JOINT_DATASETS else agent.focal_mask
+    chosen = agent[benchmark(dataset).scored_agents]  # [N]
     has_target = agent.target_mask[:, -1].any(-1) if "target_mask" in agent else torch.zeros_like(current)
     if rule == "fully_visible":
         return chosen & agent.visible_mask.all(dim=1) & has_target
@@ -103,9 +103,10 @@ class Evaluator(nn.Module):
         if agents not in EVAL_AGENTS:
             raise ValueError(f"eval_agents must be one of {EVAL_AGENTS}, got {agents!r}")
         self.dataset = dataset
+        self.joint = benchmark(dataset).joint
         self.agents = agents
         self.num_updates = 0  # batches with at least one evaluated agent since the last reset
-        self.metrics = MetricCollection(_metrics(dataset), prefix=f"{prefix}_", compute_groups=False)
+        self.metrics = MetricCollection(load(benchmark(dataset).metrics)(), prefix=f"{prefix}_", compute_groups=False)
 
     def update(self, data: HeteroData, trajectories: Tensor, probabilities: Tensor) -> int:
         """Update with one batch; returns the number of evaluated agents (0: nothing to score)."""
@@ -119,7 +120,7 @@ class Evaluator(nn.Module):
         prob = probabilities[rows].float()  # [A, K]
         target = agent.target[rows, current]  # [A, F, 2]
         valid = agent.target_mask[rows, current]  # [A, F]
-        if self.dataset not in JOINT_DATASETS:
+        if not self.joint:
             self.metrics.update(pred, target, prob, valid)
             return int(rows.numel())
         batch = agent.batch[rows] if "batch" in agent else torch.zeros_like(rows)  # [A]

@@ -38,19 +38,13 @@ from lightning.pytorch.loggers import CSVLogger
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from datamodules.datamodule import GAMDTPDataModule
+from gamdtp.benchmarks import benchmark, load
 from gamdtp.checkpoint_io import AtomicCheckpointIO
 from gamdtp.model import ForecastingModule
 from gamdtp.preemption import PREEMPTED_STATUS, PreemptionCheckpoint
 from gamdtp.random_state import RandomStateCheckpoint
 
 LINKED = ("dataset", "num_historical_steps", "num_future_steps")
-
-
-SUBMISSION_FILES = {
-    "argoverse1": "argoverse1_submission.h5",
-    "av2": "av2_submission.parquet",
-    "interaction": "interaction_submission.zip",
-}
 
 
 class GAMDTPCLI(LightningCLI):
@@ -92,23 +86,13 @@ class GAMDTPCLI(LightningCLI):
         return kwargs
 
     def before_predict(self) -> None:
-        from gamdtp.submission import (
-            Argoverse1SubmissionWriter,
-            Argoverse2SubmissionWriter,
-            InteractionSubmissionWriter,
-            SubmissionWriter,
-        )
+        from gamdtp.submission import SubmissionWriter
 
         if any(isinstance(callback, SubmissionWriter) for callback in self.trainer.callbacks):
             return
-        writers = {
-            "argoverse1": Argoverse1SubmissionWriter,
-            "av2": Argoverse2SubmissionWriter,
-            "interaction": InteractionSubmissionWriter,
-        }
-        dataset = self.model.dataset
-        path = Path(self.trainer.default_root_dir) / "submission" / SUBMISSION_FILES[dataset]
-        self.trainer.callbacks.append(writers[dataset](path))
+        record = benchmark(self.model.dataset)
+        path = Path(self.trainer.default_root_dir) / "submission" / record.submission_file
+        self.trainer.callbacks.append(load(record.writer)(path))
 
     def after_predict(self) -> None:
         from gamdtp.submission import SubmissionWriter

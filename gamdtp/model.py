@@ -19,8 +19,9 @@ from lightning.pytorch.callbacks import Timer
 from torch import Tensor, nn
 from torch_geometric.data import HeteroData
 
+from gamdtp.benchmarks import BENCHMARKS, benchmark
 from gamdtp.budget import CPUTimeBudget
-from gamdtp.evaluation import DATASETS, JOINT_DATASETS, Evaluator
+from gamdtp.evaluation import Evaluator
 from gamdtp.losses import GAMDTPLoss
 from gamdtp.network import GAMDTP, GAMDTPConfig
 from gamdtp.optim import parameter_groups, warmup_cosine, warmup_cosine_over_time
@@ -65,8 +66,8 @@ class ForecastingModule(LightningModule):
         eval_agents: str = "current",
     ) -> None:
         super().__init__()
-        if dataset not in DATASETS:
-            raise ValueError(f"dataset must be one of {DATASETS}, got {dataset!r}")
+        if dataset not in BENCHMARKS:
+            raise ValueError(f"dataset must be one of {tuple(BENCHMARKS)}, got {dataset!r}")
         self.dataset = dataset
         self.num_historical_steps = num_historical_steps
         self.num_future_steps = num_future_steps
@@ -138,9 +139,10 @@ class ForecastingModule(LightningModule):
         agent, the ego included."""
         agent = data["agent"]
         current = agent.visible_mask[:, self.num_historical_steps - 1]  # [N]
-        if self.dataset == "argoverse1":
-            return agent.focal_mask & current
-        return (agent.scored_mask | agent.focal_mask) & current
+        submitted = torch.zeros_like(current)
+        for mask in benchmark(self.dataset).submitted_agents:
+            submitted = submitted | agent[mask]
+        return submitted & current
 
     def predict_step(self, data: HeteroData, batch_idx: int = 0, dataloader_idx: int = 0) -> Predictions:
         trajectories, probabilities = self.forecast(data)
@@ -258,7 +260,7 @@ class GAMDTPModule(ForecastingModule):
             )
         )
         self.loss = GAMDTPLoss(
-            joint=dataset in JOINT_DATASETS if joint is None else joint,
+            joint=benchmark(dataset).joint if joint is None else joint,
             score_weight=score_weight,
             beta=huber_beta,
             score_target_max=score_target_max,

@@ -17,8 +17,8 @@ from fake_source import FakeSource, reads
 from synthetic_av2 import write_av2_scenario
 
 from datamodules import cache
+from datamodules.benchmarks import make_source
 from datamodules.dataset import build_cache, split_cache_dir
-from datamodules.sources import make_source
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the cache locks are POSIX flock locks")
 

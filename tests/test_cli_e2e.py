@@ -13,8 +13,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from gamdtp.benchmarks import benchmark
 from gamdtp.cli import main
-from gamdtp.lightning_cli import SUBMISSION_FILES, run
+from gamdtp.lightning_cli import run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,6 +66,6 @@ def test_fit_validate_test_predict(dataset: str, sample_data: Path, tmp_path: Pa
         value = cli.trainer.callback_metrics[ranking]
         assert torch.isfinite(value) and value > 0, f"{stage}: {ranking}={value}"
     assert main(["predict", *common, "--ckpt_path", str(checkpoint)]) == 0
-    submission = tmp_path / "run" / "submission" / SUBMISSION_FILES[dataset]
+    submission = tmp_path / "run" / "submission" / benchmark(dataset).submission_file
     assert submission.is_file()
     assert main(["validate-submission", str(submission)]) == 0

@@ -19,10 +19,10 @@ import torch
 from fake_source import FakeSource, make_raw, reads
 
 from datamodules import cache
+from datamodules.benchmarks import make_source
 from datamodules.dataset import CacheNotReadyError, ScenarioDataset, build_cache, split_cache_dir
 from datamodules.errors import ScenarioReadError
 from datamodules.graph import build_graph, graph_to_dict
-from datamodules.sources import make_source
 
 TESTS = Path(__file__).resolve().parent
 

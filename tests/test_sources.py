@@ -9,9 +9,10 @@ from synthetic_argoverse1 import demo_lanes, regular_timestamps, sequence_rows, 
 from synthetic_av2 import write_av2_scenario
 from synthetic_interaction import SyntheticTrack, write_case_csv, write_lanelet2_osm, write_recording
 
+from datamodules.benchmarks import BENCHMARKS, make_source
 from datamodules.dataset import CacheNotReadyError, ScenarioDataset, build_cache
 from datamodules.errors import ScenarioReadError
-from datamodules.sources import SOURCES, check_key, make_source
+from datamodules.sources import check_key
 
 
 def test_av2_keys_are_the_scenario_folders(tmp_path: Path) -> None:
@@ -116,7 +117,7 @@ def test_interaction_missing_map_is_a_named_error_for_each_case(tmp_path: Path) 
 
 
 def test_every_dataset_has_a_source_and_keys_must_be_file_names() -> None:
-    assert sorted(SOURCES) == ["argoverse1", "av2", "interaction"]
+    assert sorted(BENCHMARKS) == ["argoverse1", "av2", "interaction"]
     assert check_key("DR_USA_f10") == "DR_USA_f10"
     for bad in ("../x", "a/b", ".hidden", ""):
         with pytest.raises(ValueError, match="not a safe file name"):

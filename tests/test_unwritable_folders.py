@@ -197,7 +197,7 @@ def test_full_disk_keeps_the_earlier_submission(tmp_path: Path, monkeypatch: pyt
 
 @pytest.mark.parametrize("dataset", ["argoverse1", "av2", "interaction"])
 def test_every_submission_format_into_a_file_instead_of_a_folder(tmp_path: Path, dataset: str) -> None:
-    from gamdtp.submission.writer import FORMATS
+    from gamdtp.benchmarks import BENCHMARKS, load
 
     pytest.importorskip({"argoverse1": "h5py", "av2": "av2", "interaction": "zipfile"}[dataset])
     steps = {"argoverse1": 30, "av2": 60, "interaction": 30}[dataset]
@@ -207,5 +207,5 @@ def test_every_submission_format_into_a_file_instead_of_a_folder(tmp_path: Path,
     blocker = tmp_path / "submission"
     blocker.write_text("not a folder")
     with pytest.raises(UnwritableFolderError, match="is in the way") as info:
-        FORMATS[dataset](predictions, blocker / "file")
+        load(BENCHMARKS[dataset].write)(predictions, blocker / "file")
     assert str(blocker) in _one_line(info.value) and blocker.read_text() == "not a folder"

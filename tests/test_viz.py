@@ -20,9 +20,9 @@ from matplotlib.collections import LineCollection
 from raw_scenarios import hand_made_raw, random_raw
 from synthetic_av2 import write_av2_scenario
 
+from datamodules.benchmarks import make_source
 from datamodules.graph import build_graph
 from datamodules.scenario import POLYLINE_SIDES
-from datamodules.sources import make_source
 from datamodules.transforms import TargetBuilder
 from gamdtp.baselines import ConstantVelocity
 from gamdtp.model import GAMDTPModule

@@ -33,6 +33,7 @@ import numpy as np
 import pandas as pd
 
 from datamodules._optional import MissingExtraError, require
+from gamdtp.benchmarks import BENCHMARKS, load
 from gamdtp.submission.argoverse1 import DATASET_NAME
 from gamdtp.submission.argoverse1 import FUTURE_STEPS as AV1_STEPS
 from gamdtp.submission.argoverse2 import FUTURE_STEPS as AV2_STEPS
@@ -52,15 +53,6 @@ from gamdtp.submission.untrusted import (
     check_parquet,
     check_zip,
 )
-
-DATASETS = ("argoverse1", "av2", "interaction")
-_EXTENSIONS = {
-    ".h5": "argoverse1",
-    ".hdf5": "argoverse1",
-    ".parquet": "av2",
-    ".zip": "interaction",
-    ".csv": "interaction",
-}
 
 
 def _few(values: Iterable[object], limit: int = 5) -> str:
@@ -341,9 +333,6 @@ def check_interaction(
     return problems, f"{len(tables)} scenario files, {cases} cases"
 
 
-CHECKS = {"argoverse1": check_argoverse1, "av2": check_av2, "interaction": check_interaction}
-
-
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gamdtp validate-submission",
@@ -352,7 +341,7 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("file", type=Path, help="the submission file (.h5, .parquet, .zip or .csv)")
-    parser.add_argument("--dataset", choices=DATASETS, help="the format (default: from the file extension)")
+    parser.add_argument("--dataset", choices=sorted(BENCHMARKS), help="the format (default: from the file extension)")
     parser.add_argument(
         "--num-modes",
         type=int,
@@ -373,7 +362,8 @@ def main(argv: list[str] | None = None) -> int:
     """Run the check; exit code 0 when the file is valid, 1 otherwise (2 for a usage error)."""
     args = _parser().parse_args(argv)
     path: Path = args.file
-    dataset = args.dataset or _EXTENSIONS.get(path.suffix.lower())
+    extensions = {suffix: b.name for b in BENCHMARKS.values() for suffix in b.submission_suffixes}
+    dataset = args.dataset or extensions.get(path.suffix.lower())
     if not path.exists():
         print(f"{path}: no such file")
         return 1
@@ -383,9 +373,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.expected is not None and not args.expected.is_dir():
         print(f"{args.expected}: --expected must be a folder")
         return 2
-    num_modes = args.num_modes if args.num_modes is not None else (None if dataset == "interaction" else 6)
+    num_modes = args.num_modes if args.num_modes is not None else BENCHMARKS[dataset].num_modes
     try:
-        problems, summary = CHECKS[dataset](path, num_modes, args.expected, args.max_mib * 2**20)
+        problems, summary = load(BENCHMARKS[dataset].check)(path, num_modes, args.expected, args.max_mib * 2**20)
     except (MissingExtraError, RefusedFile) as error:
         print(f"{path}: {error}")
         return 1

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 import shutil
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -28,20 +28,13 @@ from typing import Any, Literal
 from lightning.pytorch import LightningModule, Trainer
 from lightning.pytorch.callbacks import BasePredictionWriter
 
+from gamdtp.benchmarks import BENCHMARKS, load
 from gamdtp.prediction import Predictions
-from gamdtp.submission.argoverse1 import write_argoverse1_h5
-from gamdtp.submission.argoverse2 import Tracks, write_argoverse2_parquet
-from gamdtp.submission.interaction import YawMode, write_interaction_zip
+from gamdtp.submission.argoverse2 import Tracks
+from gamdtp.submission.interaction import YawMode
 from gamdtp.submission.parts import concatenate, drop_duplicate_scenarios, load_part, save_part
 
 log = logging.getLogger(__name__)
-
-FORMATS: dict[str, Callable[..., Path]] = {
-    "argoverse1": write_argoverse1_h5,
-    "av2": write_argoverse2_parquet,
-    "interaction": write_interaction_zip,
-}
-"""Leaderboard format (= ``Predictions.dataset``) -> ``write(predictions, path, **options)``."""
 
 
 @dataclass
@@ -61,10 +54,10 @@ def merge_parts(part_paths: Sequence[str | Path], output_path: str | Path, datas
             the first copy of a scenario in this order is kept).
         output_path: the leaderboard file to write.
         dataset: ``"argoverse1"``, ``"av2"`` or ``"interaction"``; must match the predictions.
-        options: passed to the format's writer (``tracks=`` for av2, ``yaw_mode=`` for interaction).
+        options: passed to the format's writer (:attr:`gamdtp.benchmarks.Benchmark.write`; ``tracks=`` for av2, ``yaw_mode=`` for interaction).
     """
-    if dataset not in FORMATS:
-        raise ValueError(f"unknown submission format {dataset!r}; choose one of {sorted(FORMATS)}")
+    if dataset not in BENCHMARKS:
+        raise ValueError(f"unknown submission format {dataset!r}; choose one of {sorted(BENCHMARKS)}")
     if not part_paths:
         raise ValueError(
             f"no prediction parts to merge into {output_path}: did predict produce any batch? (with "
@@ -75,7 +68,7 @@ def merge_parts(part_paths: Sequence[str | Path], output_path: str | Path, datas
         if part.dataset != dataset:
             raise ValueError(f"{path}: predictions of dataset {part.dataset!r} cannot go into a {dataset!r} submission")
     merged, duplicates = drop_duplicate_scenarios(concatenate(parts))
-    path = FORMATS[dataset](merged, output_path, **options)
+    path = load(BENCHMARKS[dataset].write)(merged, output_path, **options)
     return MergeResult(path=Path(path), num_scenarios=len(merged.scenario_ids), num_duplicates=duplicates)
 
 

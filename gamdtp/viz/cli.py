@@ -28,10 +28,9 @@ import torch
 from torch_geometric.data import Batch, HeteroData
 
 from datamodules._optional import MissingExtraError, require
+from datamodules.benchmarks import BENCHMARKS, data_benchmark, make_source
 
 DEFAULT_NUM_SCENARIOS = 3
-NUM_VISIBLE_STEPS = {"av2": 2, "argoverse1": 2, "interaction": 3}
-"""HPNet's predict-mask rule per dataset (only used to build ``predict_mask``)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -39,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="gamdtp plot",
         description="Draw scenarios (map, agents, ground truth) and a model's predictions into PNG files.",
     )
-    parser.add_argument("--dataset", required=True, choices=("av2", "argoverse1", "interaction"))
+    parser.add_argument("--dataset", required=True, choices=tuple(BENCHMARKS))
     parser.add_argument("--root", required=True, type=Path, help="the dataset folder (raw layout)")
     parser.add_argument("--split", required=True, help="split folder under --root (train, val, test, ...)")
     parser.add_argument(
@@ -131,7 +130,7 @@ def iter_scenes(args: argparse.Namespace, source: Any) -> Iterator[tuple[str, He
     from datamodules.graph import build_graph
     from datamodules.transforms import TargetBuilder
 
-    targets = TargetBuilder(min(NUM_VISIBLE_STEPS[source.dataset], source.num_historical_steps))
+    targets = TargetBuilder(min(data_benchmark(source.dataset).num_visible_steps, source.num_historical_steps))
     if args.cache_dir is not None:
         from datamodules.dataset import ScenarioDataset
 
@@ -153,7 +152,6 @@ def _file_name(dataset: str, split: str, key: str) -> str:
 
 def draw(args: argparse.Namespace) -> list[Path]:
     """Write one PNG per selected scenario; returns the written paths."""
-    from datamodules.sources import make_source
     from gamdtp.viz.plot import plot_scenario
 
     plt = require("matplotlib.pyplot", "gamdtp plot")
