@@ -36,7 +36,7 @@ import torch
 
 from datamodules import cache
 from datamodules.benchmarks import make_source
-from datamodules.dataset import build_cache
+from datamodules.cache_build import build_cache
 from datamodules.errors import ScenarioReadError, ScenarioSkipped
 from datamodules.graph import build_graph, graph_from_dict, graph_to_dict
 from datamodules.sources import ScenarioSource

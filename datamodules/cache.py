@@ -39,12 +39,15 @@ import pickle
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from datamodules import atomic
 from datamodules.atomic import TMP_MARK, atomic_path
+
+if TYPE_CHECKING:
+    from datamodules.sources import ScenarioSource
 
 CACHE_VERSION = 1
 """Version of the cached scenario layout; bump it when graph.py's output or this format changes."""
@@ -187,3 +190,61 @@ is_temporary = atomic.is_temporary
 
 def file_name(key: str) -> str:
     return f"{key}{SUFFIX}"
+
+
+# ------------------------------------------------------------------------------------------
+# a split's folder, header and manifest
+
+
+def split_cache_dir(cache_dir: str | Path, source: ScenarioSource) -> Path:
+    """The folder holding one source's cache inside ``cache_dir``."""
+    return Path(cache_dir).expanduser() / source.cache_name
+
+
+def default_cache_dir(source: ScenarioSource) -> Path:
+    """``<root>/processed``: where a cache goes when no ``cache_dir`` is given."""
+    return source.root / "processed"
+
+
+def cache_header(source: ScenarioSource) -> dict[str, Any]:
+    """A source's ``cache.json``: format and layout versions, dataset, split, options and their fingerprint."""
+    options = source.options()
+    return {
+        "format": MANIFEST_FORMAT,
+        "cache_version": CACHE_VERSION,
+        "graph_layout": graph_layout_version(),
+        "dataset": source.dataset,
+        "split": source.split,
+        "options": options,
+        "fingerprint": fingerprint(source.dataset, source.split, options),
+    }
+
+
+def header_difference(old: dict[str, Any], new: dict[str, Any]) -> str:
+    """Words for what changed between two cache headers."""
+    changes = []
+
+    def short(value: object) -> str:
+        text = repr(value)
+        return text if len(text) <= 60 else text[:57] + "..."
+
+    for name in ("cache_version", "graph_layout", "dataset", "split"):
+        if old.get(name) != new.get(name):
+            changes.append(f"{name} {short(old.get(name))} -> {short(new.get(name))}")
+    old_options, new_options = old.get("options") or {}, new["options"]
+    for name in sorted(set(old_options) | set(new_options)):
+        if old_options.get(name) != new_options.get(name):
+            changes.append(f"option {name} {short(old_options.get(name))} -> {short(new_options.get(name))}")
+    return ", ".join(changes) or "fingerprint differs"
+
+
+def read_manifest(source: ScenarioSource, cache_dir: str | Path) -> tuple[dict[str, Any] | None, str | None]:
+    """The split's manifest if it is complete and current, else ``None`` and the reason."""
+    directory = split_cache_dir(cache_dir, source)
+    manifest = read_json(directory / MANIFEST_NAME)
+    if manifest is None:
+        return None, f"no {MANIFEST_NAME} in {directory} (not preprocessed, or interrupted)"
+    header = cache_header(source)
+    if manifest.get("fingerprint") != header["fingerprint"]:
+        return None, f"{directory} was built differently: {header_difference(manifest, header)}"
+    return manifest, None

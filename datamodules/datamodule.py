@@ -54,7 +54,9 @@ from torch_geometric.loader import DataLoader
 from torch_geometric.transforms import BaseTransform, Compose
 
 from datamodules.benchmarks import BENCHMARKS, make_source
-from datamodules.dataset import ScenarioDataset, default_cache_dir, ensure_cache, read_manifest
+from datamodules.cache import default_cache_dir, read_manifest
+from datamodules.cache_build import ensure_cache
+from datamodules.dataset import ScenarioDataset
 from datamodules.loader import ResumableDataLoader
 from datamodules.samplers import UnrepeatedDistributedSampler
 from datamodules.sources import ScenarioSource

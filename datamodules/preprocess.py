@@ -33,9 +33,9 @@ from typing import Any
 
 from datamodules.atomic import UnwritableFolderError
 from datamodules.benchmarks import BENCHMARKS, STEP_OPTIONS, make_source
-from datamodules.cache import CacheFileError
+from datamodules.cache import CacheFileError, default_cache_dir, split_cache_dir
+from datamodules.cache_build import ensure_cache
 from datamodules.cache_locks import CacheBusyError
-from datamodules.dataset import default_cache_dir, ensure_cache, split_cache_dir
 from datamodules.errors import ScenarioReadError
 
 

@@ -1,6 +1,6 @@
 """Scenario sources: where the raw scenarios of one dataset split are, and how to read one.
 
-The cache (:mod:`datamodules.dataset`) is the same for every dataset. What differs is only
+The cache (:mod:`datamodules.cache`, built by :mod:`datamodules.cache_build`) is the same for every dataset. What differs is only
 
 * how to list the scenarios of a raw split *cheaply* (:meth:`ScenarioSource.keys`: directory names,
   file names, or the ``case_id`` column of a csv; never a full parse), and

@@ -183,10 +183,10 @@ def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
     if isinstance(error, OSError) and error.errno in _DISK_ERRNOS:  # a full / read-only disk under a library
         return UserError(_one_line(f"cannot write {error.filename or 'a file'}: {error.strerror}"), status=1)
     data_errors: tuple[type[BaseException], ...] = ()
-    if "datamodules.dataset" in sys.modules:
+    if "datamodules.cache_build" in sys.modules:
         from datamodules.cache import CacheFileError
+        from datamodules.cache_build import CacheNotReadyError
         from datamodules.cache_locks import CacheBusyError
-        from datamodules.dataset import CacheNotReadyError
         from datamodules.errors import ScenarioReadError
 
         data_errors = (CacheFileError, CacheNotReadyError, ScenarioReadError, CacheBusyError)

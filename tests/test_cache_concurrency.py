@@ -18,7 +18,8 @@ from synthetic_av2 import write_av2_scenario
 
 from datamodules import cache
 from datamodules.benchmarks import make_source
-from datamodules.dataset import build_cache, split_cache_dir
+from datamodules.cache import split_cache_dir
+from datamodules.cache_build import build_cache
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the cache locks are POSIX flock locks")
 
@@ -30,7 +31,7 @@ _BUILDER = """
 import time
 from pathlib import Path
 from fake_source import FakeSource
-from datamodules.dataset import ensure_cache
+from datamodules.cache_build import ensure_cache
 
 source = FakeSource({root!r}, count={count}, delay={delay}, log_dir={log!r}, variant={variant})
 print("ready", flush=True)

@@ -11,8 +11,8 @@ from jsonargparse import ArgumentParser
 from synthetic_av2 import write_av2_scenario
 from synthetic_interaction import SyntheticTrack, write_lanelet2_osm, write_recording
 
+from datamodules.cache_build import CacheNotReadyError
 from datamodules.datamodule import GAMDTPDataModule
-from datamodules.dataset import CacheNotReadyError
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,9 @@ from fake_source import FakeSource, make_raw, reads
 
 from datamodules import cache
 from datamodules.benchmarks import make_source
-from datamodules.dataset import CacheNotReadyError, ScenarioDataset, build_cache, split_cache_dir
+from datamodules.cache import split_cache_dir
+from datamodules.cache_build import CacheNotReadyError, build_cache
+from datamodules.dataset import ScenarioDataset
 from datamodules.errors import ScenarioReadError
 from datamodules.graph import build_graph, graph_to_dict
 
@@ -92,7 +94,7 @@ import sys
 import threading
 sys.path.insert(0, {tests!r})
 from fake_source import FakeSource
-from datamodules.dataset import build_cache
+from datamodules.cache_build import build_cache
 build_cache(FakeSource({root!r}, count=16, delay=0.15, log_dir={root!r}), {cache!r}, num_workers=2, quiet=True)
 """
 

@@ -10,7 +10,8 @@ from synthetic_av2 import write_av2_scenario
 from synthetic_interaction import SyntheticTrack, write_case_csv, write_lanelet2_osm, write_recording
 
 from datamodules.benchmarks import BENCHMARKS, make_source
-from datamodules.dataset import CacheNotReadyError, ScenarioDataset, build_cache
+from datamodules.cache_build import CacheNotReadyError, build_cache
+from datamodules.dataset import ScenarioDataset
 from datamodules.errors import ScenarioReadError
 from datamodules.sources import check_key
 

@@ -22,7 +22,9 @@ from test_submission_writers import make_predictions
 
 from datamodules import cache
 from datamodules.atomic import UnwritableFolderError, is_temporary
-from datamodules.dataset import ScenarioDataset, build_cache, split_cache_dir
+from datamodules.cache import split_cache_dir
+from datamodules.cache_build import build_cache
+from datamodules.dataset import ScenarioDataset
 from gamdtp.checkpoint_io import AtomicCheckpointIO
 from gamdtp.cli import _user_error
 from gamdtp.cli import main as gamdtp_main
