@@ -1,7 +1,7 @@
 # GAMDTP trained on CPU on the raw EP0 intersection recording (INTERACTION
 # recorded_trackfiles/DR_USA_Intersection_EP0), cut into 40-frame cases (10 observed + 30 future)
 # every `window_stride` frames and split in time: no training window shares a frame with a
-# validation window (see datamodules.readers.interaction.split_windows_in_time).
+# validation window (see datamodules.readers.interaction_recordings.split_windows_in_time).
 #   gamdtp fit --config configs/interaction_ep0_cpu.yaml --data.root /path/to/interaction
 #   gamdtp predict --config configs/interaction_ep0_cpu.yaml --data.root ... --ckpt_path <ckpt>
 # (predict writes the INTERACTION submission for root/test_multi-agent/*_obs.csv)

@@ -39,6 +39,8 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from datamodules.errors import ScenarioReadError, ScenarioSkipped
+from datamodules.readers.interaction import list_interaction_cases, location_of, read_interaction_cases
+from datamodules.readers.interaction_recordings import cut_recording, window_starts
 from datamodules.scenario import RawScenario
 
 JSONValue = Any  # str | int | float | bool | None | list | dict of those
@@ -245,7 +247,7 @@ class InteractionSource(ScenarioSource):
         window_stride: frames between the starts of consecutive recording windows.
         windows: which recording windows this source holds: ``"all"``, or the ``"train"`` /
             ``"val"`` part of a time-based split of each recording
-            (:func:`~datamodules.readers.interaction.split_windows_in_time`, with
+            (:func:`~datamodules.readers.interaction_recordings.split_windows_in_time`, with
             ``val_fraction`` and ``gap_frames``, cut at a frame set by the recording's frame span
             alone, so the training part may use a smaller ``window_stride`` than the validation
             part); each part and stride has its own cache folder.
@@ -347,8 +349,6 @@ class InteractionSource(ScenarioSource):
         return self._is_recording_split
 
     def keys(self) -> list[str]:
-        from datamodules.readers.interaction import list_interaction_cases
-
         self.check_split_dir()
         if not self.is_recording_split():
             if self.windows != "all":
@@ -371,26 +371,11 @@ class InteractionSource(ScenarioSource):
         ]
 
     def _window_starts(self, vehicle_csv: Path) -> list[int]:
-        """The start frames of this source's windows of one recording (frame columns only)."""
-        from datamodules.readers.interaction import pedestrian_file_of, recording_window_starts, split_windows_in_time
-
-        first, last = None, None
-        for path in (vehicle_csv, pedestrian_file_of(vehicle_csv)):
-            if path.is_file():
-                frames = _frame_column(path)
-                if len(frames):
-                    first = min(int(frames.min()), first if first is not None else int(frames.min()))
-                    last = max(int(frames.max()), last if last is not None else int(frames.max()))
-        if first is None or last is None:
-            return []
-        starts = recording_window_starts(first, last, self.window_frames, self.window_stride)
-        if self.windows == "all":
-            return starts
-        train, val = split_windows_in_time(
-            starts, self.window_frames, self.val_fraction, self.gap_frames, span=(first, last),
-            train_fraction=self.train_fraction,
+        """The start frames of this source's windows of one recording."""
+        return window_starts(
+            vehicle_csv, self.window_frames, self.window_stride, self.windows, self.val_fraction, self.gap_frames,
+            self.train_fraction,
         )  # fmt: skip
-        return train if self.windows == "train" else val
 
     def _parse(self, key: str) -> tuple[Path, int]:
         """The file and the case id / start frame of a key."""
@@ -416,8 +401,6 @@ class InteractionSource(ScenarioSource):
         return result
 
     def read_many(self, keys: Sequence[str]) -> Iterator[tuple[str, RawScenario | ScenarioReadError | ScenarioSkipped]]:
-        from datamodules.readers.interaction import cut_recording, location_of, read_interaction_cases
-
         parsed = [self._parse(key) for key in keys]
         path = parsed[0][0]
         if any(other != path for other, _ in parsed):
@@ -468,16 +451,6 @@ class InteractionSource(ScenarioSource):
             **{key: value for key, value in selection.items() if value is not None},  # (older caches lack them)
             "map_files": _file_signature([self.map_dir], "*.osm"),
         }
-
-
-def _frame_column(path: Path) -> Any:
-    """The ``frame_id`` column of a track file (nothing else is parsed)."""
-    import pandas as pd
-
-    try:
-        return pd.read_csv(path, usecols=["frame_id"])["frame_id"].to_numpy()
-    except (OSError, ValueError) as error:
-        raise ScenarioReadError(path, f"cannot read the frame_id column ({error})") from error
 
 
 def _file_signature(folders: Sequence[Path], pattern: str) -> list[list[JSONValue]]:

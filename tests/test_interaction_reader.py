@@ -15,14 +15,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from datamodules.errors import ScenarioReadError, ScenarioSkipped
-from datamodules.readers.interaction import (
-    cut_recording,
-    list_interaction_cases,
-    location_of,
-    read_interaction_cases,
-    recording_window_starts,
-    split_windows_in_time,
-)
+from datamodules.readers.interaction import list_interaction_cases, location_of, read_interaction_cases
+from datamodules.readers.interaction_recordings import cut_recording, recording_window_starts, split_windows_in_time
 from datamodules.readers.lanelet2_osm import load_lanelet2_map
 from datamodules.scenario import AGENT_CATEGORIES, AGENT_TYPES, POLYLINE_SIDES, RawScenario
 from tests.synthetic_interaction import SyntheticTrack, write_case_csv, write_lanelet2_osm, write_recording

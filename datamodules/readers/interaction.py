@@ -7,15 +7,8 @@ Inputs
       ``interesting_agent`` in the test files, which hold the 10 observed frames only. Each case
       is one scenario (:func:`read_interaction_cases`; :func:`list_interaction_cases` lists the case
       ids from the ``case_id`` column alone).
-    * **Raw recordings** (v1.0, ``recorded_trackfiles/<location>/vehicle_tracks_<n>.csv`` with
-      ``track_id, frame_id, timestamp_ms, agent_type, x, y, vx, vy, psi_rad, length, width``, and the
-      sibling ``pedestrian_tracks_<n>.csv`` with ``track_id`` like ``P4`` and no
-      ``psi_rad/length/width``): cut into windows of ``num_historical_steps + num_future_steps``
-      frames every ``stride`` frames (:func:`cut_recording`, :func:`recording_window_starts`); a
-      window is renumbered like a v1.2 case (frames ``1..40``, timestamps ``frame * 100`` ms, track
-      ids ``1..N`` in order of first appearance in the window, vehicles before pedestrians on
-      ties, then by raw id). :func:`split_windows_in_time` splits windows so that no training window
-      shares, or comes within ``gap_frames`` of, a frame of a validation window.
+    * **Raw recordings** (v1.0, ``recorded_trackfiles/<location>/vehicle_tracks_<n>.csv``): cut into
+      windows read like cases, in :mod:`datamodules.readers.interaction_recordings`.
     * The map: the location's lanelet2 ``.osm`` (:mod:`datamodules.readers.lanelet2_osm`).
 
 Steps
@@ -84,7 +77,6 @@ in its ``skipped`` list.
 from __future__ import annotations
 
 import functools
-import math
 import os
 import re
 from collections.abc import Sequence
@@ -130,7 +122,7 @@ _SPLIT_SUFFIX = re.compile(r"_(train|val|obs|test)$")
 # --- csv reading ---------------------------------------------------------------------------------
 
 
-def _read_csv(path: Path, required: Sequence[str], what: str) -> pd.DataFrame:
+def read_csv_columns(path: Path, required: Sequence[str], what: str) -> pd.DataFrame:
     if not path.is_file():
         raise ScenarioReadError(path, f"INTERACTION {what} file not found")
     try:
@@ -143,7 +135,7 @@ def _read_csv(path: Path, required: Sequence[str], what: str) -> pd.DataFrame:
     return frame
 
 
-def _integers(path: Path, values: pd.Series, column: str) -> np.ndarray:
+def integer_column(path: Path, values: pd.Series, column: str) -> np.ndarray:
     """A column of integers (possibly written as floats, ``1.0``) as int64, or an error."""
     numbers = pd.to_numeric(values, errors="coerce").to_numpy(dtype=np.float64)
     bad = ~np.isfinite(numbers) | (numbers != np.round(numbers))
@@ -166,7 +158,7 @@ def list_interaction_cases(csv_path: str | os.PathLike[str]) -> list[int]:
         column = pd.read_csv(path, usecols=["case_id"])["case_id"]
     except ValueError as error:
         raise ScenarioReadError(path, f"missing column(s) ['case_id'] or unreadable csv ({error})") from error
-    return sorted(set(_integers(path, column, "case_id").tolist()))
+    return sorted(set(integer_column(path, column, "case_id").tolist()))
 
 
 def location_of(csv_path: str | os.PathLike[str]) -> str:
@@ -184,7 +176,7 @@ def default_map_path(csv_path: str | os.PathLike[str], location: str) -> Path:
 # --- lanes ---------------------------------------------------------------------------------------
 
 
-def _map_lanes(osm: Path) -> dict[str, np.ndarray]:
+def map_lanes(osm: Path) -> dict[str, np.ndarray]:
     """The lane fields of the map at ``osm``; a map without lanelets is an error."""
     lanelet_map = load_lanelet2_map(osm)
     if lanelet_map.num_lanelets == 0:
@@ -245,7 +237,7 @@ def _lane_fields_cached(lanelet_map: LaneletMap) -> dict[str, np.ndarray]:
 
 
 @dataclass
-class _Rows:
+class TrackRows:
     """Rows of a case file or recording as arrays (one entry per row)."""
 
     track_ids: np.ndarray  # [R] object: raw ids as written
@@ -261,8 +253,8 @@ class _Rows:
     to_predict: np.ndarray | None = None  # [R] int64 0/1
     interesting: np.ndarray | None = None  # [R] int64 0/1
 
-    def take(self, index: np.ndarray | slice) -> _Rows:
-        return _Rows(**{name: None if value is None else value[index] for name, value in vars(self).items()})
+    def take(self, index: np.ndarray | slice) -> TrackRows:
+        return TrackRows(**{name: None if value is None else value[index] for name, value in vars(self).items()})
 
 
 def _agent_types(path: Path, values: pd.Series) -> np.ndarray:
@@ -278,13 +270,13 @@ def _first_duplicate(keys: Sequence[np.ndarray]) -> int:
     return int(np.flatnonzero(duplicated)[0]) if np.any(duplicated) else -1
 
 
-def _rows_from_frame(path: Path, frame: pd.DataFrame, integer_ids: bool = True) -> _Rows:
+def rows_from_frame(path: Path, frame: pd.DataFrame, integer_ids: bool = True) -> TrackRows:
     """Validate and convert a whole table with the v1.2 columns (``case_id`` optional)."""
     where = (lambda i: f" (case {frame['case_id'].iloc[i]})") if "case_id" in frame.columns else (lambda i: "")
     if frame["track_id"].isna().any():
         row = int(np.flatnonzero(frame["track_id"].isna().to_numpy())[0])
         raise ScenarioReadError(path, f"empty track_id (row {row + 2})")
-    frames = _integers(path, frame["frame_id"], "frame_id")
+    frames = integer_column(path, frame["frame_id"], "frame_id")
     track_ids = frame["track_id"].astype(str).to_numpy(dtype=object)
     xy = np.stack([_floats(frame["x"]), _floats(frame["y"])], axis=-1)  # [R, 2]
     bad = ~np.all(np.isfinite(xy), axis=-1)
@@ -301,9 +293,11 @@ def _rows_from_frame(path: Path, frame: pd.DataFrame, integer_ids: bool = True) 
     row = _first_duplicate([*keys, track_ids, frames])
     if row >= 0:
         raise ScenarioReadError(path, f"duplicate rows for track {track_ids[row]} at frame {frames[row]}{where(row)}")
-    rows = _Rows(
+    rows = TrackRows(
         track_ids=track_ids,
-        agent_ids=_integers(path, frame["track_id"], "track_id") if integer_ids else np.zeros(len(frame), np.int64),
+        agent_ids=integer_column(path, frame["track_id"], "track_id")
+        if integer_ids
+        else np.zeros(len(frame), np.int64),
         step=frames - 1,
         timestamp=timestamp,
         agent_type=_agent_types(path, frame["agent_type"]),
@@ -314,8 +308,8 @@ def _rows_from_frame(path: Path, frame: pd.DataFrame, integer_ids: bool = True) 
         width=_floats(frame["width"]),
     )
     if all(column in frame.columns for column in TEST_COLUMNS):
-        rows.to_predict = _integers(path, frame["track_to_predict"].fillna(0), "track_to_predict")
-        rows.interesting = _integers(path, frame["interesting_agent"].fillna(0), "interesting_agent")
+        rows.to_predict = integer_column(path, frame["track_to_predict"].fillna(0), "track_to_predict")
+        rows.interesting = integer_column(path, frame["interesting_agent"].fillna(0), "interesting_agent")
     return rows
 
 
@@ -329,9 +323,9 @@ def _per_track_constant(
     return first
 
 
-def _build_scenario(
+def build_scenario(
     path: Path,
-    rows: _Rows,
+    rows: TrackRows,
     *,
     case_id: int,
     scenario_id: str,
@@ -447,10 +441,10 @@ def read_interaction_cases(
     path = Path(csv_path)
     location = location_of(path)
     osm = Path(map_path) if map_path is not None else default_map_path(path, location)
-    frame = _read_csv(path, CASE_COLUMNS, "case")
-    lanes = _map_lanes(osm)
-    cases = _integers(path, frame["case_id"], "case_id")
-    all_rows = _rows_from_frame(path, frame)
+    frame = read_csv_columns(path, CASE_COLUMNS, "case")
+    lanes = map_lanes(osm)
+    cases = integer_column(path, frame["case_id"], "case_id")
+    all_rows = rows_from_frame(path, frame)
     num_steps = num_historical_steps + num_future_steps
     outside = (all_rows.step < 0) | (all_rows.step >= num_steps)
     if np.any(outside):
@@ -467,7 +461,7 @@ def read_interaction_cases(
         rows = all_rows.take(order[bounds[case_id][0] : bounds[case_id][1]])
         try:
             scenarios.append(
-                _build_scenario(
+                build_scenario(
                     path,
                     rows,
                     case_id=case_id,
@@ -485,176 +479,3 @@ def read_interaction_cases(
                 raise ScenarioSkipped(path, f"case {case_id}: {skip.reason}") from skip
             skipped.append((case_id, skip.reason))
     return scenarios
-
-
-# --- recordings ----------------------------------------------------------------------------------
-
-
-def pedestrian_file_of(vehicle_csv: str | os.PathLike[str]) -> Path:
-    """``pedestrian_tracks_<n>.csv`` next to ``vehicle_tracks_<n>.csv``."""
-    path = Path(vehicle_csv)
-    return path.with_name(path.name.replace("vehicle_tracks", "pedestrian_tracks"))
-
-
-def read_recording(
-    vehicle_csv: str | os.PathLike[str], pedestrian_csv: str | os.PathLike[str] | None = None
-) -> pd.DataFrame:
-    """The rows of a raw recording (vehicles, and pedestrians when the file exists) in one table.
-
-    ``pedestrian_csv`` defaults to the sibling ``pedestrian_tracks_<n>.csv``; a missing default
-    file means "no pedestrians", a missing explicit one is an error. Each file is validated (errors
-    name it). Columns: the v1.0 vehicle columns plus ``source`` (0 vehicle, 1 pedestrian) and
-    ``file``; rows sorted by frame (stable).
-    """
-    vehicle_path = Path(vehicle_csv)
-    tables = [_read_csv(vehicle_path, VEHICLE_TRACK_COLUMNS, "vehicle track").assign(source=0, file=str(vehicle_path))]
-    pedestrian_path = Path(pedestrian_csv) if pedestrian_csv is not None else pedestrian_file_of(vehicle_path)
-    if pedestrian_csv is not None or pedestrian_path.is_file():
-        pedestrians = _read_csv(pedestrian_path, PEDESTRIAN_TRACK_COLUMNS, "pedestrian track")
-        tables.append(
-            pedestrians.assign(psi_rad=np.nan, length=np.nan, width=np.nan, source=1, file=str(pedestrian_path))
-        )
-    for table, path in zip(tables, (vehicle_path, pedestrian_path)):
-        _rows_from_frame(path, table, integer_ids=False)
-    recording = pd.concat(tables, ignore_index=True)
-    recording["frame_id"] = _integers(vehicle_path, recording["frame_id"], "frame_id")
-    return recording.iloc[np.argsort(recording["frame_id"].to_numpy(), kind="stable")].reset_index(drop=True)
-
-
-def _recording_rows(recording: pd.DataFrame) -> tuple[_Rows, np.ndarray]:
-    """Rows of a (frame-sorted) recording with ``agent_ids`` = a track code, and each code's rank.
-
-    The rank orders tracks: vehicles before pedestrians, then by the number in the id, then the id.
-    """
-    rows = _rows_from_frame(Path(recording["file"].iloc[0]), recording, integer_ids=False)
-    rows.step = rows.step + 1  # absolute frames
-    codes, uniques = pd.factorize(pd.MultiIndex.from_arrays([recording["source"].to_numpy(), rows.track_ids]))
-    rows.agent_ids = codes.astype(np.int64)
-
-    def key(track: tuple[int, str]) -> tuple[int, float, str]:
-        number = pd.to_numeric(track[1].lstrip("P"), errors="coerce")
-        return track[0], float(number) if np.isfinite(number) else math.inf, track[1]
-
-    ranked = sorted(range(len(uniques)), key=lambda code: key(uniques[code]))
-    rank = np.empty(len(uniques), dtype=np.int64)
-    rank[ranked] = np.arange(len(uniques))
-    return rows, rank
-
-
-def recording_window_starts(first_frame: int, last_frame: int, window_frames: int, stride: int) -> list[int]:
-    """Start frames ``first_frame + k * stride`` of every window that ends by ``last_frame``."""
-    if stride < 1 or window_frames < 1:
-        raise ValueError(f"stride ({stride}) and window_frames ({window_frames}) must be >= 1")
-    return list(range(first_frame, last_frame - window_frames + 2, stride))
-
-
-@dataclass
-class RecordingWindows:
-    """The result of :func:`cut_recording`: the windows, and those left out with the reason."""
-
-    scenarios: list[RawScenario]
-    skipped: list[tuple[int, str]]  # (start frame, reason)
-    start_frames: list[int]  # every candidate start frame, in order (case_id = index + 1)
-
-
-def cut_recording(
-    vehicle_csv: str | os.PathLike[str],
-    map_path: str | os.PathLike[str] | None = None,
-    stride: int = 10,
-    split: str = "train",
-    start_frames: Sequence[int] | None = None,
-    pedestrian_csv: str | os.PathLike[str] | None = None,
-    num_historical_steps: int = NUM_HISTORICAL_STEPS,
-    num_future_steps: int = NUM_FUTURE_STEPS,
-) -> RecordingWindows:
-    """Cut a raw recording into cases of ``num_historical_steps + num_future_steps`` frames.
-
-    Windows start every ``stride`` frames from the recording's first frame (over both files) and
-    must end by its last frame. ``start_frames`` restricts the result to those windows (each must
-    be one of the candidate starts). The location is the recording's folder name; ``map_path``
-    defaults to ``<root>/maps/<location>.osm``.
-    """
-    vehicle_path = Path(vehicle_csv)
-    location = vehicle_path.parent.name
-    osm = Path(map_path) if map_path is not None else default_map_path(vehicle_path, location)
-    lanes = _map_lanes(osm)
-    recording = read_recording(vehicle_path, pedestrian_csv)
-    window = num_historical_steps + num_future_steps
-    frames = recording["frame_id"].to_numpy()
-    candidates = recording_window_starts(int(frames[0]), int(frames[-1]), window, stride) if len(frames) else []
-    index_of = {start: index for index, start in enumerate(candidates)}
-    wanted = candidates if start_frames is None else [int(start) for start in start_frames]
-    files = (*sorted(set(recording["file"])), str(osm))
-    all_rows, rank = _recording_rows(recording) if len(frames) else (None, None)
-    scenarios: list[RawScenario] = []
-    skipped: list[tuple[int, str]] = []
-    for start in wanted:
-        if start not in index_of:
-            raise ValueError(f"{vehicle_path}: {start} is not a window start (stride {stride}, first {candidates[:1]})")
-        lo, hi = np.searchsorted(frames, [start, start + window])
-        rows = all_rows.take(slice(lo, hi))
-        codes, first = np.unique(rows.agent_ids, return_index=True)
-        renumber = np.empty(len(codes), dtype=np.int64)
-        renumber[np.lexsort((rank[codes], rows.step[first]))] = np.arange(1, len(codes) + 1)
-        rows.agent_ids = renumber[np.searchsorted(codes, rows.agent_ids)]
-        rows.step = rows.step - start
-        rows.timestamp = (rows.step + 1) * 0.1
-        try:
-            scenario = _build_scenario(
-                vehicle_path,
-                rows,
-                case_id=index_of[start] + 1,
-                scenario_id=f"{location}_{vehicle_path.stem}_f{start}",
-                location=location,
-                split=split,
-                lanes=lanes,
-                num_historical_steps=num_historical_steps,
-                num_future_steps=num_future_steps,
-                source_files=files,
-            )
-        except ScenarioSkipped as skip:
-            skipped.append((start, skip.reason))
-            continue
-        scenario.extras.update({"start_frame": start, "stride": stride, "recording": vehicle_path.stem})
-        scenarios.append(scenario)
-    return RecordingWindows(scenarios=scenarios, skipped=skipped, start_frames=candidates)
-
-
-def split_windows_in_time(
-    start_frames: Sequence[int],
-    window_frames: int = NUM_HISTORICAL_STEPS + NUM_FUTURE_STEPS,
-    val_fraction: float = 0.2,
-    gap_frames: int = NUM_HISTORICAL_STEPS + NUM_FUTURE_STEPS,
-    span: tuple[int, int] | None = None,
-    train_fraction: float = 1.0,
-) -> tuple[list[int], list[int]]:
-    """Split window start frames into (train, val) by time, the validation windows last.
-
-    The recording span ``[first, last]`` (``span``, the recording's first and last frame; default
-    ``[first start, last start + window_frames - 1]``) is cut at frame
-    ``B = first + round((1 - val_fraction) * span length)``: validation windows start at ``B`` or
-    later, training windows end before ``B - gap_frames``. So a training window and a validation
-    window never share a frame, and at least ``gap_frames`` frames (default one window, 4 s at
-    10 Hz) separate them; the windows in between are in neither split. With ``span`` given the cut
-    does not depend on the stride, so the two parts may be cut with different strides.
-
-    ``train_fraction < 1`` keeps only the training windows inside the last ``train_fraction`` of the
-    training frames ``[first, B - gap_frames)``, the ones nearest the validation part (for learning
-    curves: less training data, the same validation windows and the same gap).
-    """
-    if not 0.0 < val_fraction < 1.0:
-        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction}")
-    if not 0.0 < train_fraction <= 1.0:
-        raise ValueError(f"train_fraction must be in (0, 1], got {train_fraction}")
-    if gap_frames < 0:
-        raise ValueError(f"gap_frames must be >= 0, got {gap_frames}")
-    starts = sorted(int(start) for start in start_frames)
-    if not starts:
-        return [], []
-    first, last = span if span is not None else (starts[0], starts[-1] + window_frames - 1)
-    boundary = first + math.floor((1.0 - val_fraction) * (last - first + 1) + 0.5)
-    val = [start for start in starts if start >= boundary]
-    train_end = boundary - gap_frames  # the first frame after the training part
-    train_first = train_end - math.floor(train_fraction * (train_end - first) + 0.5)
-    train = [start for start in starts if train_first <= start and start + window_frames - 1 < train_end]
-    return train, val
