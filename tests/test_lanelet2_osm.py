@@ -12,21 +12,23 @@ import numpy as np
 import pytest
 
 from datamodules.errors import ScenarioReadError
-from datamodules.readers import lanelet2_osm
+from datamodules.readers import lanelet2_geometry
+from datamodules.readers.lanelet2_geometry import (
+    align_bounds,
+    lanelet2_centerline,
+    project_utm_origin,
+    segments_intersect,
+    transverse_mercator,
+    utm_zone,
+)
 from datamodules.readers.lanelet2_osm import (
     LANE_CHANGE_BOTH,
     LANE_CHANGE_LEFT,
     LANE_CHANGE_NONE,
     LANE_CHANGE_RIGHT,
-    align_bounds,
     lane_change_type,
-    lanelet2_centerline,
     load_lanelet2_map,
     passable,
-    project_utm_origin,
-    segments_intersect,
-    transverse_mercator,
-    utm_zone,
 )
 from tests.synthetic_interaction import write_lanelet2_osm
 
@@ -64,7 +66,7 @@ def test_transverse_mercator_equator_and_meridian() -> None:
     assert 500000.0 + x[0] == pytest.approx(166021.4431, abs=1e-3)
     assert y[0] == 0.0
     # on the central meridian y = k0 * meridian arc length, integrated independently (float64 Simpson)
-    a, f = lanelet2_osm.WGS84_A, lanelet2_osm.WGS84_F
+    a, f = lanelet2_geometry.WGS84_A, lanelet2_geometry.WGS84_F
     e2 = f * (2 - f)
     for lat in (0.01, 10.0, 45.0, 70.0):
         phi = np.linspace(0.0, math.radians(lat), 20001)
@@ -73,7 +75,7 @@ def test_transverse_mercator_equator_and_meridian() -> None:
         arc = h / 3 * (integrand[0] + integrand[-1] + 4 * integrand[1:-1:2].sum() + 2 * integrand[2:-1:2].sum())
         x, y = transverse_mercator(np.array([lat]), np.array([9.0]), 9.0)
         assert abs(x[0]) < 1e-9
-        assert y[0] == pytest.approx(lanelet2_osm.UTM_K0 * arc, abs=1e-6)
+        assert y[0] == pytest.approx(lanelet2_geometry.UTM_K0 * arc, abs=1e-6)
 
 
 def test_projection_is_local_to_the_origin_and_conformal() -> None:
@@ -83,7 +85,7 @@ def test_projection_is_local_to_the_origin_and_conformal() -> None:
     base = project_utm_origin(np.array([0.01]), np.array([0.01]))[0]
     east = project_utm_origin(np.array([0.01]), np.array([0.01 + step]))[0] - base
     north = project_utm_origin(np.array([0.01 + step]), np.array([0.01]))[0] - base
-    a, f = lanelet2_osm.WGS84_A, lanelet2_osm.WGS84_F
+    a, f = lanelet2_geometry.WGS84_A, lanelet2_geometry.WGS84_F
     e2 = f * (2 - f)
     phi = math.radians(0.01)
     n_radius = a / math.sqrt(1 - e2 * math.sin(phi) ** 2)
