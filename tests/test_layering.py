@@ -44,3 +44,16 @@ def test_the_guard_catches_an_import_of_gamdtp() -> None:
     script = 'import sys\nsys.modules["gamdtp"] = None\nimport gamdtp.network\n'
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, cwd=ROOT)
     assert result.returncode != 0 and "ModuleNotFoundError" in result.stderr
+
+
+MAX_MODULE_LINES = 600
+"""A datamodules module longer than this holds more than one job: split it (docs/ARCHITECTURE.md)."""
+
+
+def test_datamodules_modules_stay_small() -> None:
+    long = {
+        str(path.relative_to(ROOT)): count
+        for path in (ROOT / "datamodules").rglob("*.py")
+        if (count := len(path.read_text().splitlines())) > MAX_MODULE_LINES
+    }
+    assert not long, f"modules over {MAX_MODULE_LINES} lines: {long}"
