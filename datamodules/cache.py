@@ -11,7 +11,7 @@ Every file is written to a hidden temporary file in the same folder, flushed to 
 ``fsync`` and moved into place with ``os.replace``, so a reader never sees a half-written file:
 after a crash a scenario file is either complete or absent (a leftover ``.*.tmp`` is removed on the
 next run). A folder that cannot be written (full, read-only, a file in its place) stops the run with
-:class:`~gamdtp.atomic.UnwritableFolderError`, one line naming the folder, and leaves nothing
+:class:`~datamodules.atomic.UnwritableFolderError`, one line naming the folder, and leaves nothing
 half-written. ``manifest.json`` exists only once every key has been converted or counted as a skip,
 so a split's length is known without looking at the raw files again.
 
@@ -39,12 +39,15 @@ import pickle
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
-from gamdtp import atomic
-from gamdtp.atomic import TMP_MARK, atomic_path
+from datamodules import atomic
+from datamodules.atomic import TMP_MARK, atomic_path
+
+if TYPE_CHECKING:
+    from datamodules.sources import ScenarioSource
 
 CACHE_VERSION = 1
 """Version of the cached scenario layout; bump it when graph.py's output or this format changes."""
@@ -56,7 +59,7 @@ MANIFEST_NAME = "manifest.json"
 SUFFIX = ".pt"
 TMP_SUFFIX = TMP_MARK
 WHAT = "the scenario cache"
-"""What the cache writes, in :class:`~gamdtp.atomic.UnwritableFolderError` messages."""
+"""What the cache writes, in :class:`~datamodules.atomic.UnwritableFolderError` messages."""
 
 
 class CacheFileError(ValueError):
@@ -97,7 +100,7 @@ def fingerprint(dataset: str, split: str, options: Mapping[str, Any]) -> str:
 
 
 def atomic_write(path: Path, write: Any) -> int:
-    """Write ``path`` atomically (:func:`gamdtp.atomic.atomic_path`): ``write(file)`` fills a buffer
+    """Write ``path`` atomically (:func:`datamodules.atomic.atomic_path`): ``write(file)`` fills a buffer
     whose bytes go to a temporary file in the same folder that then replaces ``path``; returns the
     number of bytes. (The buffer first: ``torch.save`` into a file that fails to grow reports a vague
     ``RuntimeError``, a plain write the ``OSError`` itself.)
@@ -187,3 +190,61 @@ is_temporary = atomic.is_temporary
 
 def file_name(key: str) -> str:
     return f"{key}{SUFFIX}"
+
+
+# ------------------------------------------------------------------------------------------
+# a split's folder, header and manifest
+
+
+def split_cache_dir(cache_dir: str | Path, source: ScenarioSource) -> Path:
+    """The folder holding one source's cache inside ``cache_dir``."""
+    return Path(cache_dir).expanduser() / source.cache_name
+
+
+def default_cache_dir(source: ScenarioSource) -> Path:
+    """``<root>/processed``: where a cache goes when no ``cache_dir`` is given."""
+    return source.root / "processed"
+
+
+def cache_header(source: ScenarioSource) -> dict[str, Any]:
+    """A source's ``cache.json``: format and layout versions, dataset, split, options and their fingerprint."""
+    options = source.options()
+    return {
+        "format": MANIFEST_FORMAT,
+        "cache_version": CACHE_VERSION,
+        "graph_layout": graph_layout_version(),
+        "dataset": source.dataset,
+        "split": source.split,
+        "options": options,
+        "fingerprint": fingerprint(source.dataset, source.split, options),
+    }
+
+
+def header_difference(old: dict[str, Any], new: dict[str, Any]) -> str:
+    """Words for what changed between two cache headers."""
+    changes = []
+
+    def short(value: object) -> str:
+        text = repr(value)
+        return text if len(text) <= 60 else text[:57] + "..."
+
+    for name in ("cache_version", "graph_layout", "dataset", "split"):
+        if old.get(name) != new.get(name):
+            changes.append(f"{name} {short(old.get(name))} -> {short(new.get(name))}")
+    old_options, new_options = old.get("options") or {}, new["options"]
+    for name in sorted(set(old_options) | set(new_options)):
+        if old_options.get(name) != new_options.get(name):
+            changes.append(f"option {name} {short(old_options.get(name))} -> {short(new_options.get(name))}")
+    return ", ".join(changes) or "fingerprint differs"
+
+
+def read_manifest(source: ScenarioSource, cache_dir: str | Path) -> tuple[dict[str, Any] | None, str | None]:
+    """The split's manifest if it is complete and current, else ``None`` and the reason."""
+    directory = split_cache_dir(cache_dir, source)
+    manifest = read_json(directory / MANIFEST_NAME)
+    if manifest is None:
+        return None, f"no {MANIFEST_NAME} in {directory} (not preprocessed, or interrupted)"
+    header = cache_header(source)
+    if manifest.get("fingerprint") != header["fingerprint"]:
+        return None, f"{directory} was built differently: {header_difference(manifest, header)}"
+    return manifest, None

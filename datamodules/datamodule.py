@@ -53,11 +53,14 @@ from torch.utils.data import ConcatDataset
 from torch_geometric.loader import DataLoader
 from torch_geometric.transforms import BaseTransform, Compose
 
-from datamodules.dataset import ScenarioDataset, default_cache_dir, ensure_cache, read_manifest
+from datamodules.benchmarks import BENCHMARKS, make_source
+from datamodules.cache import default_cache_dir, read_manifest
+from datamodules.cache_build import ensure_cache
+from datamodules.dataset import ScenarioDataset
 from datamodules.loader import ResumableDataLoader
-from datamodules.sources import SOURCES, ScenarioSource, make_source
+from datamodules.samplers import UnrepeatedDistributedSampler
+from datamodules.sources import ScenarioSource
 from datamodules.transforms import AgentOcclusion, HorizontalFlip, LaneOcclusion, TargetBuilder
-from gamdtp.distributed import UnrepeatedDistributedSampler
 
 log = logging.getLogger(__name__)
 
@@ -150,8 +153,8 @@ class GAMDTPDataModule(LightningDataModule):
         parts: dict[str, list[dict[str, Any]]] | None = None,
     ) -> None:
         super().__init__()
-        if dataset not in SOURCES:
-            raise ValueError(f"data.dataset must be one of {sorted(SOURCES)}, got {dataset!r}")
+        if dataset not in BENCHMARKS:
+            raise ValueError(f"data.dataset must be one of {sorted(BENCHMARKS)}, got {dataset!r}")
         unknown_roles = set(split_options or {}) - set(ROLES)
         if unknown_roles:
             raise ValueError(f"data.split_options keys must be among {ROLES}, got {sorted(unknown_roles)}")

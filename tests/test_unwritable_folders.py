@@ -21,8 +21,10 @@ from lightning.pytorch.callbacks import ModelCheckpoint
 from test_submission_writers import make_predictions
 
 from datamodules import cache
-from datamodules.dataset import ScenarioDataset, build_cache, split_cache_dir
-from gamdtp.atomic import UnwritableFolderError, is_temporary
+from datamodules.atomic import UnwritableFolderError, is_temporary
+from datamodules.cache import split_cache_dir
+from datamodules.cache_build import build_cache
+from datamodules.dataset import ScenarioDataset
 from gamdtp.checkpoint_io import AtomicCheckpointIO
 from gamdtp.cli import _user_error
 from gamdtp.cli import main as gamdtp_main
@@ -197,7 +199,7 @@ def test_full_disk_keeps_the_earlier_submission(tmp_path: Path, monkeypatch: pyt
 
 @pytest.mark.parametrize("dataset", ["argoverse1", "av2", "interaction"])
 def test_every_submission_format_into_a_file_instead_of_a_folder(tmp_path: Path, dataset: str) -> None:
-    from gamdtp.submission.writer import FORMATS
+    from gamdtp.benchmarks import BENCHMARKS, load
 
     pytest.importorskip({"argoverse1": "h5py", "av2": "av2", "interaction": "zipfile"}[dataset])
     steps = {"argoverse1": 30, "av2": 60, "interaction": 30}[dataset]
@@ -207,5 +209,5 @@ def test_every_submission_format_into_a_file_instead_of_a_folder(tmp_path: Path,
     blocker = tmp_path / "submission"
     blocker.write_text("not a folder")
     with pytest.raises(UnwritableFolderError, match="is in the way") as info:
-        FORMATS[dataset](predictions, blocker / "file")
+        load(BENCHMARKS[dataset].write)(predictions, blocker / "file")
     assert str(blocker) in _one_line(info.value) and blocker.read_text() == "not a folder"
