@@ -20,6 +20,7 @@ Usage::
 
     GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset av1 --repeats 5
     GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset interaction --size ep0
+    GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset interaction --size ep0 --breakdown
     python benchmarks/bench_model.py --quick            # generated scenes, small model, 2 repeats
     python benchmarks/bench_model.py --quick --profile
 """
@@ -71,6 +72,11 @@ CONFIGURATIONS: dict[str, dict[str, Any]] = {
     "gamdtp": {"fusion": "gate"},
     "attention_only": {"fusion": "attention"},
     "hpnet": {"fusion": "attention", "num_mamba_layers": 0, "use_score": False},
+}
+BREAKDOWN: dict[str, dict[str, Any]] = {  # HPNet plus one of GAMDTP's three additions
+    "gam_mamba_only": {"fusion": "gate", "num_mamba_layers": 0, "use_score": False},
+    "block_only": {"fusion": "attention", "use_score": False},
+    "score_only": {"fusion": "attention", "num_mamba_layers": 0},
 }
 TARGETS = {"train": 1.15, "infer": 1.10, "memory": 1.15}  # GAMDTP / HPNet
 
@@ -137,6 +143,11 @@ def main(argv: list[str] | None = None) -> int:
         "--size", choices=sorted(SIZES), default="full", help="model size (full: D 128, ep0: the recipe)"
     )
     parser.add_argument("--profile", action="store_true", help="print an operator profile of one GAMDTP step")
+    parser.add_argument(
+        "--breakdown",
+        action="store_true",
+        help="also HPNet plus each of GAMDTP's additions alone (GAM Mamba, block, score)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     config = QUICK if args.quick else SIZES[args.size]
@@ -148,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, {args.threads} thread(s)")
     print(f"scenes: {num_scenes} {source}, H={h}, F={f}, batch size {args.batch_size}; model {config}")
     loss_fn = GAMDTPLoss(joint=benchmark(raws[0].dataset).joint)
-    models = {name: build(overrides, config, h, f, seed=0) for name, overrides in CONFIGURATIONS.items()}
+    configurations = {**CONFIGURATIONS, **(BREAKDOWN if args.breakdown else {})}
+    models = {name: build(overrides, config, h, f, seed=0) for name, overrides in configurations.items()}
     if args.profile:
         profile(*models["gamdtp"], loss_fn, data[0], top=25)
         return 0
