@@ -113,3 +113,18 @@ def test_last_checkpoint_is_the_latest_state(config: Path, tmp_path: Path) -> No
     best = [path for path in checkpoints.glob("*.ckpt") if path.name != "last.ckpt"]
     assert last["global_step"] == 5 and last["epoch"] == 4
     assert sorted(torch.load(path, weights_only=True)["global_step"] for path in best) == [1, 2, 3]
+
+
+def test_the_benchmarks_hpnet_is_the_shipped_hpnet_config() -> None:
+    """bench_model.py's ``hpnet`` row sets exactly what configs/ablation/hpnet.yaml sets, and its breakdown
+    rows each add one of GAMDTP's parts to it (so every row is what its name says)."""
+    from benchmarks.bench_model import BREAKDOWN, CONFIGURATIONS
+
+    shipped = yaml.safe_load((ROOT / "configs" / "ablation" / "hpnet.yaml").read_text())["model"]["init_args"]
+    assert CONFIGURATIONS["hpnet"] == shipped
+    differences = {
+        name: {k for k in shipped if overrides.get(k) != shipped[k]} for name, overrides in BREAKDOWN.items()
+    }
+    assert differences == {
+        "gam_mamba_only": {"fusion"}, "block_only": {"num_mamba_layers"}, "score_only": {"use_score"}
+    }  # fmt: skip
