@@ -18,12 +18,14 @@ import argparse
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.common import min_time_ms  # noqa: E402
 from gamdtp.layers.mamba2 import Mamba2  # noqa: E402
 
 SHAPES = [(120, 32), (60, 9), (60, 2), (294, 10), (66, 10), (484, 6), (110, 6), (200, 1)]  # [rows, L]
@@ -32,15 +34,6 @@ SHAPES = [(120, 32), (60, 9), (60, 2), (294, 10), (66, 10), (484, 6), (110, 6), 
 def one_pass(layer: Callable[[torch.Tensor], torch.Tensor], inputs: list[torch.Tensor]) -> None:
     for x in inputs:
         layer(x).square().mean().backward()
-
-
-def min_time(layer: Callable[[torch.Tensor], torch.Tensor], inputs: list[torch.Tensor], repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        one_pass(layer, inputs)
-        best = min(best, time.perf_counter() - start)
-    return best
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,14 +45,14 @@ def main(argv: list[str] | None = None) -> int:
     layer = Mamba2(64, d_state=16, head_dim=16, expand=2)
     inputs = [torch.randn(rows, length, 64, requires_grad=True) for rows, length in SHAPES]
     one_pass(layer, inputs)  # warm-up
-    eager = min_time(layer, inputs, args.repeats)
+    eager = min_time_ms(partial(one_pass, layer, inputs), args.repeats)
     compiled = torch.compile(layer, dynamic=True)
     start = time.perf_counter()
     one_pass(compiled, inputs)
     compile_s = time.perf_counter() - start
-    fast = min_time(compiled, inputs, args.repeats)
+    fast = min_time_ms(partial(one_pass, compiled, inputs), args.repeats)
     print(f"torch {torch.__version__}, 1 thread; shapes {SHAPES}")
-    print(f"eager {eager * 1e3:.1f} ms, compiled {fast * 1e3:.1f} ms: {fast / eager:.2f}x; compile {compile_s:.1f} s")
+    print(f"eager {eager:.1f} ms, compiled {fast:.1f} ms: {fast / eager:.2f}x; compile {compile_s:.1f} s")
     return 0
 
 

@@ -149,12 +149,13 @@ def read_metrics(folder: Path, monitor: str) -> dict[str, Any]:
     return {"last": metrics(validations[-1]), "best": metrics(best), "best_step": int(best["step"]), "steps": steps}
 
 
-def metric_at_step(folder: Path, monitor: str, step: int) -> float | None:
-    """``monitor`` at the last validation logged at or before optimiser step ``step`` (``None``: none yet)."""
+def metric_at_steps(folder: Path, monitor: str, steps: tuple[int, ...]) -> list[float | None]:
+    """``monitor`` at the last validation logged at or before each optimiser step count of ``steps``
+    (``None``: none yet), from one read of the run's CSV log."""
     _, rows = _log_rows(folder)
     values = [(int(row["step"]), float(row[monitor])) for row in rows if row.get(monitor) not in (None, "")]
-    earlier = [value for at, value in values if at <= step]
-    return earlier[-1] if earlier else None
+    earlier = [[value for at, value in values if at <= step] for step in steps]
+    return [found[-1] if found else None for found in earlier]
 
 
 def execute(runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time: str) -> None:
@@ -206,7 +207,7 @@ def table(
 ) -> str:
     """Markdown: one row per variant, ``mean ± std`` over its finished seeds (sample standard deviation),
     the end-of-run value first and the best-checkpoint value in brackets; then ``monitor`` at each of
-    ``at_steps`` (:func:`metric_at_step`, over the seeds that had validated by then)."""
+    ``at_steps`` (:func:`metric_at_steps`, over the seeds that had validated by then)."""
     results: dict[str, list[dict[str, Any]]] = {}
     folders: dict[str, list[Path]] = {}
     for run in runs:
@@ -224,9 +225,9 @@ def table(
                 last = mean_std([r["last"][key] for r in items if key in r["last"]])
                 best = mean_std([r["best"][key] for r in items if key in r["best"]])
                 cells.append(f"{last} ({best})")
-        for step in at_steps:
-            values = [metric_at_step(folder, monitor, step) for folder in folders[variant]]
-            cells.append(mean_std([value for value in values if value is not None]))
+        per_run = [metric_at_steps(folder, monitor, at_steps) for folder in folders[variant]] if at_steps else []
+        for column in zip(*per_run):  # per_run: [seeds][steps]
+            cells.append(mean_std([value for value in column if value is not None]))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

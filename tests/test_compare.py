@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.compare import Run, budget_overlay, mean_std, metric_at_step, plan_runs, read_metrics, table
+from benchmarks.compare import Run, budget_overlay, mean_std, metric_at_steps, plan_runs, read_metrics, table
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -97,8 +97,7 @@ def test_metric_at_step_reads_the_last_validation_at_or_before_it(tmp_path: Path
         _write_log(run.folder, [{"epoch": 0, "step": s, "val_minJointFDE": f} for s, f in zip(steps, fdes)])
         run.result_file.write_text(json.dumps({"last": {}, "best": {}, "steps": steps[-1]}))
         runs.append(run)
-    assert metric_at_step(runs[0].folder, "val_minJointFDE", 100) == 1.5
-    assert metric_at_step(runs[0].folder, "val_minJointFDE", 149) == 1.7
-    assert metric_at_step(runs[1].folder, "val_minJointFDE", 59) is None
+    assert metric_at_steps(runs[0].folder, "val_minJointFDE", (100, 149)) == [1.5, 1.7]
+    assert metric_at_steps(runs[1].folder, "val_minJointFDE", (59,)) == [None]
     row = table(runs, [], ["val_"], "val_minJointFDE", (50, 130)).splitlines()[2]
     assert row == "| gamdtp | 2 | 164 ± 22 | 2.000 | 2.000 ± 0.707 |"  # step 50: seed 0 alone; 130: 1.5 and 2.5
