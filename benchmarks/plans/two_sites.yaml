@@ -9,3 +9,5 @@ monitor: val_minJointFDE
 variants:
   hpnet: {configs: [configs/ablation/hpnet.yaml]}
   gamdtp: {}
+  # the EP0 screening's closest options together (benchmarks/plans/ep0_screen.yaml): both orders reversed, cars only in the loss
+  gamdtp_best: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored]}
