@@ -167,6 +167,14 @@ class ScenarioData(HeteroData):
         return 0
 
 
+def node_scenes(store: NodeStorage) -> torch.Tensor:
+    """``[num_nodes]`` long: the scene of every node of ``store``, its ``batch`` vector in a PyG
+    :class:`~torch_geometric.data.Batch`, zeros in a single scenario (which has none)."""
+    if "batch" in store:
+        return store.batch
+    return torch.zeros(store.num_nodes, dtype=torch.long, device=store.position.device)
+
+
 def _segments(offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Start point index and polyline index of every segment of flat polylines.
 

@@ -25,6 +25,7 @@ from torch import Tensor, nn
 from torch_geometric.data import HeteroData
 from torchmetrics import Metric, MetricCollection
 
+from datamodules.graph import node_scenes
 from gamdtp.benchmarks import benchmark, load
 from gamdtp.metrics import (
     BrierMinFDE,
@@ -123,7 +124,7 @@ class Evaluator(nn.Module):
         if not self.joint:
             self.metrics.update(pred, target, prob, valid)
             return int(rows.numel())
-        batch = agent.batch[rows] if "batch" in agent else torch.zeros_like(rows)  # [A]
+        batch = node_scenes(agent)[rows]  # [A]
         h = current + 1
         start = agent.position[rows, current]  # [A, 2]
         yaw = trajectory_yaw(pred, start_position=start[:, None], start_heading=agent.heading[rows, current][:, None])

@@ -19,6 +19,7 @@ from lightning.pytorch.callbacks import Timer
 from torch import Tensor, nn
 from torch_geometric.data import HeteroData
 
+from datamodules.graph import node_scenes
 from gamdtp.benchmarks import BENCHMARKS, benchmark
 from gamdtp.budget import CPUTimeBudget
 from gamdtp.evaluation import Evaluator
@@ -32,13 +33,6 @@ LOSS_AGENTS = ("all", "scored")
 
 def num_scenarios(data: HeteroData) -> int:
     return int(getattr(data, "num_graphs", 1) or 1)
-
-
-def agent_batch(data: HeteroData) -> Tensor:
-    agent = data["agent"]
-    if "batch" in agent:
-        return agent.batch
-    return torch.zeros(agent.num_nodes, dtype=torch.long, device=agent.position.device)
 
 
 class ForecastingModule(LightningModule):
@@ -281,7 +275,7 @@ class GAMDTPModule(ForecastingModule):
         supervised = agent.predict_mask  # [N, H]
         if self.hparams.loss_agents == "scored":
             supervised = supervised & agent.scored_mask.unsqueeze(-1)
-        terms = self.loss(output, agent.target, agent.target_mask, supervised, agent_batch(data))
+        terms = self.loss(output, agent.target, agent.target_mask, supervised, node_scenes(agent))
         self.log_dict(
             {f"train_{name}": value for name, value in terms.as_dict().items() if name != "loss"},
             on_step=True,

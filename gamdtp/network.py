@@ -25,7 +25,9 @@ import torch
 from torch import Tensor, nn
 from torch_geometric.data import Batch, HeteroData
 
+from datamodules.graph import node_scenes
 from datamodules.scenario import AGENT_TYPES
+from gamdtp.layers.gam import FUSIONS
 from gamdtp.modules.edges import (
     ORDERS,
     QueryLayout,
@@ -41,9 +43,6 @@ from gamdtp.modules.memory import StreamMemory
 from gamdtp.modules.quality import QualityScore
 from gamdtp.modules.stage import PredictionStage, QueryPoses, StageContext
 from gamdtp.prediction import Predictions, predictions_at_step
-
-FUSIONS = ("gate", "attention", "mamba", "sum")
-
 
 MAMBA_DEFAULTS: dict[str, Any] = {"expand": 1}
 """Mamba2 arguments of every GAMDTP Mamba layer unless ``GAMDTPConfig.mamba_kwargs`` overrides them."""
@@ -295,7 +294,7 @@ class GAMDTP(nn.Module):
             raise ValueError(
                 f"the model expects {h} historical steps, the data has only {agent.position.size(1)} steps"
             )
-        scene = _agent_batch(data)
+        scene = node_scenes(agent)
         layout = QueryLayout.from_visibility(agent.visible_mask[:, :h], scene, c.num_modes, _num_scenes(data))
         n, t = layout.agent, layout.step
         embedding, position, heading = self.encode_states(agent, n, t)  # [P, D], [P, 2], [P]
@@ -341,7 +340,7 @@ class GAMDTP(nn.Module):
         lane = data["lane"]
         device = lane.position.device
         lane_keep = lane.get("visible_mask", torch.ones(lane.num_nodes, dtype=torch.bool, device=device))  # [M]
-        lane_scene = lane.get("batch", torch.zeros(lane.num_nodes, dtype=torch.long, device=device))  # [M]
+        lane_scene = node_scenes(lane)  # [M]
         embedding = self.map_encoder(data)[lane_keep]  # [M', D]
         return embedding, lane.position[lane_keep], lane.heading[lane_keep], lane_scene[lane_keep]
 
@@ -353,13 +352,6 @@ def _num_scenes(data: HeteroData) -> int:
 def _mask(agent: Any, name: str) -> Tensor:
     """An optional ``[N, T]`` mask of the agent store (``visible_mask`` where it is absent)."""
     return agent.get(name, agent.visible_mask)
-
-
-def _agent_batch(data: HeteroData) -> Tensor:
-    agent = data["agent"]
-    if "batch" in agent:
-        return agent.batch
-    return torch.zeros(agent.num_nodes, dtype=torch.long, device=agent.position.device)
 
 
 def _to_dense(values: Tensor, layout: QueryLayout) -> Tensor:

@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
+from datamodules.graph import node_scenes
 from gamdtp.metrics.yaw import trajectory_yaw
 
 if TYPE_CHECKING:
@@ -104,8 +105,7 @@ def predictions_at_step(
     """
     agent = data["agent"]
     rows = agent_mask.nonzero().flatten()  # [A]
-    scene = agent.batch if "batch" in agent else torch.zeros(agent.num_nodes, dtype=torch.long, device=rows.device)
-    batch = scene[rows]  # [A]
+    batch = node_scenes(agent)[rows]  # [A]
     origin = data.origin.view(-1, 2).to(torch.float64)  # [B, 2]
     local = trajectories[rows].detach().to(torch.float64)  # [A, K, F, 2]
     yaw = None

@@ -22,6 +22,7 @@ from datamodules.graph import (
     build_graph,
     graph_from_dict,
     graph_to_dict,
+    node_scenes,
 )
 
 
@@ -212,3 +213,13 @@ def test_graph_to_dict_refuses_numpy_values() -> None:
     data[AGENT].extra = np.zeros(3)
     with pytest.raises(TypeError, match="extra"):
         graph_to_dict(data)
+
+
+def test_node_scenes_single_scenario_and_batch() -> None:
+    graphs = [build_graph(random_raw(seed)) for seed in (1, 2, 5)]
+    single = node_scenes(graphs[0][AGENT])
+    assert single.dtype == torch.long and single.tolist() == [0] * graphs[0][AGENT].num_nodes
+    batch = Batch.from_data_list(graphs)
+    for store in (AGENT, LANE):
+        expected = [i for i, graph in enumerate(graphs) for _ in range(graph[store].num_nodes)]
+        assert node_scenes(batch[store]).tolist() == expected
