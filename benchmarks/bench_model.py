@@ -85,15 +85,7 @@ def build(
     overrides: dict[str, Any], config: dict[str, Any], h: int, f: int, seed: int
 ) -> tuple[GAMDTP, torch.optim.Optimizer]:
     torch.manual_seed(seed)
-    window = min(h, config.get("history_window", h))
-    net = GAMDTP(
-        GAMDTPConfig(
-            **{**config, "history_window": window, "prediction_window": min(h, config.get("prediction_window", h))},
-            num_historical_steps=h,
-            num_future_steps=f,
-            **overrides,
-        )
-    )
+    net = GAMDTP(GAMDTPConfig(**config, num_historical_steps=h, num_future_steps=f, **overrides))
     return net, torch.optim.AdamW(net.parameters(), lr=1e-4)
 
 

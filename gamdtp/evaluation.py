@@ -11,8 +11,8 @@ the official metrics of :mod:`gamdtp.metrics`:
   visible at the current step (or, ``eval_agents="fully_visible"``, HPNet's rule: visible at all
   ``H + F`` steps; :data:`EVAL_AGENTS`), one joint prediction per scenario, the ego (``interesting_agent``)
   excluded from the scores as in the official evaluation; minJointADE, minJointFDE, minJointMR, CCR
-  and consistent-minJointMR (the leaderboard's ranking metric; predicted yaw from
-  :func:`gamdtp.metrics.trajectory_yaw`, smoothed).
+  and consistent-minJointMR (the leaderboard's ranking metric; predicted yaw by the rule that the
+  submission uses, :func:`gamdtp.yaw.yaw_from_current_step`, the module's ``submission_yaw``).
 
 Metric names are ``<stage>_<metric>`` (``val_minFDE``): no "/" so that checkpoint file names that
 include a monitored metric stay flat.
@@ -37,8 +37,8 @@ from gamdtp.metrics import (
     MinJointFDE,
     MinJointMR,
     MissRate,
-    trajectory_yaw,
 )
+from gamdtp.yaw import YAW_RULES, yaw_from_current_step
 
 
 def joint_metrics() -> dict[str, Metric]:
@@ -96,13 +96,17 @@ class Evaluator(nn.Module):
     """The metrics of one dataset and stage, fed with current-step predictions.
 
     ``update(data, trajectories [N, K, F, 2], probabilities [N, K])``: trajectories in the origin
-    frame of ``data`` (the frame of ``agent.target``), one row per agent of the batch.
+    frame of ``data`` (the frame of ``agent.target``), one row per agent of the batch. ``yaw``: the
+    rule (:data:`gamdtp.yaw.YAW_RULES`) of the predicted yaw that CCR's boxes use.
     """
 
-    def __init__(self, dataset: str, prefix: str, agents: str = "current") -> None:
+    def __init__(self, dataset: str, prefix: str, agents: str = "current", yaw: str = "smoothed") -> None:
         super().__init__()
         if agents not in EVAL_AGENTS:
             raise ValueError(f"eval_agents must be one of {EVAL_AGENTS}, got {agents!r}")
+        if yaw not in YAW_RULES:
+            raise ValueError(f"submission_yaw must be one of {YAW_RULES}, got {yaw!r}")
+        self.yaw = yaw  # the rule of the predicted yaw in the collision metrics (the submission's)
         self.dataset = dataset
         self.joint = benchmark(dataset).joint
         self.agents = agents
@@ -127,7 +131,7 @@ class Evaluator(nn.Module):
         batch = node_scenes(agent)[rows]  # [A]
         h = current + 1
         start = agent.position[rows, current]  # [A, 2]
-        yaw = trajectory_yaw(pred, start_position=start[:, None], start_heading=agent.heading[rows, current][:, None])
+        yaw = yaw_from_current_step(pred, start, agent.heading[rows, current], self.yaw)  # [A, K, F]
         ground_truth = dict(
             target_heading=agent.heading[rows, h : h + pred.size(2)],
             target_velocity=agent.velocity[rows, h : h + pred.size(2)],

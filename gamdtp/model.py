@@ -42,7 +42,8 @@ class ForecastingModule(LightningModule):
         dataset: ``"av2"``, ``"argoverse1"`` or ``"interaction"``: picks the metrics and the agents
             that are scored and submitted.
         num_historical_steps, num_future_steps: ``H`` and ``F`` (linked from the data config).
-        submission_yaw: ``"smoothed"`` or ``"diff"`` yaw in the predictions (INTERACTION files).
+        submission_yaw: the yaw rule (:data:`gamdtp.yaw.YAW_RULES`, ``"smoothed"`` or ``"diff"``) of the
+            predictions (the ``psi_rad`` of INTERACTION files) and of the boxes of the collision metrics.
         eval_agents: which scored agents the metrics read, ``"current"`` (visible at the current step)
             or ``"fully_visible"`` (HPNet's INTERACTION validation rule); see
             :data:`gamdtp.evaluation.EVAL_AGENTS`.
@@ -67,8 +68,8 @@ class ForecastingModule(LightningModule):
         self.num_future_steps = num_future_steps
         self.submission_yaw = submission_yaw
         self.eval_agents = eval_agents
-        self.val_metrics = Evaluator(dataset, "val", eval_agents)
-        self.test_metrics = Evaluator(dataset, "test", eval_agents)
+        self.val_metrics = Evaluator(dataset, "val", eval_agents, submission_yaw)
+        self.test_metrics = Evaluator(dataset, "test", eval_agents, submission_yaw)
         self.part_metrics = nn.ModuleDict()  # "<stage>_<part>" -> Evaluator, built in setup()
         self._parts: dict[str, list[str]] = {}
 
@@ -90,7 +91,8 @@ class ForecastingModule(LightningModule):
             for name in names:
                 key = f"{role}_{name}"
                 if key not in self.part_metrics:
-                    self.part_metrics[key] = Evaluator(self.dataset, key, self.eval_agents).to(self.device)
+                    evaluator = Evaluator(self.dataset, key, self.eval_agents, self.submission_yaw)
+                    self.part_metrics[key] = evaluator.to(self.device)
 
     def _evaluate(self, data: HeteroData, role: str, dataloader_idx: int) -> None:
         evaluator = self.val_metrics if role == "val" else self.test_metrics
@@ -161,7 +163,10 @@ class ForecastingModule(LightningModule):
 class GAMDTPModule(ForecastingModule):
     """GAMDTP trained with eq. 10-15 (see :mod:`gamdtp.losses`), AdamW and warm-up + cosine.
 
-    Network arguments are those of :class:`gamdtp.network.GAMDTPConfig`; ``joint`` defaults to
+    ``**network``: the fields of :class:`gamdtp.network.GAMDTPConfig` (``hidden_dim``, ``num_rep``,
+    ``fusion``, ``agent_order``, ...), given flat like the module's own arguments (in a config file
+    ``model.init_args.hidden_dim``; the CLI reads their names, types and defaults from the dataclass, so
+    a new network hyper-parameter is one new field there). ``joint`` defaults to
     ``True`` for INTERACTION (one winner-takes-all mode per scene). ``keep_proposal_below``: at
     inference, keep the proposal of a mode whose predicted quality score is below this value
     (``None``: always the refinement). ``warmup_epochs`` / ``max_epochs`` shape the warm-up +
@@ -189,25 +194,6 @@ class GAMDTPModule(ForecastingModule):
         dataset: str = "av2",
         num_historical_steps: int = 50,
         num_future_steps: int = 60,
-        hidden_dim: int = 128,
-        num_heads: int = 8,
-        num_modes: int = 6,
-        num_rep: int = 2,
-        fusion: str = "gate",
-        use_score: bool = True,
-        num_mamba_layers: int = 1,
-        dropout: float = 0.1,
-        lane_radius: float = 50.0,
-        agent_radius: float = 50.0,
-        history_window: int = 50,
-        prediction_window: int = 50,
-        lane_hops: int = 4,
-        max_num_neighbors: int | None = None,
-        mamba_kwargs: dict[str, Any] | None = None,
-        gam_residual: str = "paper",
-        mode_anchor_std: float | None = None,
-        agent_order: str = "forward",
-        mode_order: str = "forward",
         joint: bool | None = None,
         score_weight: float = 0.01,
         score_target_max: float | None = 1.0,
@@ -221,6 +207,7 @@ class GAMDTPModule(ForecastingModule):
         max_epochs: float = 64,
         schedule_interval: str = "epoch",
         submission_yaw: str = "smoothed",
+        **network: Any,
     ) -> None:
         super().__init__(dataset, num_historical_steps, num_future_steps, submission_yaw, eval_agents)
         if loss_agents not in LOSS_AGENTS:
@@ -229,29 +216,7 @@ class GAMDTPModule(ForecastingModule):
             raise ValueError(f"schedule_interval must be 'epoch', 'step' or 'time', not {schedule_interval!r}")
         self.save_hyperparameters()
         self.net = GAMDTP(
-            GAMDTPConfig(
-                num_historical_steps=num_historical_steps,
-                num_future_steps=num_future_steps,
-                hidden_dim=hidden_dim,
-                num_heads=num_heads,
-                num_modes=num_modes,
-                num_rep=num_rep,
-                fusion=fusion,
-                use_score=use_score,
-                num_mamba_layers=num_mamba_layers,
-                dropout=dropout,
-                lane_radius=lane_radius,
-                agent_radius=agent_radius,
-                history_window=min(history_window, num_historical_steps),
-                prediction_window=min(prediction_window, num_historical_steps),
-                lane_hops=lane_hops,
-                max_num_neighbors=max_num_neighbors,
-                mamba_kwargs=dict(mamba_kwargs or {}),
-                gam_residual=gam_residual,
-                mode_anchor_std=mode_anchor_std,
-                agent_order=agent_order,
-                mode_order=mode_order,
-            )
+            GAMDTPConfig(num_historical_steps=num_historical_steps, num_future_steps=num_future_steps, **network)
         )
         self.loss = GAMDTPLoss(
             joint=benchmark(dataset).joint if joint is None else joint,

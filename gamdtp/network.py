@@ -42,7 +42,6 @@ from gamdtp.modules.map_encoder import MapEncoder
 from gamdtp.modules.memory import StreamMemory
 from gamdtp.modules.quality import QualityScore
 from gamdtp.modules.stage import PredictionStage, QueryPoses, StageContext
-from gamdtp.prediction import Predictions, predictions_at_step
 
 MAMBA_DEFAULTS: dict[str, Any] = {"expand": 1}
 """Mamba2 arguments of every GAMDTP Mamba layer unless ``GAMDTPConfig.mamba_kwargs`` overrides them."""
@@ -62,8 +61,10 @@ class GAMDTPConfig:
         dropout: dropout of the attention coefficients.
         lane_radius: lanes within this distance (m) of a query are its map context.
         agent_radius: agents within this distance (m) at the same step and mode interact.
-        history_window: a query reads its agent's states ``t - history_window .. t``.
-        prediction_window: the Historical Prediction GAM reads the queries of ``t - window .. t - 1``.
+        history_window: a query reads its agent's states ``t - history_window .. t`` (at most ``H``:
+            a larger value is the same edges and is clamped to ``H``; default: all ``H``).
+        prediction_window: the Historical Prediction GAM reads the queries of ``t - window .. t - 1``
+            (at most ``H``, clamped like ``history_window``).
         lane_hops: predecessor/successor hops of the lane-lane graph.
         max_num_neighbors: optional cap of neighbours per query in the radius searches.
         mamba_kwargs: forwarded to every Mamba2 layer (``d_state``, ``head_dim``, ``expand``, ...), over
@@ -96,17 +97,20 @@ class GAMDTPConfig:
     dropout: float = 0.1
     lane_radius: float = 50.0
     agent_radius: float = 50.0
-    history_window: int = 20
-    prediction_window: int = 20
+    history_window: int = 50
+    prediction_window: int = 50
     lane_hops: int = 4
     max_num_neighbors: int | None = None
-    mamba_kwargs: dict[str, Any] = field(default_factory=dict)
+    mamba_kwargs: dict[str, Any] | None = field(default_factory=dict)
     gam_residual: str = "paper"
     mode_anchor_std: float | None = None
     agent_order: str = "forward"
     mode_order: str = "forward"
 
     def __post_init__(self) -> None:
+        self.mamba_kwargs = dict(self.mamba_kwargs or {})
+        self.history_window = min(self.history_window, self.num_historical_steps)
+        self.prediction_window = min(self.prediction_window, self.num_historical_steps)
         for name in ("agent_order", "mode_order"):
             if getattr(self, name) not in ORDERS:
                 raise ValueError(f"{name} must be one of {ORDERS}, got {getattr(self, name)!r}")
@@ -147,33 +151,6 @@ class GAMDTPOutput:
             return self.refinement
         keep = (self.score < keep_proposal_below)[..., None, None]  # [N, H, K, 1, 1]
         return torch.where(keep, self.proposal, self.refinement)
-
-    def to_predictions(
-        self,
-        data: HeteroData,
-        agent_mask: Tensor | None = None,
-        keep_proposal_below: float | None = None,
-        with_yaw: bool = False,
-    ) -> Predictions:
-        """The last-step predictions in **world coordinates** (relative + ``data.origin``).
-
-        ``agent_mask [N]`` selects the agents (default: scored agents visible at the current step).
-        Probabilities are the softmax of the logits, in float64. ``with_yaw`` adds the heading of
-        each predicted displacement (the first from the last observed position; see
-        :func:`gamdtp.prediction.predictions_at_step`).
-        """
-        agent = data["agent"]
-        last = self.valid_mask.size(1) - 1
-        if agent_mask is None:
-            agent_mask = agent.scored_mask & self.valid_mask[:, last]
-        return predictions_at_step(
-            data,
-            self.trajectories(keep_proposal_below)[:, last],
-            torch.softmax(self.logits[:, last].detach().to(torch.float64), dim=-1),
-            agent_mask,
-            last,
-            yaw_mode="diff" if with_yaw else None,
-        )
 
 
 class GAMDTP(nn.Module):

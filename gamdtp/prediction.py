@@ -13,10 +13,12 @@ import torch
 from torch import Tensor
 
 from datamodules.graph import node_scenes
-from gamdtp.metrics.yaw import trajectory_yaw
+from gamdtp.yaw import yaw_from_current_step
 
 if TYPE_CHECKING:
     from torch_geometric.data import HeteroData
+
+    from gamdtp.network import GAMDTPOutput
 
 
 @dataclass
@@ -93,29 +95,24 @@ def predictions_at_step(
     probabilities: Tensor,
     agent_mask: Tensor,
     step: int,
-    yaw_mode: str | None = "smoothed",
+    yaw: str | None = "smoothed",
     dataset: str | None = None,
 ) -> Predictions:
     """World-frame :class:`Predictions` of the agents in ``agent_mask [N]`` of a batch ``data``.
 
     ``trajectories [N, K, F, 2]`` are predicted from historical step ``step`` in the origin frame of
     ``data`` (the frame of ``agent.position``); ``probabilities [N, K]`` are renormalised to sum to one
-    in float64. ``yaw_mode`` (``"smoothed"``, ``"diff"`` or ``None`` for no yaw) picks
-    :func:`gamdtp.metrics.yaw.trajectory_yaw`'s rule, from the agent's position and heading at ``step``.
+    in float64. ``yaw``: the rule of :func:`gamdtp.yaw.yaw_from_current_step` (``"smoothed"``,
+    ``"diff"``, or ``None`` for no yaw), from the agent's position and heading at ``step``.
     """
     agent = data["agent"]
     rows = agent_mask.nonzero().flatten()  # [A]
     batch = node_scenes(agent)[rows]  # [A]
     origin = data.origin.view(-1, 2).to(torch.float64)  # [B, 2]
     local = trajectories[rows].detach().to(torch.float64)  # [A, K, F, 2]
-    yaw = None
-    if yaw_mode is not None:
-        yaw = trajectory_yaw(
-            local,
-            mode=yaw_mode,  # type: ignore[arg-type]
-            start_position=agent.position[rows, step].to(torch.float64)[:, None],
-            start_heading=agent.heading[rows, step].to(torch.float64)[:, None],
-        ).cpu()  # [A, K, F]
+    yaw_rule, yaw = yaw, None
+    if yaw_rule is not None:
+        yaw = yaw_from_current_step(local, agent.position[rows, step], agent.heading[rows, step], yaw_rule).cpu()
     probabilities = probabilities[rows].detach().to(torch.float64).clamp_min(0)  # [A, K]
     probabilities = probabilities / probabilities.sum(-1, keepdim=True).clamp_min(1e-12)
     track_ids = _flatten(agent.track_id)
@@ -129,5 +126,33 @@ def predictions_at_step(
         probabilities=probabilities.cpu(),
         focal_mask=agent.focal_mask[rows].cpu(),
         ego_mask=agent.av_mask[rows].cpu(),
+        yaw=yaw,
+    )
+
+
+def output_predictions(
+    output: GAMDTPOutput,
+    data: HeteroData,
+    agent_mask: Tensor | None = None,
+    keep_proposal_below: float | None = None,
+    yaw: str | None = None,
+) -> Predictions:
+    """The last-step predictions of a :class:`~gamdtp.network.GAMDTPOutput` in **world coordinates**
+    (relative + ``data.origin``), for a network used without the LightningModule.
+
+    ``agent_mask [N]`` selects the agents (default: scored agents visible at the current step).
+    Probabilities are the softmax of the logits, in float64. ``yaw``: as :func:`predictions_at_step`
+    (default: no yaw).
+    """
+    agent = data["agent"]
+    last = output.valid_mask.size(1) - 1
+    if agent_mask is None:
+        agent_mask = agent.scored_mask & output.valid_mask[:, last]
+    return predictions_at_step(
+        data,
+        output.trajectories(keep_proposal_below)[:, last],
+        torch.softmax(output.logits[:, last].detach().to(torch.float64), dim=-1),
+        agent_mask,
+        last,
         yaw=yaw,
     )

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from gamdtp.metrics import trajectory_yaw
+from gamdtp.yaw import trajectory_yaw
 
 
 def _angle_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

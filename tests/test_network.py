@@ -19,6 +19,8 @@ from datamodules.transforms import TargetBuilder
 from gamdtp.losses import GAMDTPLoss
 from gamdtp.network import GAMDTP, MAMBA_DEFAULTS, GAMDTPConfig, GAMDTPOutput
 from gamdtp.optim import parameter_groups
+from gamdtp.prediction import output_predictions
+from gamdtp.yaw import yaw_from_current_step
 
 H, F, K = 6, 4, 3
 TINY = {
@@ -144,10 +146,10 @@ def test_rotating_and_translating_the_scene_moves_the_predictions() -> None:
     model = tiny_model()
     raw = make_raw(3)
     angle, shift = 2.1, np.array([-321.5, 77.25])
-    pred = model(graph(raw)).to_predictions(graph(raw))
+    pred = output_predictions(model(graph(raw)), graph(raw))
     moved = transform_raw(raw, angle, shift)
     out_moved = model(graph(moved))
-    pred_moved = out_moved.to_predictions(graph(moved))
+    pred_moved = output_predictions(out_moved, graph(moved))
     c, s = math.cos(angle), math.sin(angle)
     rot = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
     expected = pred.trajectories @ rot.T + torch.from_numpy(shift)
@@ -194,11 +196,11 @@ def test_predictions_at_a_step_ignore_later_steps() -> None:
     assert not torch.allclose(out_changed.refinement[:, t0 + 1 :], out.refinement[:, t0 + 1 :], atol=1e-3)
 
 
-def test_to_predictions_world_coordinates_and_selection() -> None:
+def test_output_predictions_world_coordinates_and_selection() -> None:
     raws = [make_raw(7), make_raw(8, num_agents=3)]
     batch = Batch.from_data_list([graph(r) for r in raws])
     out = tiny_model()(batch)
-    pred = out.to_predictions(batch, with_yaw=True)
+    pred = output_predictions(out, batch, yaw="diff")
     agent = batch["agent"]
     rows = (agent.scored_mask & agent.visible_mask[:, H - 1]).nonzero().flatten()
     track_ids = [track for scene in agent.track_id for track in scene]
@@ -209,7 +211,11 @@ def test_to_predictions_world_coordinates_and_selection() -> None:
     assert pred.trajectories.dtype == torch.float64 and not pred.trajectories.requires_grad
     assert torch.allclose(pred.probabilities.sum(-1), torch.ones(len(rows), dtype=torch.float64))
     assert pred.yaw.shape == (len(rows), K, F)
-    keep_all = out.to_predictions(batch, keep_proposal_below=float("inf"))
+    expected = yaw_from_current_step(
+        out.refinement[rows, H - 1].double(), agent.position[rows, H - 1], agent.heading[rows, H - 1], "diff"
+    )
+    assert torch.allclose(pred.yaw, expected)
+    keep_all = output_predictions(out, batch, keep_proposal_below=float("inf"))
     assert torch.allclose(keep_all.trajectories, out.proposal[rows, H - 1].double() + origin)
 
 
@@ -354,7 +360,7 @@ def test_real_samples_forward_and_backward(sample_data) -> None:
         loss.total.backward()
         assert loss.num_pairs > 0 and math.isfinite(loss.total.item()), raw.dataset
         assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None), raw.dataset
-        pred = out.to_predictions(data)
+        pred = output_predictions(out, data)
         assert len(pred.track_ids) == int((agent.scored_mask & agent.visible_mask[:, h - 1]).sum()) > 0
 
 

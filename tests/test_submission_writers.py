@@ -10,7 +10,6 @@ import pandas as pd
 import pytest
 import torch
 
-from gamdtp.metrics import trajectory_yaw
 from gamdtp.prediction import Predictions
 from gamdtp.submission import (
     challenge_predictions,
@@ -27,6 +26,7 @@ from gamdtp.submission import (
     write_argoverse2_parquet,
     write_interaction_zip,
 )
+from gamdtp.yaw import trajectory_yaw
 
 
 def make_predictions(
@@ -217,22 +217,19 @@ def test_interaction_columns_match_the_official_example(tmp_path: Path, sample_l
         assert (frame.drop_duplicates(["case_id", "track_id"]).groupby("case_id").interesting_agent.sum() == 1).all()
 
 
-def test_interaction_yaw_options(tmp_path: Path) -> None:
-    predictions = _interaction_predictions(with_yaw=False)
-    tables = read_interaction_submission(write_interaction_zip(predictions, tmp_path / "s.zip", yaw_mode="smoothed"))
+def test_interaction_yaw_is_the_predictions_own(tmp_path: Path) -> None:
+    predictions = _interaction_predictions(with_yaw=True)
+    order = torch.argsort(predictions.probabilities[6:9].mean(0), descending=True, stable=True)
+    table = read_interaction_submission(write_interaction_zip(predictions, tmp_path / "y.zip"))
+    mine = table["DR_CHN_Merging_ZS0_sub.csv"]
+    mine = mine[mine.track_id == int(predictions.track_ids[6])]
+    np.testing.assert_allclose(mine["psi_rad1"], predictions.yaw[6, int(order[0])].numpy(), rtol=0, atol=1e-12)
+    predictions = _interaction_predictions(with_yaw=False)  # built by hand: the default rule of the trajectories
+    tables = read_interaction_submission(write_interaction_zip(predictions, tmp_path / "s.zip"))
     expected = trajectory_yaw(predictions.trajectories)  # [A, K, F]
     table = tables["DR_CHN_Merging_ZS0_sub.csv"]
-    order = torch.argsort(predictions.probabilities[6:9].mean(0), descending=True, stable=True)
     mine = table[table.track_id == int(predictions.track_ids[6])]
     np.testing.assert_allclose(mine["psi_rad1"], expected[6, int(order[0])].numpy(), rtol=0, atol=1e-12)
-    diff = read_interaction_submission(write_interaction_zip(predictions, tmp_path / "d.zip", yaw_mode="diff"))
-    mine = diff["DR_CHN_Merging_ZS0_sub.csv"]
-    mine = mine[mine.track_id == int(predictions.track_ids[6])]
-    np.testing.assert_allclose(
-        mine["psi_rad1"], trajectory_yaw(predictions.trajectories, mode="diff")[6, int(order[0])].numpy(), atol=1e-12
-    )
-    with pytest.raises(ValueError, match="carry no yaw"):
-        write_interaction_zip(predictions, tmp_path / "p.zip", yaw_mode="predicted")
     predictions.ego_mask[:] = False
     with pytest.raises(ValueError, match="0 interesting agents"):
         write_interaction_zip(predictions, tmp_path / "e.zip")

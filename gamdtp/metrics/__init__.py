@@ -39,7 +39,6 @@ _EXPORTS: dict[str, str] = {
     "SelectedModeMetric": "gamdtp.metrics.single_agent",
     "interaction_miss": "gamdtp.metrics.joint",
     "longitudinal_threshold": "gamdtp.metrics.joint",
-    "trajectory_yaw": "gamdtp.metrics.yaw",
 }
 
 __all__ = sorted(_EXPORTS)

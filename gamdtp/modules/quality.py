@@ -28,7 +28,7 @@ embeddings, run causally along time for each (agent, mode), and a two-layer MLP 
 query ``(n, t, k)``; the loss reads the score of the winner-takes-all mode.
 
 **Use at inference.** The paper states no rule. The network exposes the predicted score with its
-outputs; :meth:`gamdtp.network.GAMDTPOutput.to_predictions` outputs the refined trajectories by
+outputs; :meth:`gamdtp.network.GAMDTPOutput.trajectories` (and :func:`gamdtp.prediction.output_predictions`) give the refined trajectories by
 default and, given ``keep_proposal_below``, keeps the proposal for the modes whose predicted score
 is below that threshold (a small score predicts that refinement changes the error little).
 """

@@ -27,7 +27,6 @@ _EXPORTS: dict[str, str] = {
     "interaction_tables": "gamdtp.submission.interaction",
     "load_part": "gamdtp.submission.parts",
     "merge_parts": "gamdtp.submission.writer",
-    "prediction_yaw": "gamdtp.submission.interaction",
     "read_argoverse1_h5": "gamdtp.submission.argoverse1",
     "read_argoverse2_parquet": "gamdtp.submission.argoverse2",
     "read_interaction_submission": "gamdtp.submission.interaction",

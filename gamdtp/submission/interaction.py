@@ -24,16 +24,14 @@ from __future__ import annotations
 import io
 import zipfile
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import pandas as pd
-import torch
 
 from datamodules.atomic import atomic_path
-from gamdtp.metrics.yaw import trajectory_yaw
 from gamdtp.prediction import Predictions
 from gamdtp.submission.parts import SUBMISSION, scenario_rows
+from gamdtp.yaw import trajectory_yaw
 
 FIRST_FRAME = 11
 LAST_FRAME = 40
@@ -41,7 +39,6 @@ FUTURE_STEPS = LAST_FRAME - FIRST_FRAME + 1
 MAX_MODES = 6
 SUFFIX = "_sub.csv"
 KEY_COLUMNS = ["case_id", "track_id", "frame_id", "timestamp_ms", "agent_type", "track_to_predict", "interesting_agent"]
-YawMode = Literal["auto", "predicted", "smoothed", "diff"]
 
 
 def mode_columns(num_modes: int) -> list[str]:
@@ -58,25 +55,6 @@ def interaction_location(scenario_id: str, case_id: int) -> str:
     return scenario_id
 
 
-def prediction_yaw(predictions: Predictions, yaw_mode: YawMode = "auto") -> torch.Tensor:
-    """Yaw [A, K, F] to write.
-
-    ``"predicted"``: ``predictions.yaw`` (required); ``"smoothed"`` / ``"diff"``:
-    :func:`~gamdtp.metrics.yaw.trajectory_yaw` of the trajectories, with ``predictions.yaw[..., 0]``
-    (when given) as the heading of agents that barely move; ``"auto"``: ``predictions.yaw`` when
-    given, else ``"smoothed"``.
-    """
-    if yaw_mode not in ("auto", "predicted", "smoothed", "diff"):
-        raise ValueError(f"yaw_mode must be 'auto', 'predicted', 'smoothed' or 'diff', got {yaw_mode!r}")
-    if yaw_mode == "predicted" and predictions.yaw is None:
-        raise ValueError("yaw_mode='predicted' but the predictions carry no yaw")
-    if predictions.yaw is not None and yaw_mode in ("auto", "predicted"):
-        return predictions.yaw.detach().cpu().double()
-    start_heading = None if predictions.yaw is None else predictions.yaw[..., 0].detach().cpu().double()
-    mode = "diff" if yaw_mode == "diff" else "smoothed"
-    return trajectory_yaw(predictions.trajectories.detach().cpu().double(), mode=mode, start_heading=start_heading)
-
-
 def _track_number(track_id: str, scenario_id: str) -> int:
     try:
         return int(float(track_id))
@@ -84,12 +62,17 @@ def _track_number(track_id: str, scenario_id: str) -> int:
         raise ValueError(f"scenario {scenario_id!r}: INTERACTION track id {track_id!r} is not a number") from error
 
 
-def interaction_tables(predictions: Predictions, yaw_mode: YawMode = "auto") -> dict[str, pd.DataFrame]:
-    """The submission table of every location: ``{location: DataFrame}`` (rows by case, track, frame)."""
+def interaction_tables(predictions: Predictions) -> dict[str, pd.DataFrame]:
+    """The submission table of every location: ``{location: DataFrame}`` (rows by case, track, frame).
+
+    ``psi_rad`` is :attr:`Predictions.yaw`, computed when the predictions were made with the module's
+    ``submission_yaw`` rule (:mod:`gamdtp.yaw`); predictions that carry none (built by hand) get
+    :func:`~gamdtp.yaw.trajectory_yaw`'s default rule of their trajectories."""
     a, k, f, _ = predictions.trajectories.shape
     if f != FUTURE_STEPS:
         raise ValueError(f"INTERACTION submissions need {FUTURE_STEPS} future steps (frames 11-40), got {f}")
-    yaw = prediction_yaw(predictions, yaw_mode).numpy()  # [A, K, F]
+    yaw = predictions.yaw if predictions.yaw is not None else trajectory_yaw(predictions.trajectories.double())
+    yaw = yaw.detach().cpu().double().numpy()  # [A, K, F]
     trajectories = predictions.trajectories.detach().cpu().double().numpy()  # [A, K, F, 2]
     probabilities = predictions.probabilities.detach().cpu().double().numpy()  # [A, K]
     ego = predictions.ego_mask.cpu().numpy()
@@ -127,10 +110,10 @@ def interaction_tables(predictions: Predictions, yaw_mode: YawMode = "auto") -> 
     return tables
 
 
-def write_interaction_zip(predictions: Predictions, path: str | Path, yaw_mode: YawMode = "auto") -> Path:
+def write_interaction_zip(predictions: Predictions, path: str | Path) -> Path:
     """Write ``<location>_sub.csv`` for every location into the zip file ``path`` (atomically)."""
     path = Path(path)
-    tables = interaction_tables(predictions, yaw_mode)
+    tables = interaction_tables(predictions)
     with (
         atomic_path(path, SUBMISSION) as temporary,
         zipfile.ZipFile(temporary, "w", compression=zipfile.ZIP_DEFLATED) as archive,

@@ -12,7 +12,7 @@ the leaderboard file atomically and removes the parts. With ``write_interval="ba
 
 Example::
 
-    writer = InteractionSubmissionWriter("submission/interaction.zip", yaw_mode="smoothed")
+    writer = InteractionSubmissionWriter("submission/interaction.zip")
     Trainer(callbacks=[writer]).predict(model, datamodule=data, return_predictions=False)
 """
 
@@ -31,7 +31,6 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from gamdtp.benchmarks import BENCHMARKS, load
 from gamdtp.prediction import Predictions
 from gamdtp.submission.argoverse2 import Tracks
-from gamdtp.submission.interaction import YawMode
 from gamdtp.submission.parts import concatenate, drop_duplicate_scenarios, load_part, save_part
 
 log = logging.getLogger(__name__)
@@ -54,7 +53,7 @@ def merge_parts(part_paths: Sequence[str | Path], output_path: str | Path, datas
             the first copy of a scenario in this order is kept).
         output_path: the leaderboard file to write.
         dataset: ``"argoverse1"``, ``"av2"`` or ``"interaction"``; must match the predictions.
-        options: passed to the format's writer (:attr:`gamdtp.benchmarks.Benchmark.write`; ``tracks=`` for av2, ``yaw_mode=`` for interaction).
+        options: passed to the format's writer (:attr:`gamdtp.benchmarks.Benchmark.write`; ``tracks=`` for av2).
     """
     if dataset not in BENCHMARKS:
         raise ValueError(f"unknown submission format {dataset!r}; choose one of {sorted(BENCHMARKS)}")
@@ -196,23 +195,14 @@ class Argoverse2SubmissionWriter(SubmissionWriter):
 
 
 class InteractionSubmissionWriter(SubmissionWriter):
-    """Writes the INTERACTION zip of ``<location>_sub.csv`` files.
-
-    Args:
-        yaw_mode: ``"auto"`` (the model's yaw if it gives one, else smoothed), ``"predicted"``,
-            ``"smoothed"`` or ``"diff"`` (see :func:`~gamdtp.submission.interaction.prediction_yaw`).
-    """
+    """Writes the INTERACTION zip of ``<location>_sub.csv`` files; the yaw is the predictions' own (the
+    module's ``submission_yaw`` rule, see :func:`~gamdtp.submission.interaction.interaction_tables`)."""
 
     dataset = "interaction"
 
     def __init__(
         self,
         output_path: str | Path,
-        yaw_mode: YawMode = "auto",
         write_interval: Literal["batch", "epoch"] = "batch",
     ) -> None:
         super().__init__(output_path, write_interval)
-        self.yaw_mode = yaw_mode
-
-    def options(self) -> dict[str, Any]:
-        return {"yaw_mode": self.yaw_mode}

@@ -1,4 +1,6 @@
-"""Yaw of predicted trajectories, for collision metrics and INTERACTION submissions.
+"""Yaw of predicted trajectories: the one rule behind the INTERACTION submissions' ``psi_rad`` and the
+collision boxes of the CCR metric (the leaderboard computes CCR from the submitted yaw, so both use
+the same rule, the module's ``submission_yaw``: :data:`YAW_RULES`).
 
 The INTERACTION README warns that yaw from raw finite differences (``atan2`` of consecutive
 displacements) is noisy and creates false collisions: a 0.1 s step of a slow car is a few
@@ -25,6 +27,9 @@ from typing import Literal
 
 import torch
 from torch import Tensor
+
+YAW_RULES: tuple[str, ...] = ("smoothed", "diff")
+"""The ``mode`` values of :func:`trajectory_yaw` (``GAMDTPModule(submission_yaw=...)``)."""
 
 
 def _fill_undefined(yaw: Tensor, defined: Tensor, fallback: Tensor) -> Tensor:
@@ -64,8 +69,8 @@ def trajectory_yaw(
     """
     if trajectory.dim() < 2 or trajectory.size(-1) != 2:
         raise ValueError(f"trajectory must be [..., F, 2], got {tuple(trajectory.shape)}")
-    if mode not in ("smoothed", "diff"):
-        raise ValueError(f"mode must be 'smoothed' or 'diff', got {mode!r}")
+    if mode not in YAW_RULES:
+        raise ValueError(f"mode must be one of {YAW_RULES}, got {mode!r}")
     batch_shape, num_steps = trajectory.shape[:-2], trajectory.size(-2)
     points = trajectory  # [..., P, 2]; point i + offset is future step i
     offset = 0
@@ -96,3 +101,15 @@ def trajectory_yaw(
     overall_yaw = torch.where(torch.linalg.vector_norm(overall, dim=-1) >= min_displacement, overall_yaw, fallback)
     short = overall_yaw if start_heading is None else torch.where(path < stationary_distance, fallback, overall_yaw)
     return torch.where((path < straight_distance)[..., None], short[..., None].expand_as(yaw), yaw)
+
+
+def yaw_from_current_step(trajectories: Tensor, position: Tensor, heading: Tensor, rule: str = "smoothed") -> Tensor:
+    """Yaw ``[A, K, F]`` of the trajectories ``[A, K, F, 2]`` predicted from each agent's current
+    ``position [A, 2]`` and ``heading [A]`` (the first displacement starts there, and slow agents keep
+    that heading), by ``rule`` (:data:`YAW_RULES`): what both a submission and the CCR metric read."""
+    return trajectory_yaw(
+        trajectories,
+        mode=rule,  # type: ignore[arg-type]
+        start_position=position.to(trajectories)[:, None],
+        start_heading=heading.to(trajectories)[:, None],
+    )
