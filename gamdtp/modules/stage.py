@@ -1,13 +1,30 @@
-"""One prediction stage (used twice, with separate weights: proposal and refinement).
+r"""One prediction stage (used twice, with separate weights: proposal and refinement).
 
-A stage turns initial query embeddings ``[Q, D]`` and the queries' poses into refined embeddings
-and a trajectory per query expressed *in the query's own frame*:
+A stage turns initial query embeddings ``[Q, D]`` (one query per agent ``n``, historical step ``t``
+and mode ``k``) and the queries' poses into refined embeddings and a trajectory per query expressed
+*in the query's own frame*. Against the paper's Method section (HPNet Backbone, Graph Attention Mamba
+Module) and HPNet's backbone:
 
-1. context: agent history -> queries (each query reads its agent's states ``t - W_h .. t``) plus
-   lanes -> queries (lanes within ``lane_radius`` of the query position); both GAM layers start
-   from the same initial embeddings and their outputs are summed, as in HPNet;
-2. :class:`~gamdtp.modules.backbone.GAMBackbone` over the agent / historical / mode graphs;
-3. a two-layer MLP head to ``F x 2`` coordinates.
+1. **context** (:meth:`PredictionStage._encode_context`): the prediction embeddings
+   :math:`P_{t,n,k} = HP(E_m, E_e, E_a^{t,n})` the paper's backbone starts from, "the process
+   method in HPNet". As in HPNet, two bipartite layers read from the same initial query embeddings
+   and their outputs are summed: the **history GAM** (agent history -> queries: each query reads its
+   agent's state embeddings :math:`E_a` of eq. 3 at ``t - W_h .. t``; HPNet's temporal attention)
+   and the **lane GAM** (lanes -> queries: the lane embeddings :math:`E_m` of eq. 4 within
+   ``lane_radius`` of the query position; HPNet's lane attention). HPNet uses plain graph attention
+   here; this implementation uses GAM layers (eq. 5-8) whose Mamba branch runs along time, causally
+   (the paper names the GAM module only for the backbone).
+2. **backbone** (:class:`~gamdtp.modules.backbone.GAMBackbone`): ``N_rep`` x [**Agent GAM** ->
+   **Historical Prediction GAM** -> **Mode GAM**], each a GAM layer (eq. 5-8: Mamba2 branch eq. 5,
+   graph attention eq. 6, gate eq. 7-8), then the Mamba block (section "HPNet Backbone").
+3. **trajectory head**: a two-layer MLP (HPNet's ``MLP(D -> F * 2)``) to the ``F x 2`` coordinates
+   of each query, the trajectory :math:`L_{0,n,k} = \{l_{1,n,k}, \dots, l_{F,n,k}\}` of eq. 2 (here
+   at every historical step ``t``, as in HPNet): the proposal :math:`p` in the proposal stage, the
+   offset :math:`\Delta p` in the refinement stage (:math:`p_{out} = p + \Delta p`, Algorithm 1).
+
+Every edge carries the embedding :math:`E_e = MLP(d_e, \phi_e, \psi_e, \delta_e)` of its relative
+pose (section "HPNet Backbone"; :class:`~gamdtp.modules.embeddings.RelativeEdgeEncoder`), with the
+time difference :math:`\delta_e` on the temporal edges (history, historical prediction) only.
 
 The proposal stage's queries sit at the agents' poses at ``t`` (the same for all modes, so radius
 searches run once per pair and are shared over the modes); the refinement stage's queries sit at
@@ -17,14 +34,13 @@ query-centric. Time differences on temporal edges are those of the observed step
 (``timestamps[t'] - timestamps[t]``) in both stages. The Mamba orders (time per (agent, mode),
 agents by distance to the focal agent at ``t``, modes per pair; :data:`~gamdtp.modules.edges.ORDERS`)
 come from the :class:`StageContext` and are the same for both stages, except the per-query
-``"neighbourhood"`` orders, which each stage builds from its own agent and mode edges; the two
-context GAM layers also run their Mamba branch along time, causally.
+``"neighbourhood"`` orders, which each stage builds from its own agent and mode edges.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -69,6 +85,14 @@ class StageContext:
     temporal_sequences: Tensor  # [S, L] queries along time per (n, k)
     agent_sequences: Tensor | None  # [S, L] queries along agents per (scene, t, k); None: per-query neighbourhoods
     mode_sequences: Tensor | None  # [P, K]; None: per-query neighbourhoods
+
+
+class TimedPoses(NamedTuple):
+    """Poses and times of ``R`` nodes (agent-state pairs, or the query rows of :class:`QueryPoses`)."""
+
+    position: Tensor  # [R, 2]
+    heading: Tensor  # [R]
+    time: Tensor  # [R] seconds
 
 
 @dataclass
@@ -138,9 +162,17 @@ class PredictionStage(nn.Module):
         self.historical_edge_encoder = RelativeEdgeEncoder(hidden_dim, extra_dim=1)
         self.mode_edge_encoder = RelativeEdgeEncoder(hidden_dim)
         self.backbone = GAMBackbone(
-            hidden_dim, num_heads, num_rep, fusion, dropout, num_mamba_layers, mamba_kwargs, gam_residual,
-            agent_order=agent_order, mode_order=mode_order,
-        )  # fmt: skip
+            hidden_dim=hidden_dim,
+            num_heads=num_heads,
+            num_rep=num_rep,
+            fusion=fusion,
+            dropout=dropout,
+            num_mamba_layers=num_mamba_layers,
+            mamba_kwargs=mamba_kwargs,
+            residual=gam_residual,
+            agent_order=agent_order,
+            mode_order=mode_order,
+        )
         self.trajectory_head = TwoLayerMLP(hidden_dim, hidden_dim, num_future_steps * 2)
 
     def forward(
@@ -149,56 +181,68 @@ class PredictionStage(nn.Module):
         """``queries [Q, D]`` -> (embeddings ``[Q, D]``, trajectories ``[Q, F, 2]`` in each query's frame).
 
         ``memory``: streaming inference of one frame (see :mod:`gamdtp.modules.memory`)."""
-        x = self._encode_context(queries, poses, context, memory)  # [Q, D]
-        x = self.backbone(x, self._backbone_graphs(poses, context, memory), memory)  # [Q, D]
-        return x, self.trajectory_head(x).view(-1, self.num_future_steps, 2)
+        x = self._encode_context(queries, poses, context, memory)  # [Q, D] P_{t,n,k}
+        x = self.backbone(x, self._backbone_graphs(poses, context, memory), memory)  # [Q, D] N_rep x 3 GAMs
+        return x, self.trajectory_head(x).view(-1, self.num_future_steps, 2)  # eq. 2: l_1 .. l_F
 
     def _encode_context(
         self, queries: Tensor, poses: QueryPoses, ctx: StageContext, memory: StreamMemory | None
     ) -> Tensor:
+        """The history GAM and the lane GAM from the same ``queries [Q, D]``, summed: ``[Q, D]``, the
+        paper's :math:`P_{t,n,k} = HP(E_m, E_e, E_a^{t,n})` (HPNet's temporal + lane attention)."""
         rows = _Rows(poses, ctx.layout)
         history = rows.from_pair_edges(ctx.history_edges, source_is_row=False)  # [2, E]
         src, dst = history
         geometry = relative_pose(
             ctx.state_position[src], ctx.state_heading[src], poses.position[dst], poses.heading[dst]
         )
-        delta_t = (ctx.state_time[src] - rows.from_pairs(ctx.pair_time)[dst]).unsqueeze(-1)  # [E, 1]
+        delta_t = (ctx.state_time[src] - rows.from_pairs(ctx.pair_time)[dst]).unsqueeze(-1)  # [E, 1] delta_e
         history = rows.relation(
             history, self.history_edge_encoder(geometry, delta_t), ctx.temporal_sequences, source_is_row=False
         )
         lanes = grouped_radius(
-            ctx.lane_position, ctx.lane_scene, poses.position, rows.scene, self.lane_radius, self.max_num_neighbors
+            ctx.lane_position,
+            ctx.lane_scene,
+            poses.position,
+            rows.scene,
+            r=self.lane_radius,
+            max_num_neighbors=self.max_num_neighbors,
         )  # [2, E]
         src, dst = lanes
         geometry = relative_pose(ctx.lane_position[src], ctx.lane_heading[src], poses.position[dst], poses.heading[dst])
         lanes = rows.relation(lanes, self.lane_edge_encoder(geometry), ctx.temporal_sequences, source_is_row=False)
-        x_history = history.attend(self.history_gam, queries, memory, "history", x_src=ctx.state_embedding)  # [Q, D]
-        x_lane = lanes.attend(self.lane_gam, queries, memory, "lane", x_src=ctx.lane_embedding)  # [Q, D]
+        x_history = history.attend(self.history_gam, queries, memory, key="history", x_src=ctx.state_embedding)
+        x_lane = lanes.attend(self.lane_gam, queries, memory, key="lane", x_src=ctx.lane_embedding)  # [Q, D]
         return x_history + x_lane
 
     def _backbone_graphs(self, poses: QueryPoses, ctx: StageContext, memory: StreamMemory | None) -> BackboneGraphs:
+        """The edges, edge embeddings :math:`E_e` and Mamba orders of the Agent, Historical Prediction
+        and Mode GAMs (see :mod:`gamdtp.modules.backbone`)."""
         rows, layout = _Rows(poses, ctx.layout), ctx.layout
-        time = rows.from_pairs(ctx.pair_time)  # [R]
-        same = (poses.position, poses.heading, time)
-        earlier = same  # rows the historical edges read: these rows, or (streaming) the cached ones first
+        current = TimedPoses(poses.position, poses.heading, rows.from_pairs(ctx.pair_time))  # [R]
+        earlier = current  # rows the historical edges read: these rows, or (streaming) the cached ones first
         if memory is not None:
-            earlier = tuple(memory.with_history(f"rows.{i}", value) for i, value in enumerate(same))
+            earlier = TimedPoses(*(memory.with_history(f"rows.{i}", value) for i, value in enumerate(current)))
 
         def relation(
-            edge_index: Tensor, encoder: RelativeEdgeEncoder, sequences: Tensor, source: tuple[Tensor, ...], timed: bool
+            edge_index: Tensor, encoder: RelativeEdgeEncoder, sequences: Tensor, *, source: TimedPoses, timed: bool
         ) -> Relation:
+            """Row-level ``edge_index [2, E]`` from the ``source`` rows to the current rows with their edge
+            embeddings ``E_e`` (``timed``: with the time difference ``delta_e`` among the features)."""
             src, dst = edge_index
-            geometry = relative_pose(source[0][src], source[1][src], poses.position[dst], poses.heading[dst])
-            extra = (source[2][src] - time[dst]).unsqueeze(-1) if timed else None  # [E, 1]
+            geometry = relative_pose(source.position[src], source.heading[src], poses.position[dst], poses.heading[dst])
+            extra = (source.time[src] - current.time[dst]).unsqueeze(-1) if timed else None  # [E, 1]
             return rows.relation(edge_index, encoder(geometry, extra), sequences)
 
-        agent = grouped_radius_graph(poses.position, rows.group, self.agent_radius, self.max_num_neighbors)  # [2, E]
-        historical = rows.from_pair_edges(ctx.historical_edges)  # [2, E]
-        modes = mode_edges(layout.num_pairs, layout.num_modes, poses.position.device)  # [2, E] query level
+        agent = grouped_radius_graph(
+            poses.position, rows.group, r=self.agent_radius, max_num_neighbors=self.max_num_neighbors
+        )  # [2, E] (n', t, k) -> (n, t, k)
+        historical = rows.from_pair_edges(ctx.historical_edges)  # [2, E] (n, t', k) -> (n, t, k)
+        modes = mode_edges(layout.num_pairs, layout.num_modes, poses.position.device)  # [2, E] (n, t, k') -> (n, t, k)
         src, dst = modes
         mode_position, mode_heading = rows.to_queries(poses.position), rows.to_queries(poses.heading)  # [Q, 2], [Q]
         geometry = relative_pose(mode_position[src], mode_heading[src], mode_position[dst], mode_heading[dst])
-        agent_relation = relation(agent, self.agent_edge_encoder, ctx.agent_sequences, same, False)
+        agent_relation = relation(agent, self.agent_edge_encoder, ctx.agent_sequences, source=current, timed=False)
         mode_relation = Relation(modes, self.mode_edge_encoder(geometry), ctx.mode_sequences)
         if self.agent_order == "neighbourhood":
             distance = torch.linalg.vector_norm(poses.position[agent[0]] - poses.position[agent[1]], dim=-1)  # [E]
@@ -209,11 +253,10 @@ class PredictionStage(nn.Module):
             distance = torch.linalg.vector_norm(mode_position[src] - mode_position[dst], dim=-1)  # [E]
             mode_relation.sequences = neighbourhood_sequences(modes, distance, layout.num_queries)  # [Q, K]
             mode_relation.readout = "last"
-        return BackboneGraphs(
-            agent=agent_relation,
-            historical=relation(historical, self.historical_edge_encoder, ctx.temporal_sequences, earlier, True),
-            mode=mode_relation,
+        historical_relation = relation(
+            historical, self.historical_edge_encoder, ctx.temporal_sequences, source=earlier, timed=True
         )
+        return BackboneGraphs(agent=agent_relation, historical=historical_relation, mode=mode_relation)
 
 
 class _Rows:
@@ -244,12 +287,12 @@ class _Rows:
         are pairs)."""
         return expand_rows_over_modes(sequences, self.k) if self.shared else sequences
 
-    def from_pair_edges(self, edge_index: Tensor, source_is_row: bool = True) -> Tensor:
+    def from_pair_edges(self, edge_index: Tensor, *, source_is_row: bool = True) -> Tensor:
         """Pair-level edges ``[2, E]`` at row level (expanded over the modes when rows are queries)."""
-        return edge_index if self.shared else expand_over_modes(edge_index, self.k, source_is_row)
+        return edge_index if self.shared else expand_over_modes(edge_index, self.k, source_is_query=source_is_row)
 
     def relation(
-        self, edge_index: Tensor, edge_attr: Tensor, sequences: Tensor, source_is_row: bool = True
+        self, edge_index: Tensor, edge_attr: Tensor, sequences: Tensor, *, source_is_row: bool = True
     ) -> Relation:
         """Row-level edges and attributes as a relation between queries: when rows are pairs, the
         edges are shared by the ``K`` mode queries of each pair (``group_size = K``), which gives
