@@ -149,14 +149,17 @@ class StreamingPredictor:
         time = torch.full_like(heading, frame.timestamp)  # [P]
         record = {
             "agent_rows": layout.pair_index[:, 0],
-            "state.0": embedding,
-            "state.1": position,
-            "state.2": heading,
-            "state.3": time,
+            "state.embedding": embedding,
+            "state.position": position,
+            "state.heading": heading,
+            "state.time": time,
         }
         history = self._window(c.history_window, include_current=True, record=record)
         historical = self._window(c.prediction_window, include_current=False, record=record)
-        states = [torch.cat([f[f"state.{i}"] for f in history]) for i in range(4)]
+        states = {
+            name: torch.cat([f[f"state.{name}"] for f in history])
+            for name in ("embedding", "position", "heading", "time")
+        }
         lane_embedding, lane_position, lane_heading, lane_scene = self.lanes
         agent_order, mode_order = mamba_orders(layout, position, self.static.focal_mask[n], c.agent_order, c.mode_order)
         ctx = StageContext(
@@ -164,10 +167,10 @@ class StreamingPredictor:
             pair_position=position,
             pair_heading=heading,
             pair_time=time,
-            state_embedding=states[0],
-            state_position=states[1],
-            state_heading=states[2],
-            state_time=states[3],
+            state_embedding=states["embedding"],
+            state_position=states["position"],
+            state_heading=states["heading"],
+            state_time=states["time"],
             lane_embedding=lane_embedding,
             lane_position=lane_position,
             lane_heading=lane_heading,

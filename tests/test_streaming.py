@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 import torch
 from torch_geometric.data import Batch
@@ -86,3 +88,21 @@ def test_streaming_runs_past_the_history_length_and_through_empty_frames() -> No
         assert torch.isfinite(out.refinement).all()
     assert predictor.num_frames == steps + 1
     assert len(predictor.frames) == max(TINY["history_window"], TINY["prediction_window"])
+
+
+def test_streaming_cache_keys_are_names_not_numbers() -> None:
+    """The per-frame records and the Mamba2 caches are keyed by what they hold, never by a position."""
+    torch.manual_seed(0)
+    model = GAMDTP(GAMDTPConfig(**{**TINY, "num_rep": 2, "num_mamba_layers": 2})).eval()
+    data = Batch.from_data_list([graph(make_raw(3, num_agents=6))])
+    predictor = StreamingPredictor(model, data)
+    for t in range(2):
+        assert predictor.step(Frame.from_data(data, t)).agent.numel() > 0
+    keys = set(predictor.states).union(*predictor.frames)
+    assert not sorted(key for key in keys if re.search(r"\.\d+$", key))
+    assert {"agent_rows", "state.embedding", "state.position", "state.heading", "state.time"} <= keys
+    for stage in ("proposal", "refinement"):
+        assert {f"{stage}.rows.{name}" for name in ("position", "heading", "time")} <= keys
+        assert {f"{stage}.{name}" for name in ("history", "lane")} <= keys
+        assert {f"{stage}.{name}.layer{i}" for name in ("historical", "mamba_block") for i in range(2)} <= keys
+    assert "quality" in keys

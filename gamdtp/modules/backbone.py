@@ -127,7 +127,7 @@ class GAMBackbone(nn.Module):
         layers = zip(self.agent_layers, self.historical_layers, self.mode_layers)
         for i, (agent, historical, mode) in enumerate(layers):
             x = graphs.agent.attend(agent, x)  # [Q, D]
-            key = f"historical.{i}"
+            key = f"historical.layer{i}"
             x_src = None if memory is None else memory.with_history(key, x)  # [Q_earlier + Q, D]
             x = graphs.historical.attend(historical, x, memory, key, x_src=x_src)  # [Q, D]
             x = graphs.mode.attend(mode, x)  # [Q, D]

@@ -45,5 +45,5 @@ class MambaBlock(nn.Module):
             if memory is None:
                 x = x + run_along_sequences(layer, norm(x), sequences)  # [Q, D]
             else:
-                x = x + run_mamba_streaming(layer, norm(x), memory, f"mamba_block.{i}")  # [Q, D]
+                x = x + run_mamba_streaming(layer, norm(x), memory, f"mamba_block.layer{i}")  # [Q, D]
         return x

@@ -40,6 +40,9 @@ class StreamMemory:
         states: the Mamba2 caches ``key -> (conv [N*K, ...], ssm [N*K, ...])``, updated in place of
             the dict (the tensors are replaced, never modified).
         prefix: prepended to every key (one prefix per stage, see :meth:`scoped`).
+
+    Keys name what they hold, never a position: ``"state.embedding"``, ``"proposal.rows.heading"``,
+    ``"refinement.historical.layer1"``, ``"proposal.mamba_block.layer0"``, ``"quality"``, ...
     """
 
     num_slots: int

@@ -222,7 +222,7 @@ class PredictionStage(nn.Module):
         current = TimedPoses(poses.position, poses.heading, rows.from_pairs(ctx.pair_time))  # [R]
         earlier = current  # rows the historical edges read: these rows, or (streaming) the cached ones first
         if memory is not None:
-            earlier = TimedPoses(*(memory.with_history(f"rows.{i}", value) for i, value in enumerate(current)))
+            earlier = TimedPoses(*(memory.with_history(f"rows.{name}", v) for name, v in current._asdict().items()))
 
         def relation(
             edge_index: Tensor, encoder: RelativeEdgeEncoder, sequences: Tensor, *, source: TimedPoses, timed: bool
