@@ -41,7 +41,7 @@ from gamdtp.modules.heads import ProbabilityHead, ProposalEmbedding, anchor_fram
 from gamdtp.modules.map_encoder import MapEncoder
 from gamdtp.modules.memory import StreamMemory
 from gamdtp.modules.quality import QualityScore
-from gamdtp.modules.stage import PredictionStage, QueryPoses, StageContext
+from gamdtp.modules.stage import AgentStates, LaneNodes, PredictionStage, QueryPoses, StageContext, TimedPoses
 from gamdtp.prediction import Predictions, predictions_at_step
 
 MAMBA_DEFAULTS: dict[str, Any] = {"expand": 1}
@@ -233,8 +233,8 @@ class GAMDTP(nn.Module):
             logits=dense(logits),
             score=None if score is None else dense(score),
             valid_mask=layout.pair_index >= 0,
-            frame_position=_pairs_to_dense(ctx.pair_position, layout),
-            frame_heading=_pairs_to_dense(ctx.pair_heading, layout),
+            frame_position=_pairs_to_dense(ctx.pairs.position, layout),
+            frame_heading=_pairs_to_dense(ctx.pairs.heading, layout),
         )
 
     def decode(
@@ -244,12 +244,12 @@ class GAMDTP(nn.Module):
         in the origin frame, logits ``[Q]`` and the quality score ``[Q]`` (or None). ``memory``:
         streaming inference of one frame (:mod:`gamdtp.streaming`)."""
         layout = ctx.layout
-        frame_position = layout.expand(ctx.pair_position)  # [Q, 2]
-        frame_heading = layout.expand(ctx.pair_heading)  # [Q]
+        frame_position = layout.expand(ctx.pairs.position)  # [Q, 2]
+        frame_heading = layout.expand(ctx.pairs.heading)  # [Q]
         queries = self.mode_tokens.weight.repeat(layout.num_pairs, 1)  # [Q, D]
         scoped = (lambda name: None) if memory is None else memory.scoped
         proposal_embedding, proposal = self.proposal(
-            queries, QueryPoses(ctx.pair_position, ctx.pair_heading, shared_over_modes=True), ctx, scoped("proposal")
+            queries, QueryPoses(ctx.pairs.position, ctx.pairs.heading, shared_over_modes=True), ctx, scoped("proposal")
         )  # [Q, D], [Q, F, 2]
         if self.mode_anchors is not None:
             proposal = (proposal.view(layout.num_pairs, layout.num_modes, -1, 2) + self.mode_anchors).flatten(0, 1)
@@ -298,25 +298,47 @@ class GAMDTP(nn.Module):
         layout = QueryLayout.from_visibility(agent.visible_mask[:, :h], scene, c.num_modes, _num_scenes(data))
         n, t = layout.agent, layout.step
         embedding, position, heading = self.encode_states(agent, n, t)  # [P, D], [P, 2], [P]
-        time = data.timestamps.view(layout.num_scenes, -1)[layout.scene, t]  # [P]
-        lane_embedding, lane_position, lane_heading, lane_scene = self.encode_map(data)
-        agent_order, mode_order = mamba_orders(layout, position, agent.focal_mask[n], c.agent_order, c.mode_order)
-        return StageContext(
-            layout=layout,
-            pair_position=position,
-            pair_heading=heading,
-            pair_time=time,
-            state_embedding=embedding,
-            state_position=position,
-            state_heading=heading,
-            state_time=time,
-            lane_embedding=lane_embedding,
-            lane_position=lane_position,
-            lane_heading=lane_heading,
-            lane_scene=lane_scene,
+        pairs = TimedPoses(position, heading, data.timestamps.view(layout.num_scenes, -1)[layout.scene, t])  # [P]
+        return self.stage_context(
+            layout,
+            pairs=pairs,
+            focal=agent.focal_mask[n],
+            states=AgentStates(embedding, *pairs),  # the agent-state nodes are the pairs
+            lanes=LaneNodes(*self.encode_map(data)),
             history_edges=temporal_pair_edges(layout, 0, c.history_window),
             historical_edges=temporal_pair_edges(layout, 1, c.prediction_window),
             temporal_sequences=temporal_sequences(layout),
+        )
+
+    def stage_context(
+        self,
+        layout: QueryLayout,
+        *,
+        pairs: TimedPoses,
+        focal: Tensor,
+        states: AgentStates,
+        lanes: LaneNodes,
+        history_edges: Tensor,
+        historical_edges: Tensor,
+        temporal_sequences: Tensor,
+    ) -> StageContext:
+        """The :class:`StageContext` of the queries of ``layout``, with the Agent and Mode GAMs' Mamba
+        orders of the config (from the pairs' positions and ``focal [P]``, the pairs' focal flags).
+
+        The one builder of both passes: the full pass (:meth:`encode`: every pair of the history,
+        ``states`` = the pairs) and streaming (:class:`~gamdtp.streaming.StreamingPredictor`: the
+        current frame's pairs, ``states`` and ``historical_edges`` over the cached frames). Shapes:
+        see :class:`StageContext`."""
+        c = self.config
+        agent_order, mode_order = mamba_orders(layout, pairs.position, focal, c.agent_order, c.mode_order)
+        return StageContext(
+            layout=layout,
+            pairs=pairs,
+            states=states,
+            lanes=lanes,
+            history_edges=history_edges,
+            historical_edges=historical_edges,
+            temporal_sequences=temporal_sequences,
             agent_sequences=agent_order,
             mode_sequences=mode_order,
         )

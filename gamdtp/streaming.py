@@ -40,9 +40,9 @@ import torch
 from torch import Tensor
 from torch_geometric.data import HeteroData
 
-from gamdtp.modules.edges import QueryLayout, mamba_orders
+from gamdtp.modules.edges import QueryLayout
 from gamdtp.modules.memory import StreamMemory
-from gamdtp.modules.stage import StageContext
+from gamdtp.modules.stage import AgentStates, LaneNodes, TimedPoses
 from gamdtp.network import GAMDTP
 
 
@@ -128,7 +128,7 @@ class StreamingPredictor:
         self.static = scene["agent"]
         self.num_agents = int(self.static.type.numel())
         with torch.no_grad():
-            self.lanes = model.encode_map(scene)
+            self.lanes = LaneNodes(*model.encode_map(scene))
         self.reset()
 
     def reset(self) -> None:
@@ -146,40 +146,21 @@ class StreamingPredictor:
         layout = QueryLayout.from_visibility(visible, torch.zeros_like(frame.visible, dtype=torch.long), k, 1)
         n = layout.agent  # [P]
         embedding, position, heading = self.model.encode_states(_FrameAgent(frame, self.static), n, layout.step)
-        time = torch.full_like(heading, frame.timestamp)  # [P]
-        record = {
-            "agent_rows": layout.pair_index[:, 0],
-            "state.embedding": embedding,
-            "state.position": position,
-            "state.heading": heading,
-            "state.time": time,
-        }
+        pairs = TimedPoses(position, heading, torch.full_like(heading, frame.timestamp))  # [P]
+        record = {"agent_rows": layout.pair_index[:, 0]}  # this frame's cache entries
+        record.update((f"state.{name}", value) for name, value in AgentStates(embedding, *pairs)._asdict().items())
         history = self._window(c.history_window, include_current=True, record=record)
         historical = self._window(c.prediction_window, include_current=False, record=record)
-        states = {
-            name: torch.cat([f[f"state.{name}"] for f in history])
-            for name in ("embedding", "position", "heading", "time")
-        }
-        lane_embedding, lane_position, lane_heading, lane_scene = self.lanes
-        agent_order, mode_order = mamba_orders(layout, position, self.static.focal_mask[n], c.agent_order, c.mode_order)
-        ctx = StageContext(
-            layout=layout,
-            pair_position=position,
-            pair_heading=heading,
-            pair_time=time,
-            state_embedding=states["embedding"],
-            state_position=states["position"],
-            state_heading=states["heading"],
-            state_time=states["time"],
-            lane_embedding=lane_embedding,
-            lane_position=lane_position,
-            lane_heading=lane_heading,
-            lane_scene=lane_scene,
+        states = (torch.cat([rows[f"state.{name}"] for rows in history]) for name in AgentStates._fields)
+        ctx = self.model.stage_context(
+            layout,
+            pairs=pairs,
+            focal=self.static.focal_mask[n],
+            states=AgentStates(*states),  # [S] the last W_h frames' states, oldest first, then this frame's
+            lanes=self.lanes,
             history_edges=_window_edges(history, n),
             historical_edges=_window_edges(historical, n),
             temporal_sequences=torch.arange(layout.num_queries, device=device).view(-1, 1),
-            agent_sequences=agent_order,
-            mode_sequences=mode_order,
         )
         slots = (n.unsqueeze(-1) * k + torch.arange(k, device=device)).reshape(-1)  # [Q]
         memory = StreamMemory(self.num_agents * k, slots, historical, record, self.states)
@@ -190,13 +171,13 @@ class StreamingPredictor:
             logits, score = position.new_zeros(0), None if self.model.quality_score is None else position.new_zeros(0)
         self.frames = (self.frames + [record])[-max(c.history_window, c.prediction_window, 1) :]
         self.num_frames += 1
-        pairs = (layout.num_pairs, k)
+        per_pair = (layout.num_pairs, k)
         return FramePrediction(
             agent=n,
-            proposal=proposal.view(*pairs, c.num_future_steps, 2),
-            refinement=refinement.view(*pairs, c.num_future_steps, 2),
-            logits=logits.view(pairs),
-            score=None if score is None else score.view(pairs),
+            proposal=proposal.view(*per_pair, c.num_future_steps, 2),
+            refinement=refinement.view(*per_pair, c.num_future_steps, 2),
+            logits=logits.view(per_pair),
+            score=None if score is None else score.view(per_pair),
             frame_position=position,
             frame_heading=heading,
         )

@@ -60,39 +60,54 @@ from gamdtp.modules.geometry import relative_pose
 from gamdtp.modules.memory import StreamMemory
 
 
-@dataclass
-class StageContext:
-    """Everything a stage reads besides its queries; built once per forward by the network.
-
-    Shapes: ``P`` (agent, step) pairs = agent-state nodes, ``M`` lanes, ``Q = P * K`` queries.
-    """
-
-    layout: QueryLayout
-    pair_position: Tensor  # [P, 2] the agent's position at the pair's step
-    pair_heading: Tensor  # [P]
-    pair_time: Tensor  # [P] seconds
-    state_embedding: Tensor  # [S, D] agent states the history edges read (the pairs, S = P, in a full pass)
-    state_position: Tensor  # [S, 2]
-    state_heading: Tensor  # [S]
-    state_time: Tensor  # [S] seconds
-    lane_embedding: Tensor  # [M', D] (visible lanes only)
-    lane_position: Tensor  # [M', 2]
-    lane_heading: Tensor  # [M']
-    lane_scene: Tensor  # [M']
-    history_edges: Tensor  # [2, E] state (n, t') -> pair (n, t), 0 <= t - t' <= W_h
-    historical_edges: Tensor  # [2, E] pair-level (n, t') -> (n, t), 0 < t - t' <= W_p (streaming: the
-    # source indexes the pairs of the cached earlier frames, oldest first, then the current pairs)
-    temporal_sequences: Tensor  # [S, L] queries along time per (n, k)
-    agent_sequences: Tensor | None  # [S, L] queries along agents per (scene, t, k); None: per-query neighbourhoods
-    mode_sequences: Tensor | None  # [P, K]; None: per-query neighbourhoods
-
-
 class TimedPoses(NamedTuple):
     """Poses and times of ``R`` nodes (agent-state pairs, or the query rows of :class:`QueryPoses`)."""
 
     position: Tensor  # [R, 2]
     heading: Tensor  # [R]
     time: Tensor  # [R] seconds
+
+
+class AgentStates(NamedTuple):
+    """The agent states the history GAM reads: their embeddings :math:`E_a` (eq. 3), poses and times."""
+
+    embedding: Tensor  # [S, D]
+    position: Tensor  # [S, 2]
+    heading: Tensor  # [S]
+    time: Tensor  # [S] seconds
+
+
+class LaneNodes(NamedTuple):
+    """The visible lanes the lane GAM reads: their embeddings :math:`E_m` (eq. 4, then the map encoder),
+    poses and scenes (:meth:`GAMDTP.encode_map <gamdtp.network.GAMDTP.encode_map>`'s four tensors)."""
+
+    embedding: Tensor  # [M', D]
+    position: Tensor  # [M', 2]
+    heading: Tensor  # [M']
+    scene: Tensor  # [M'] int64
+
+
+@dataclass
+class StageContext:
+    """Everything a stage reads besides its queries; built once per forward (full pass) or per frame
+    (streaming) by :meth:`GAMDTP.stage_context <gamdtp.network.GAMDTP.stage_context>`.
+
+    Shapes: ``P`` (agent, step) pairs, ``S`` agent states (``S = P``, the pairs themselves, in a full
+    pass; streaming: those of the last ``W_h`` frames, oldest first, then the current pairs), ``M'``
+    visible lanes, ``Q = P * K`` queries.
+    """
+
+    layout: QueryLayout
+    pairs: TimedPoses  # [P] the agent's pose and time at the pair's step (the proposal queries' poses)
+    states: AgentStates  # [S] the sources of the history edges
+    lanes: LaneNodes  # [M'] the sources of the lane edges
+    history_edges: Tensor  # [2, E] state (n, t') -> pair (n, t), 0 <= t - t' <= W_h
+    historical_edges: Tensor  # [2, E] pair-level (n, t') -> (n, t), 0 < t - t' <= W_p (streaming: the
+    # source indexes the pairs of the cached earlier frames, oldest first, then the current pairs)
+    temporal_sequences: Tensor  # [N' * K, L] queries along time, a row per (n, k) with a pair (streaming: [Q, 1])
+    agent_sequences: Tensor | None  # [G * K, L] queries along agents, a row per (scene, t, k) with a pair; None:
+    # per-query neighbourhoods
+    mode_sequences: Tensor | None  # [P, K] queries along modes, a row per pair; None: per-query neighbourhoods
 
 
 @dataclass
@@ -194,32 +209,34 @@ class PredictionStage(nn.Module):
         history = rows.from_pair_edges(ctx.history_edges, source_is_row=False)  # [2, E]
         src, dst = history
         geometry = relative_pose(
-            ctx.state_position[src], ctx.state_heading[src], poses.position[dst], poses.heading[dst]
+            ctx.states.position[src], ctx.states.heading[src], poses.position[dst], poses.heading[dst]
         )
-        delta_t = (ctx.state_time[src] - rows.from_pairs(ctx.pair_time)[dst]).unsqueeze(-1)  # [E, 1] delta_e
+        delta_t = (ctx.states.time[src] - rows.from_pairs(ctx.pairs.time)[dst]).unsqueeze(-1)  # [E, 1] delta_e
         history = rows.relation(
             history, self.history_edge_encoder(geometry, delta_t), ctx.temporal_sequences, source_is_row=False
         )
         lanes = grouped_radius(
-            ctx.lane_position,
-            ctx.lane_scene,
+            ctx.lanes.position,
+            ctx.lanes.scene,
             poses.position,
             rows.scene,
             r=self.lane_radius,
             max_num_neighbors=self.max_num_neighbors,
         )  # [2, E]
         src, dst = lanes
-        geometry = relative_pose(ctx.lane_position[src], ctx.lane_heading[src], poses.position[dst], poses.heading[dst])
+        geometry = relative_pose(
+            ctx.lanes.position[src], ctx.lanes.heading[src], poses.position[dst], poses.heading[dst]
+        )
         lanes = rows.relation(lanes, self.lane_edge_encoder(geometry), ctx.temporal_sequences, source_is_row=False)
-        x_history = history.attend(self.history_gam, queries, memory, key="history", x_src=ctx.state_embedding)
-        x_lane = lanes.attend(self.lane_gam, queries, memory, key="lane", x_src=ctx.lane_embedding)  # [Q, D]
+        x_history = history.attend(self.history_gam, queries, memory, key="history", x_src=ctx.states.embedding)
+        x_lane = lanes.attend(self.lane_gam, queries, memory, key="lane", x_src=ctx.lanes.embedding)  # [Q, D]
         return x_history + x_lane
 
     def _backbone_graphs(self, poses: QueryPoses, ctx: StageContext, memory: StreamMemory | None) -> BackboneGraphs:
         """The edges, edge embeddings :math:`E_e` and Mamba orders of the Agent, Historical Prediction
         and Mode GAMs (see :mod:`gamdtp.modules.backbone`)."""
         rows, layout = _Rows(poses, ctx.layout), ctx.layout
-        current = TimedPoses(poses.position, poses.heading, rows.from_pairs(ctx.pair_time))  # [R]
+        current = TimedPoses(poses.position, poses.heading, rows.from_pairs(ctx.pairs.time))  # [R]
         earlier = current  # rows the historical edges read: these rows, or (streaming) the cached ones first
         if memory is not None:
             earlier = TimedPoses(*(memory.with_history(f"rows.{name}", v) for name, v in current._asdict().items()))
