@@ -23,6 +23,7 @@ Usage::
     GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset interaction --size ep0 --breakdown
     python benchmarks/bench_model.py --quick            # generated scenes, small model, 2 repeats
     python benchmarks/bench_model.py --quick --profile
+    GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset interaction --size ep0 --compile
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from __future__ import annotations
 import argparse
 import platform
 import sys
+import time
 from collections import defaultdict
 from functools import partial
 from pathlib import Path
@@ -41,6 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import batches, min_time_ms, peak_memory_mib, scenarios  # noqa: E402
 from gamdtp.benchmarks import benchmark  # noqa: E402
+from gamdtp.compile import compile_mamba_layers  # noqa: E402
 from gamdtp.losses import GAMDTPLoss  # noqa: E402
 from gamdtp.network import GAMDTP, GAMDTPConfig  # noqa: E402
 
@@ -140,6 +143,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also HPNet plus each of GAMDTP's additions alone (GAM Mamba, block, score)",
     )
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="also GAMDTP with its Mamba2 layers torch.compile'd (gamdtp.compile; prints the warm-up time)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     config = QUICK if args.quick else SIZES[args.size]
@@ -153,6 +161,14 @@ def main(argv: list[str] | None = None) -> int:
     loss_fn = GAMDTPLoss(joint=benchmark(raws[0].dataset).joint)
     configurations = {**CONFIGURATIONS, **(BREAKDOWN if args.breakdown else {})}
     models = {name: build(overrides, config, h, f, seed=0) for name, overrides in configurations.items()}
+    if args.compile:
+        models["gamdtp_compiled"] = build(CONFIGURATIONS["gamdtp"], config, h, f, seed=0)
+        compile_mamba_layers(models["gamdtp_compiled"][0])
+        start = time.perf_counter()
+        for batch in data:  # the compile: every batch's shapes once, training and inference
+            train_step(*models["gamdtp_compiled"], loss_fn, batch)
+            inference(models["gamdtp_compiled"][0], batch)
+        print(f"gamdtp_compiled warm-up (compile) over the {len(data)} batches: {time.perf_counter() - start:.1f} s")
     if args.profile:
         profile(*models["gamdtp"], loss_fn, data[0], top=25)
         return 0

@@ -22,6 +22,7 @@ from torch_geometric.data import HeteroData
 from datamodules.graph import node_scenes
 from gamdtp.benchmarks import BENCHMARKS, benchmark
 from gamdtp.budget import CPUTimeBudget
+from gamdtp.compile import compile_mamba_layers
 from gamdtp.evaluation import Evaluator
 from gamdtp.losses import GAMDTPLoss
 from gamdtp.network import GAMDTP, GAMDTPConfig
@@ -182,6 +183,10 @@ class GAMDTPModule(ForecastingModule):
     and cyclists included) or ``"scored"`` (HPNet: only the agents the benchmark scores, on
     INTERACTION the cars, whose joint winner-takes-all mode is then chosen over the cars alone).
 
+    ``compile_mamba``: ``torch.compile`` the network's Mamba2 layers (inductor, dynamic shapes; see
+    :mod:`gamdtp.compile`) when the trainer sets the model up: faster steps after minutes of warm-up,
+    so for long trainings; off by default (the 30-minute CPU recipes would spend their budget compiling).
+
     ``score_target_max`` clips the quality-score target of eq. 9. Read literally (Algorithm 1), the
     target is ``|d_p - d_r| / epsilon`` for every agent whose refinement error is the running
     maximum (always the first agent of a step), i.e. up to ``1e6`` times the error change: such
@@ -207,6 +212,7 @@ class GAMDTPModule(ForecastingModule):
         max_epochs: float = 64,
         schedule_interval: str = "epoch",
         submission_yaw: str = "smoothed",
+        compile_mamba: bool = False,
         **network: Any,
     ) -> None:
         super().__init__(dataset, num_historical_steps, num_future_steps, submission_yaw, eval_agents)
@@ -224,6 +230,12 @@ class GAMDTPModule(ForecastingModule):
             beta=huber_beta,
             score_target_max=score_target_max,
         )
+
+    def configure_model(self) -> None:
+        """With ``compile_mamba``, ``torch.compile`` every Mamba2 layer once (:mod:`gamdtp.compile`)."""
+        if self.hparams.compile_mamba and not getattr(self, "_mamba_compiled", False):
+            compile_mamba_layers(self.net)
+            self._mamba_compiled = True
 
     def forward(self, data: HeteroData):  # noqa: ANN201 - GAMDTPOutput
         return self.net(data)
