@@ -27,7 +27,7 @@ from torch_geometric.data import Batch, HeteroData
 
 from datamodules.graph import node_scenes
 from datamodules.scenario import AGENT_TYPES
-from gamdtp.layers.gam import FUSIONS
+from gamdtp.layers.gam import FUSIONS, SequenceLayout
 from gamdtp.modules.edges import (
     ORDERS,
     QueryLayout,
@@ -235,7 +235,7 @@ class GAMDTP(nn.Module):
         )
         score = None
         if self.quality_score is not None:
-            score = self.quality_score(proposal_embedding.detach(), ctx.temporal_sequences, memory)  # [Q]
+            score = self.quality_score(proposal_embedding.detach(), ctx.temporal_sequences.sequences, memory)  # [Q]
         return (
             to_global(proposal, frame_position, frame_heading),
             to_global(refinement, frame_position, frame_heading),
@@ -300,7 +300,9 @@ class GAMDTP(nn.Module):
         temporal_sequences: Tensor,
     ) -> StageContext:
         """The :class:`StageContext` of the queries of ``layout``, with the Agent and Mode GAMs' Mamba
-        orders of the config (from the pairs' positions and ``focal [P]``, the pairs' focal flags).
+        orders of the config (from the pairs' positions and ``focal [P]``, the pairs' focal flags); every
+        order comes with its :class:`~gamdtp.layers.gam.SequenceLayout`, built here once for all the
+        layers of both stages that scan it.
 
         The one builder of both passes: the full pass (:meth:`encode`: every pair of the history,
         ``states`` = the pairs) and streaming (:class:`~gamdtp.streaming.StreamingPredictor`: the
@@ -308,6 +310,10 @@ class GAMDTP(nn.Module):
         see :class:`StageContext`."""
         c = self.config
         agent_order, mode_order = mamba_orders(layout, pairs.position, focal, c.agent_order, c.mode_order)
+
+        def sequence_layout(sequences: Tensor | None) -> SequenceLayout | None:
+            return None if sequences is None else SequenceLayout(sequences, layout.num_queries)
+
         return StageContext(
             layout=layout,
             pairs=pairs,
@@ -315,9 +321,9 @@ class GAMDTP(nn.Module):
             lanes=lanes,
             history_edges=history_edges,
             historical_edges=historical_edges,
-            temporal_sequences=temporal_sequences,
-            agent_sequences=agent_order,
-            mode_sequences=mode_order,
+            temporal_sequences=SequenceLayout(temporal_sequences, layout.num_queries),
+            agent_sequences=sequence_layout(agent_order),
+            mode_sequences=sequence_layout(mode_order),
         )
 
     def encode_states(self, agent: Any, n: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:

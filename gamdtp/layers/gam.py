@@ -244,7 +244,7 @@ class GAMLayer(nn.Module):
         self,
         x: Tensor,
         edge_index: Tensor,
-        sequences: Tensor | None = None,
+        sequences: Tensor | SequenceLayout | None = None,
         edge_attr: Tensor | None = None,
         x_src: Tensor | None = None,
         mamba_state: Mamba2State | None = None,
@@ -276,13 +276,18 @@ class GAMLayer(nn.Module):
             edges = None if edge_attr is None else self.norm_edge(edge_attr)  # [E, edge_dim] LN(E)
             p_attention = x + self.attention((source, h), edge_index, edges, group_size, grouped_source)  # [N, D] eq. 6
         if self.mamba is not None:
-            if sequence_readout == "last":
-                mixed, state = self._mamba_neighbourhoods(h, sequences), None  # [N, D]
+            if mamba_state is not None or return_mamba_state:  # streaming, from / to the caches of the rows
+                rows = sequences.sequences if isinstance(sequences, SequenceLayout) else sequences
+                mixed, state = self._mamba_along(self.mamba, h, rows, mamba_state, return_mamba_state)  # [N, D]
             else:
-                mixed, state = self._mamba_along(self.mamba, h, sequences, mamba_state, return_mamba_state)  # [N, D]
-            if self.mamba_backward is not None:
-                backward = None if sequences is None else sequences.flip(1)  # [S, L] each row reversed
-                mixed = 0.5 * (mixed + self._mamba_along(self.mamba_backward, h, backward, None, False)[0])
+                layout = sequences
+                if not isinstance(layout, SequenceLayout):
+                    layout = SequenceLayout(sequences, h.size(0), sequence_readout, h.device)
+                elif layout.readout != sequence_readout:
+                    raise ValueError(f"a SequenceLayout for readout {layout.readout!r} given with {sequence_readout!r}")
+                mixed = layout.run(self.mamba, h)  # [N, D]
+                if self.mamba_backward is not None:  # each row reversed
+                    mixed = 0.5 * (mixed + layout.flipped().run(self.mamba_backward, h))
             p_mamba = x + mixed  # eq. 5
         out = self._fuse(x, p_attention, p_mamba)  # [N, D]
         if self.ffn is not None:
@@ -303,39 +308,13 @@ class GAMLayer(nn.Module):
             fused = g * p_attention + (1 - g) * p_mamba  # [N, D]
         return fused + x if self.residual == "paper" else fused  # eq. 8 keeps the second P
 
-    def _mamba_neighbourhoods(self, h: Tensor, sequences: Tensor | None) -> Tensor:
-        """Mamba2 over each row of ``sequences`` (a neighbourhood ending at its node); each row's output
-        at its last valid entry goes to that node ``[N, D]``; nodes ending no row: length-1 sequences."""
-        num_nodes = h.size(0)
-        if sequences is None:
-            return self.mamba(h.unsqueeze(1)).squeeze(1)  # [N, D]
-        _check_sequences(sequences, num_nodes, unique=False)
-        index, values = [], []
-        for rows in _length_buckets(sequences, sequences >= 0):  # [S_b, L_b] right-padded
-            last = (rows >= 0).sum(dim=1) - 1  # [S_b]
-            y = self.mamba(h[rows.clamp(min=0)], mask=rows >= 0)  # [S_b, L_b, D]
-            ends = torch.arange(rows.size(0), device=h.device)
-            index.append(rows[ends, last])  # [S_b] the node each row ends at
-            values.append(y[ends, last])  # [S_b, D]
-        ended = torch.cat(index) if index else torch.zeros(0, dtype=torch.long, device=h.device)
-        if ended.numel() and int(torch.bincount(ended, minlength=num_nodes).max()) > 1:
-            raise ValueError("a node ends more than one row of sequences (sequence_readout='last')")
-        covered = torch.zeros(num_nodes, dtype=torch.bool, device=h.device)
-        covered[ended] = True
-        singles = torch.nonzero(~covered).flatten()  # [N - S']
-        if singles.numel():
-            index.append(singles)
-            values.append(self.mamba(h[singles].unsqueeze(1)).squeeze(1))  # [N - S', D]
-        return torch.zeros_like(h).index_copy(0, torch.cat(index), torch.cat(values))  # [N, D]
-
     def _mamba_along(
-        self, mamba: Mamba2, h: Tensor, sequences: Tensor | None, state: Mamba2State | None, return_state: bool
+        self, mamba: Mamba2, h: Tensor, sequences: Tensor, state: Mamba2State | None, return_state: bool
     ) -> tuple[Tensor, Mamba2State | None]:
-        """``mamba`` over the given sequences of node features ``h [N, D]`` -> ``[N, D]`` (and the caches
-        of the sequence rows when ``return_state``)."""
+        """Streaming: ``mamba`` over the rows of ``sequences`` of node features ``h [N, D]`` from the caches
+        ``state`` (zeros when ``None``) -> ``[N, D]`` and the caches of the rows when ``return_state``; nodes
+        in no row run as length-1 sequences from zero caches."""
         num_nodes = h.size(0)
-        if sequences is None:
-            return mamba(h.unsqueeze(1)).squeeze(1), None  # [N, D], every node a length-1 sequence
         _check_sequences(sequences, num_nodes)
         valid = sequences >= 0  # [S, L]
         members = sequences[valid]  # [N_seq]
@@ -347,13 +326,7 @@ class GAMLayer(nn.Module):
             y, state = mamba.step(h[members], state)  # one streaming step per row: [S, D]
             index.append(members)
             values.append(y)
-        elif state is None and not return_state and members.numel():
-            for rows in _length_buckets(sequences, valid):  # [S_b, L_b] right-padded, similar lengths
-                rows_valid = rows >= 0
-                y = mamba(h[rows.clamp(min=0)], mask=rows_valid)  # [S_b, L_b, D]
-                index.append(rows[rows_valid])
-                values.append(y[rows_valid])  # [N_b, D]
-        elif members.numel() or return_state:
+        else:
             y = mamba(h[sequences.clamp(min=0)], mask=valid, initial_state=state, return_state=return_state)
             if return_state:
                 y, state = y
@@ -362,35 +335,124 @@ class GAMLayer(nn.Module):
         if singles.numel():
             index.append(singles)
             values.append(mamba(h[singles].unsqueeze(1)).squeeze(1))  # [N - N_seq, D]
-        out = torch.zeros_like(h)
-        if index:
-            out = out.index_copy(0, torch.cat(index), torch.cat(values))  # [N, D]
+        out = torch.zeros_like(h).index_copy(0, torch.cat(index), torch.cat(values))  # [N, D]
         return out, state if return_state else None
 
 
-def _length_buckets(sequences: Tensor, valid: Tensor, max_buckets: int = 4) -> list[Tensor]:
+class SequenceLayout:
+    """How :class:`GAMLayer` runs Mamba2 along ``sequences`` over ``num_nodes`` nodes, computed once.
+
+    The layout depends only on the sequences (not on the features), so a forward pass builds it once
+    and passes it, instead of the ``[S, L]`` tensor, to every GAM layer (every repetition, both stages)
+    that scans the same sequences: the checks, the length buckets and the index tensors are not
+    recomputed per layer. :meth:`run` is then one ``index_select`` into each Mamba2 call and one
+    ``index_select`` out of their outputs.
+
+    Attributes:
+        sequences: the ``[S, L]`` int64 rows as given (``-1`` padded), see :class:`GAMLayer`.
+        num_nodes: ``N``.
+        readout: ``"each"`` (every valid entry gets its row's output there) or ``"last"`` (each row's
+            output at its last valid entry goes to that node), see :class:`GAMLayer`.
+        calls: one ``(nodes, mask, shape)`` per Mamba2 call: ``shape = (S_b, L_b)``, ``nodes [S_b * L_b]``
+            the node read at each step (row-major; padding reads node 0, whose value the scan skips),
+            ``mask [S_b, L_b]`` the valid steps (``None`` when all are valid). The rows of a call are
+            compacted (valid entries first, in order) and of similar length (:func:`_length_buckets`);
+            nodes whose output no row gives run last, as length-1 sequences ``(N_s, 1)``.
+        inverse: ``[N]`` int64, where each node's output lies in the concatenation of the calls'
+            outputs flattened over ``(S_b, L_b)``.
+    """
+
+    def __init__(
+        self, sequences: Tensor | None, num_nodes: int, readout: Readout = "each", device: torch.device | None = None
+    ) -> None:
+        if readout not in ("each", "last"):
+            raise ValueError(f"sequence_readout must be 'each' or 'last', got {readout!r}")
+        self.num_nodes, self.readout = num_nodes, readout
+        if sequences is None:  # every node a length-1 sequence
+            sequences = torch.zeros(0, 0, dtype=torch.long, device=device)
+        device = sequences.device
+        _check_sequences(sequences, num_nodes, unique=readout == "each")
+        self.sequences = sequences
+        self._flipped: SequenceLayout | None = None
+        calls: list[tuple[Tensor, Tensor | None, tuple[int, int]]] = []
+        nodes_out, positions = [], []  # the node each output position gives, and that position
+        offset = 0
+        buckets = _length_buckets(sequences, sequences >= 0) if sequences.numel() else []
+        for rows in buckets:  # [S_b, L_b] right-padded
+            valid = rows >= 0  # [S_b, L_b]
+            position = offset + torch.arange(rows.numel(), device=device).view(rows.shape)  # [S_b, L_b]
+            if readout == "each":
+                nodes_out.append(rows[valid])
+                positions.append(position[valid])
+            else:
+                ends = torch.arange(rows.size(0), device=device)  # [S_b]
+                last = valid.sum(dim=1) - 1  # [S_b]
+                nodes_out.append(rows[ends, last])  # the node each row ends at
+                positions.append(position[ends, last])
+            calls.append((rows.clamp(min=0).flatten(), None if bool(valid.all()) else valid, tuple(rows.shape)))
+            offset += rows.numel()
+        ended = torch.cat(nodes_out) if nodes_out else torch.zeros(0, dtype=torch.long, device=device)
+        if readout == "last" and ended.numel() and int(torch.bincount(ended, minlength=num_nodes).max()) > 1:
+            raise ValueError("a node ends more than one row of sequences (sequence_readout='last')")
+        covered = torch.zeros(num_nodes, dtype=torch.bool, device=device)
+        covered[ended] = True
+        singles = torch.nonzero(~covered).flatten()  # [N_s] nodes whose output no row gives
+        if singles.numel():
+            calls.append((singles, None, (singles.numel(), 1)))
+            nodes_out.append(singles)
+            positions.append(offset + torch.arange(singles.numel(), device=device))
+        self.calls = tuple(calls)
+        self.inverse = torch.zeros(num_nodes, dtype=torch.long, device=device)  # [N]
+        if nodes_out:
+            self.inverse[torch.cat(nodes_out)] = torch.cat(positions)
+
+    def run(self, mamba: Mamba2, h: Tensor) -> Tensor:
+        """``mamba`` along the sequences of the node features ``h [N, D]`` -> ``[N, D]``."""
+        if h.size(0) != self.num_nodes:
+            raise ValueError(f"the SequenceLayout is for {self.num_nodes} nodes, got features of {h.size(0)}")
+        if not self.calls:
+            return torch.zeros_like(h)
+        outputs = [
+            mamba(h.index_select(0, nodes).view(*shape, h.size(-1)), mask=mask).flatten(0, 1)
+            for nodes, mask, shape in self.calls
+        ]  # [S_b * L_b, D] each
+        flat = outputs[0] if len(outputs) == 1 else torch.cat(outputs)  # [sum S_b * L_b, D]
+        return flat.index_select(0, self.inverse)  # [N, D]
+
+    def flipped(self) -> SequenceLayout:
+        """The layout of the same rows scanned backwards (``readout="each"``), built on first use."""
+        if self._flipped is None:
+            self._flipped = SequenceLayout(self.sequences.flip(1), self.num_nodes, self.readout, self.sequences.device)
+        return self._flipped
+
+
+def _length_buckets(sequences: Tensor, valid: Tensor, max_buckets: int = 4, min_saving: float = 0.125) -> list[Tensor]:
     """The rows of ``sequences [S, L]`` compacted (valid entries first, in order) and grouped by
     length, so that little padding is scanned: sorted by length, a new group starts where the
-    length falls to half the group's longest (at most ``max_buckets`` groups; empty rows dropped).
-    Each group is ``[S_b, L_b]`` with ``L_b`` its longest row. A compacted row is the same sequence
-    for :class:`~gamdtp.layers.Mamba2` (it skips padding), and rows are independent, so the outputs
-    equal those of one call over all rows."""
+    length falls to half the group's longest, provided that this scans at least ``min_saving`` of the
+    group's padded steps fewer (a Mamba2 call costs about as much as a hundred steps, so splitting
+    off a few short rows is slower than scanning their padding), at most ``max_buckets`` groups;
+    empty rows dropped. Each group is ``[S_b, L_b]`` with ``L_b`` its longest row. A compacted row is
+    the same sequence for :class:`~gamdtp.layers.Mamba2` (it skips padding), and rows are
+    independent, so the outputs equal those of one call over all rows."""
     lengths = valid.sum(dim=1)  # [S]
     if not bool((valid[:, 1:] <= valid[:, :-1]).all()):  # not right-padded: move valid entries first
         order = torch.sort((~valid).to(torch.uint8), dim=1, stable=True).indices  # [S, L]
         sequences = sequences.gather(1, order)
     by_length = torch.argsort(lengths, descending=True, stable=True)  # [S]
-    sorted_lengths = lengths[by_length].tolist()
+    sorted_lengths = [length for length in lengths[by_length].tolist() if length > 0]
+    count = len(sorted_lengths)
     buckets, start = [], 0
-    while start < len(sorted_lengths) and sorted_lengths[start] > 0:
+    while start < count:
         longest = sorted_lengths[start]
         stop = start + 1
-        while (
-            stop < len(sorted_lengths)
-            and sorted_lengths[stop] > 0
-            and (2 * sorted_lengths[stop] > longest or len(buckets) == max_buckets - 1)
-        ):
+        while stop < count and len(buckets) < max_buckets - 1:
+            shorter = 2 * sorted_lengths[stop] <= longest
+            if shorter and (count - stop) * (longest - sorted_lengths[stop]) >= min_saving * (count - start) * longest:
+                break
             stop += 1
+        if len(buckets) == max_buckets - 1:
+            stop = count
         buckets.append(sequences[by_length[start:stop], :longest])
         start = stop
     return buckets

@@ -26,14 +26,15 @@ from typing import Any
 
 from torch import Tensor, nn
 
-from gamdtp.layers.gam import GAMLayer
+from gamdtp.layers.gam import GAMLayer, SequenceLayout
 from gamdtp.modules.mamba_block import MambaBlock
 from gamdtp.modules.memory import StreamMemory
 
 
 @dataclass
 class Relation:
-    """One edge family of the backbone: edges ``[2, E]``, their embeddings ``[E, D]``, a Mamba order.
+    """One edge family of the backbone: edges ``[2, E]``, their embeddings ``[E, D]``, a Mamba order
+    (its :class:`~gamdtp.layers.gam.SequenceLayout`, or ``None``: every query a length-1 sequence).
 
     With ``group_size = K > 1`` the edges are shared by the ``K`` mode queries of each pair (row 1
     indexes pairs, and row 0 too when ``grouped_source``); see :class:`~gamdtp.layers.GraphAttention`.
@@ -43,7 +44,7 @@ class Relation:
 
     edge_index: Tensor
     edge_attr: Tensor
-    sequences: Tensor
+    sequences: SequenceLayout | None
     group_size: int = 1
     grouped_source: bool = False
     readout: str = "each"
@@ -131,4 +132,4 @@ class GAMBackbone(nn.Module):
             x_src = None if memory is None else memory.with_history(key, x)  # [Q_earlier + Q, D]
             x = graphs.historical.attend(historical, x, memory, key, x_src=x_src)  # [Q, D]
             x = graphs.mode.attend(mode, x)  # [Q, D]
-        return self.mamba_block(x, graphs.historical.sequences, memory)  # [Q, D]
+        return self.mamba_block(x, graphs.historical.sequences.sequences, memory)  # [Q, D] along time

@@ -45,7 +45,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
-from gamdtp.layers.gam import GAMLayer, neighbourhood_sequences
+from gamdtp.layers.gam import GAMLayer, SequenceLayout, neighbourhood_sequences
 from gamdtp.modules.backbone import BackboneGraphs, GAMBackbone, Relation
 from gamdtp.modules.edges import (
     QueryLayout,
@@ -104,10 +104,12 @@ class StageContext:
     history_edges: Tensor  # [2, E] state (n, t') -> pair (n, t), 0 <= t - t' <= W_h
     historical_edges: Tensor  # [2, E] pair-level (n, t') -> (n, t), 0 < t - t' <= W_p (streaming: the
     # source indexes the pairs of the cached earlier frames, oldest first, then the current pairs)
-    temporal_sequences: Tensor  # [N' * K, L] queries along time, a row per (n, k) with a pair (streaming: [Q, 1])
-    agent_sequences: Tensor | None  # [G * K, L] queries along agents, a row per (scene, t, k) with a pair; None:
-    # per-query neighbourhoods
-    mode_sequences: Tensor | None  # [P, K] queries along modes, a row per pair; None: per-query neighbourhoods
+    # the Mamba orders over the Q queries, each with its SequenceLayout (built once, shared by every layer):
+    temporal_sequences: SequenceLayout  # [N' * K, L] queries along time, a row per (n, k) with a pair (streaming:
+    # [Q, 1])
+    agent_sequences: SequenceLayout | None  # [G * K, L] queries along agents, a row per (scene, t, k) with a pair;
+    # None: per-query neighbourhoods
+    mode_sequences: SequenceLayout | None  # [P, K] queries along modes, a row per pair; None: per-query neighbourhoods
 
 
 @dataclass
@@ -242,7 +244,12 @@ class PredictionStage(nn.Module):
             earlier = TimedPoses(*(memory.with_history(f"rows.{name}", v) for name, v in current._asdict().items()))
 
         def relation(
-            edge_index: Tensor, encoder: RelativeEdgeEncoder, sequences: Tensor, *, source: TimedPoses, timed: bool
+            edge_index: Tensor,
+            encoder: RelativeEdgeEncoder,
+            sequences: SequenceLayout | None,
+            *,
+            source: TimedPoses,
+            timed: bool,
         ) -> Relation:
             """Row-level ``edge_index [2, E]`` from the ``source`` rows to the current rows with their edge
             embeddings ``E_e`` (``timed``: with the time difference ``delta_e`` among the features)."""
@@ -264,11 +271,12 @@ class PredictionStage(nn.Module):
         if self.agent_order == "neighbourhood":
             distance = torch.linalg.vector_norm(poses.position[agent[0]] - poses.position[agent[1]], dim=-1)  # [E]
             agent_rows = neighbourhood_sequences(agent, distance, poses.position.size(0))  # [R, L]
-            agent_relation.sequences = rows.rows_to_queries(agent_rows)  # [Q, L]
-            agent_relation.readout = "last"
+            agent_relation.sequences = SequenceLayout(rows.rows_to_queries(agent_rows), layout.num_queries, "last")
+            agent_relation.readout = "last"  # [Q, L] rows
         if self.mode_order == "neighbourhood":
             distance = torch.linalg.vector_norm(mode_position[src] - mode_position[dst], dim=-1)  # [E]
-            mode_relation.sequences = neighbourhood_sequences(modes, distance, layout.num_queries)  # [Q, K]
+            mode_rows = neighbourhood_sequences(modes, distance, layout.num_queries)  # [Q, K]
+            mode_relation.sequences = SequenceLayout(mode_rows, layout.num_queries, "last")
             mode_relation.readout = "last"
         historical_relation = relation(
             historical, self.historical_edge_encoder, ctx.temporal_sequences, source=earlier, timed=True
@@ -309,7 +317,7 @@ class _Rows:
         return edge_index if self.shared else expand_over_modes(edge_index, self.k, source_is_query=source_is_row)
 
     def relation(
-        self, edge_index: Tensor, edge_attr: Tensor, sequences: Tensor, *, source_is_row: bool = True
+        self, edge_index: Tensor, edge_attr: Tensor, sequences: SequenceLayout | None, *, source_is_row: bool = True
     ) -> Relation:
         """Row-level edges and attributes as a relation between queries: when rows are pairs, the
         edges are shared by the ``K`` mode queries of each pair (``group_size = K``), which gives
