@@ -110,9 +110,9 @@ def predictions_at_step(
     batch = node_scenes(agent)[rows]  # [A]
     origin = data.origin.view(-1, 2).to(torch.float64)  # [B, 2]
     local = trajectories[rows].detach().to(torch.float64)  # [A, K, F, 2]
-    yaw_rule, yaw = yaw, None
-    if yaw_rule is not None:
-        yaw = yaw_from_current_step(local, agent.position[rows, step], agent.heading[rows, step], yaw_rule).cpu()
+    yaw_values = None
+    if yaw is not None:
+        yaw_values = yaw_from_current_step(local, agent.position[rows, step], agent.heading[rows, step], yaw).cpu()
     probabilities = probabilities[rows].detach().to(torch.float64).clamp_min(0)  # [A, K]
     probabilities = probabilities / probabilities.sum(-1, keepdim=True).clamp_min(1e-12)
     track_ids = _flatten(agent.track_id)
@@ -126,7 +126,7 @@ def predictions_at_step(
         probabilities=probabilities.cpu(),
         focal_mask=agent.focal_mask[rows].cpu(),
         ego_mask=agent.av_mask[rows].cpu(),
-        yaw=yaw,
+        yaw=yaw_values,
     )
 
 

@@ -220,14 +220,16 @@ def test_interaction_columns_match_the_official_example(tmp_path: Path, sample_l
 def test_interaction_yaw_is_the_predictions_own(tmp_path: Path) -> None:
     predictions = _interaction_predictions(with_yaw=True)
     order = torch.argsort(predictions.probabilities[6:9].mean(0), descending=True, stable=True)
+    row = int(predictions.batch[6])
+    file_name = f"{interaction_location(predictions.scenario_ids[row], predictions.case_ids[row])}_sub.csv"
     table = read_interaction_submission(write_interaction_zip(predictions, tmp_path / "y.zip"))
-    mine = table["DR_CHN_Merging_ZS0_sub.csv"]
+    mine = table[file_name]
     mine = mine[mine.track_id == int(predictions.track_ids[6])]
     np.testing.assert_allclose(mine["psi_rad1"], predictions.yaw[6, int(order[0])].numpy(), rtol=0, atol=1e-12)
     predictions = _interaction_predictions(with_yaw=False)  # built by hand: the default rule of the trajectories
     tables = read_interaction_submission(write_interaction_zip(predictions, tmp_path / "s.zip"))
     expected = trajectory_yaw(predictions.trajectories)  # [A, K, F]
-    table = tables["DR_CHN_Merging_ZS0_sub.csv"]
+    table = tables[file_name]
     mine = table[table.track_id == int(predictions.track_ids[6])]
     np.testing.assert_allclose(mine["psi_rad1"], expected[6, int(order[0])].numpy(), rtol=0, atol=1e-12)
     predictions.ego_mask[:] = False
