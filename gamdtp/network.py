@@ -356,7 +356,8 @@ def _num_scenes(data: HeteroData) -> int:
 
 def _mask(agent: Any, name: str) -> Tensor:
     """An optional ``[N, T]`` mask of the agent store (``visible_mask`` where it is absent)."""
-    return agent.get(name, agent.visible_mask)
+    value = agent.get(name, None)
+    return agent.visible_mask if value is None else value
 
 
 def _to_dense(values: Tensor, layout: QueryLayout) -> Tensor:

@@ -71,4 +71,16 @@ def causal_depthwise_conv1d(x: Tensor, weight: Tensor, bias: Tensor | None = Non
         )
     if bias is not None and bias.shape != (x.shape[-1],):
         raise ValueError(f"causal_depthwise_conv1d: bias must be [{x.shape[-1]}], got {tuple(bias.shape)}")
+    if torch.compiler.is_exporting():  # no loop bounded by the length: a graph for every length
+        return _shifted_sum(x, weight, bias)
     return _CausalDepthwiseConv1d.apply(x, weight, bias)
+
+
+def _shifted_sum(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    """The same sum over the taps on the input zero-padded by ``d - 1`` steps in front (any length)."""
+    length, taps = x.shape[1], weight.shape[1]
+    padded = torch.nn.functional.pad(x, (0, 0, taps - 1, 0))  # [B, d - 1 + L, C]
+    y = padded[:, taps - 1 :] * weight[:, taps - 1]  # shift 0, [B, L, C]
+    for tap in range(taps - 1):
+        y = y + padded[:, tap : tap + length] * weight[:, tap]  # w_tap x_{t - (d - 1 - tap)}
+    return y if bias is None else y + bias

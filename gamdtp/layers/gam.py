@@ -363,7 +363,13 @@ class SequenceLayout:
     """
 
     def __init__(
-        self, sequences: Tensor | None, num_nodes: int, readout: Readout = "each", device: torch.device | None = None
+        self,
+        sequences: Tensor | None,
+        num_nodes: int,
+        readout: Readout = "each",
+        device: torch.device | None = None,
+        *,
+        one_call: bool = False,
     ) -> None:
         if readout not in ("each", "last"):
             raise ValueError(f"sequence_readout must be 'each' or 'last', got {readout!r}")
@@ -374,10 +380,15 @@ class SequenceLayout:
         _check_sequences(sequences, num_nodes, unique=readout == "each")
         self.sequences = sequences
         self._flipped: SequenceLayout | None = None
+        self.one_call = one_call
+        if one_call:
+            sequences = _with_single_rows(sequences, num_nodes, readout)  # every node's output in a row
         calls: list[tuple[Tensor, Tensor | None, tuple[int, int]]] = []
         nodes_out, positions = [], []  # the node each output position gives, and that position
         offset = 0
-        buckets = _length_buckets(sequences, sequences >= 0) if sequences.numel() else []
+        buckets = (
+            _length_buckets(sequences, sequences >= 0, max_buckets=1 if one_call else 4) if sequences.numel() else []
+        )
         for rows in buckets:  # [S_b, L_b] right-padded
             valid = rows >= 0  # [S_b, L_b]
             position = offset + torch.arange(rows.numel(), device=device).view(rows.shape)  # [S_b, L_b]
@@ -389,7 +400,9 @@ class SequenceLayout:
                 last = valid.sum(dim=1) - 1  # [S_b]
                 nodes_out.append(rows[ends, last])  # the node each row ends at
                 positions.append(position[ends, last])
-            calls.append((rows.clamp(min=0).flatten(), None if bool(valid.all()) else valid, tuple(rows.shape)))
+            calls.append(
+                (rows.clamp(min=0).flatten(), valid if one_call or not bool(valid.all()) else None, tuple(rows.shape))
+            )
             offset += rows.numel()
         ended = torch.cat(nodes_out) if nodes_out else torch.zeros(0, dtype=torch.long, device=device)
         if readout == "last" and ended.numel() and int(torch.bincount(ended, minlength=num_nodes).max()) > 1:
@@ -401,10 +414,43 @@ class SequenceLayout:
             calls.append((singles, None, (singles.numel(), 1)))
             nodes_out.append(singles)
             positions.append(offset + torch.arange(singles.numel(), device=device))
+        if one_call and not calls:  # no node: one empty call, so that every one-call layout has exactly one
+            calls.append(
+                (
+                    torch.zeros(0, dtype=torch.long, device=device),
+                    torch.zeros(0, 1, dtype=torch.bool, device=device),
+                    (0, 1),
+                )
+            )
         self.calls = tuple(calls)
         self.inverse = torch.zeros(num_nodes, dtype=torch.long, device=device)  # [N]
         if nodes_out:
             self.inverse[torch.cat(nodes_out)] = torch.cat(positions)
+
+    def to_tensors(self) -> dict[str, Tensor]:
+        """A one-call layout as plain tensors (:meth:`from_tensors` rebuilds it, e.g. inside an exported
+        graph): ``sequences [S, L]``, ``nodes [S' * L']``, ``mask [S', L']``, ``inverse [N]``, and the
+        same of :meth:`flipped` under ``flipped.*`` where it was built."""
+        if not self.one_call:
+            raise ValueError("to_tensors needs a SequenceLayout built with one_call=True")
+        ((nodes, mask, _),) = self.calls
+        tensors = {"sequences": self.sequences, "nodes": nodes, "mask": mask, "inverse": self.inverse}
+        if self._flipped is not None:
+            tensors.update({f"flipped.{name}": value for name, value in self._flipped.to_tensors().items()})
+        return tensors
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, Tensor], readout: Readout = "each") -> SequenceLayout:
+        """The layout of :meth:`to_tensors`, with no check and no data-dependent step (traceable)."""
+        layout = cls.__new__(cls)
+        layout.sequences, layout.readout, layout.one_call = tensors["sequences"], readout, True
+        layout.num_nodes = tensors["inverse"].size(0)
+        mask = tensors["mask"]
+        layout.calls = ((tensors["nodes"], mask, (mask.size(0), mask.size(1))),)
+        layout.inverse = tensors["inverse"]
+        flipped = {name[len("flipped.") :]: value for name, value in tensors.items() if name.startswith("flipped.")}
+        layout._flipped = cls.from_tensors(flipped, readout) if flipped else None
+        return layout
 
     def run(self, mamba: Mamba2, h: Tensor) -> Tensor:
         """``mamba`` along the sequences of the node features ``h [N, D]`` -> ``[N, D]``."""
@@ -422,8 +468,30 @@ class SequenceLayout:
     def flipped(self) -> SequenceLayout:
         """The layout of the same rows scanned backwards (``readout="each"``), built on first use."""
         if self._flipped is None:
-            self._flipped = SequenceLayout(self.sequences.flip(1), self.num_nodes, self.readout, self.sequences.device)
+            self._flipped = SequenceLayout(
+                self.sequences.flip(1), self.num_nodes, self.readout, self.sequences.device, one_call=self.one_call
+            )
         return self._flipped
+
+
+def _with_single_rows(sequences: Tensor, num_nodes: int, readout: Readout) -> Tensor:
+    """``sequences [S, L]`` with one more row ``[node, -1, ..]`` for every node whose output no row gives
+    (``[S + N_s, max(L, 1)]``), so that one Mamba2 call covers every node."""
+    valid = sequences >= 0  # [S, L]
+    if readout == "each":
+        ended = sequences[valid]
+    else:
+        has_entry = valid.any(dim=1)  # [S]
+        last = (valid.long() * torch.arange(valid.size(1), device=valid.device)).argmax(dim=1)  # [S]
+        ended = sequences[has_entry, last[has_entry]]
+    covered = torch.zeros(num_nodes, dtype=torch.bool, device=sequences.device)
+    covered[ended] = True
+    singles = torch.nonzero(~covered).flatten()  # [N_s]
+    rows = torch.full((singles.numel(), max(sequences.size(1), 1)), -1, dtype=torch.long, device=sequences.device)
+    rows[:, 0] = singles
+    if sequences.size(1) == 0:
+        return rows
+    return torch.cat([sequences, rows])  # [S + N_s, L]
 
 
 def _length_buckets(sequences: Tensor, valid: Tensor, max_buckets: int = 4, min_saving: float = 0.125) -> list[Tensor]:

@@ -221,17 +221,20 @@ class Mamba2(nn.Module):
             return (x.new_zeros(x.shape), state) if return_state else x.new_zeros(x.shape)
         order = None
         if mask is not None:
-            if bool(mask.all()):
+            if torch.compiler.is_exporting():  # exported: no branch on the mask's values, always compact
+                order = _compaction(mask)
+            elif bool(mask.all()):
                 mask = None
             elif not bool((mask[:, 1:] <= mask[:, :-1]).all()):  # not right-padded: compact valid steps first
-                order = torch.sort((~mask).to(torch.uint8), dim=1, stable=True).indices  # [b, L]
-                x = x.gather(1, order.unsqueeze(-1).expand_as(x))  # [b, L, d_model]
-                mask = mask.gather(1, order)  # right-padded, [b, L]
+                order = _compaction(mask)
+        if order is not None:
+            x = torch.zeros_like(x).scatter(1, order.unsqueeze(-1).expand_as(x), x)  # valid steps first, [b, L, d]
+            mask = torch.arange(mask.size(1), device=mask.device) < mask.sum(dim=1, keepdim=True)  # right-padded
         out, state = self._forward_right_padded(x, mask, initial_state, return_state)  # [b, L, d_model]
         if mask is not None:
             out = out.masked_fill(~mask.unsqueeze(-1), 0.0)
         if order is not None:
-            out = torch.empty_like(out).scatter_(1, order.unsqueeze(-1).expand_as(out), out)  # undo the compaction
+            out = out.gather(1, order.unsqueeze(-1).expand_as(out))  # undo the compaction
         if return_state:
             assert state is not None
             return out, state
@@ -332,3 +335,11 @@ class Mamba2(nn.Module):
             f"d_model={self.d_model}, d_state={self.d_state}, d_conv={self.d_conv}, d_inner={self.d_inner}, "
             f"head_dim={self.head_dim}, n_heads={self.n_heads}, n_groups={self.n_groups}, chunk_size={self.chunk_size}"
         )
+
+
+def _compaction(mask: Tensor) -> Tensor:
+    """Where each step of ``mask [b, L]`` goes when the valid steps are moved first (in order, then the
+    invalid ones in order): ``[b, L]`` int64, a permutation of each row (no sort: exportable)."""
+    valid = mask.long()  # [b, L]
+    count = valid.sum(dim=1, keepdim=True)  # [b, 1]
+    return torch.where(mask, valid.cumsum(1) - 1, count + (1 - valid).cumsum(1) - 1)  # [b, L]

@@ -14,7 +14,9 @@ with :math:`\\Delta_t > 0`, :math:`A < 0`, :math:`\\mathbf{x}_t \\in \\mathbb{R}
 :func:`ssd_scan` evaluates it chunk by chunk (the "chunk-recurrent" SSD, the fastest form on CPU, see
 ``docs`` / the reference notes): inside a chunk of length :math:`Q` it uses the quadratic "attention" form, and only
 one carried state crosses chunk boundaries. :func:`ssd_step` is one step of the recurrence (streaming inference) and
-:func:`ssd_scan_reference` the naive sequential loop used by the tests and the benchmark.
+:func:`ssd_scan_reference` the naive sequential loop used by the tests and the benchmark. :func:`ssd_scan_quadratic`
+is the same scan as one chunk, with no Python loop over the length (the form an exported graph holds,
+valid for any length).
 
 A later backend (for example ``mamba-ssm``'s fused GPU kernels) plugs in by replacing :func:`ssd_scan` alone:
 :class:`~gamdtp.layers.mamba2.Mamba2` calls nothing else for the sequence scan.
@@ -28,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["ssd_scan", "ssd_scan_reference", "ssd_step"]
+__all__ = ["ssd_scan", "ssd_scan_quadratic", "ssd_scan_reference", "ssd_step"]
 
 
 def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
@@ -200,6 +202,66 @@ def ssd_scan(
         if state is None:
             state = x_dt.new_zeros(batch, groups, rep, head_dim, d_state)
         final_state = state.reshape(batch, heads, head_dim, d_state).to(cdtype)  # [b, H, P, N] (bf16 under autocast)
+    return y.to(x.dtype), final_state
+
+
+def ssd_scan_quadratic(
+    x: Tensor,
+    dt: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    *,
+    chunk_size: int = 64,
+    initial_state: Tensor | None = None,
+    mask: Tensor | None = None,
+    return_final_state: bool = True,
+) -> tuple[Tensor, Tensor | None]:
+    r""":func:`ssd_scan` with the whole sequence as one chunk (``chunk_size`` is accepted and ignored): steps 1-3
+    of :func:`ssd_scan` once, over ``[L, L]`` blocks, with :math:`s_l = \sum_{k \le l} a_k` over the whole row.
+
+    No shape depends on the values and there is no loop over the length, so a graph traced once
+    (``torch.export``) holds for every length; it costs :math:`O(L^2)` per row, against :math:`O(LQ)` for
+    :func:`ssd_scan`: the same where :math:`L \le Q` (one chunk), more for the agent sequences of crowded scenes.
+    Same arguments, masking and results as :func:`ssd_scan` (to rounding)."""
+    _check_inputs(x, dt, A, B, C, initial_state, mask)
+    batch, length, heads, head_dim = x.shape
+    groups, d_state = B.shape[2:]
+    rep = heads // groups  # heads per group
+    cdtype = _compute_dtype(x.dtype)
+
+    dt = dt.to(cdtype)  # [b, L, H]
+    if mask is not None:
+        dt = dt * mask.unsqueeze(-1).to(cdtype)  # Δ_t = 0 at invalid steps: decay 1, no input
+    a = (dt * A.to(cdtype)).view(batch, length, groups, rep).permute(0, 2, 3, 1)  # a_t = Δ_t A, [b, G, R, L]
+    x_dt = (x.to(cdtype) * dt.unsqueeze(-1)).view(batch, length, groups, rep, head_dim)  # x̃_t = Δ_t x_t
+    x_dt = x_dt.permute(0, 2, 3, 1, 4)  # [b, G, R, L, P]
+    B = B.to(cdtype).transpose(1, 2)  # [b, G, L, N]
+    C = C.to(cdtype).transpose(1, 2)  # [b, G, L, N]
+    cutoff = _log_decay_cutoff(cdtype)
+    s = a.cumsum(-1)  # s_l = Σ_{k≤l} a_k, [b, G, R, L]
+    # 1. Y = (exp(seg) ∘ C Bᵀ) X̃, seg_ls = s_l − s_s, C Bᵀ zero above the diagonal
+    seg = F.threshold((s.unsqueeze(-1) - s.unsqueeze(-2)).clamp(max=0.0), cutoff, float("-inf"))  # [b, G, R, L, L]
+    scores = torch.tril(C @ B.transpose(-1, -2))  # C_l · B_s (l ≥ s), [b, G, L, L]
+    y = (seg.exp() * scores.unsqueeze(2)) @ x_dt  # [b, G, R, L, P]
+    state = None
+    if initial_state is not None:
+        state = initial_state.to(cdtype).reshape(batch, groups, rep, head_dim, d_state)  # [b, G, R, P, N]
+        # 2. y_l += h_{-1} (exp(s_l) C_l)
+        C_w = C.unsqueeze(2) * _flushed_exp(s, cutoff).unsqueeze(-1)  # [b, G, R, L, N]
+        y = y + C_w @ state.transpose(-1, -2)  # [b, G, R, L, P]
+    y = y.permute(0, 3, 1, 2, 4).reshape(batch, length, heads, head_dim)  # [b, L, H, P]
+    if mask is not None:
+        y = y.masked_fill(~mask[:, :, None, None], 0.0)  # outputs at invalid steps are exactly 0
+    final_state = None
+    if return_final_state:
+        # 3. h_{L-1} = exp(s_last) h_{-1} + Σ_s exp(s_last − s_s) x̃_s B_sᵀ
+        last = s[..., -1:] if length > 0 else s.new_zeros(*s.shape[:-1], 1)  # [b, G, R, 1]
+        B_w = B.unsqueeze(2) * _flushed_exp(last - s, cutoff).unsqueeze(-1)  # [b, G, R, L, N]
+        final = x_dt.transpose(-1, -2) @ B_w  # [b, G, R, P, N]
+        if state is not None:
+            final = final + state * _flushed_exp(last, cutoff).unsqueeze(-1)
+        final_state = final.reshape(batch, heads, head_dim, d_state)  # [b, H, P, N]
     return y.to(x.dtype), final_state
 
 

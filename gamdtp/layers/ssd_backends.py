@@ -20,7 +20,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from gamdtp.layers.ssd import ssd_scan
+from gamdtp.layers.ssd import ssd_scan, ssd_scan_quadratic
 
 __all__ = ["mamba_ssm_available", "ssd_scan_auto", "ssd_scan_mamba_ssm"]
 
@@ -93,8 +93,14 @@ def ssd_scan_auto(
     mask: Tensor | None = None,
     return_final_state: bool = True,
 ) -> tuple[Tensor, Tensor | None]:
-    """The fused scan where it applies (CUDA, fp32/bf16/fp16, mamba-ssm), else the pure-PyTorch one."""
-    scan = ssd_scan_mamba_ssm if x.is_cuda and x.dtype in _FUSED_DTYPES and mamba_ssm_available() else ssd_scan
+    """The fused scan where it applies (CUDA, fp32/bf16/fp16, mamba-ssm), else the pure-PyTorch one; under
+    ``torch.export`` the loop-free :func:`~gamdtp.layers.ssd.ssd_scan_quadratic` (a graph for every length)."""
+    if torch.compiler.is_exporting():
+        scan = ssd_scan_quadratic
+    elif x.is_cuda and x.dtype in _FUSED_DTYPES and mamba_ssm_available():
+        scan = ssd_scan_mamba_ssm
+    else:
+        scan = ssd_scan
     return scan(
         x,
         dt,

@@ -70,7 +70,7 @@ class QueryLayout:
 
     @property
     def num_pairs(self) -> int:
-        return int(self.agent.numel())
+        return self.agent.numel()  # an int (a symbolic one while exporting)
 
     @property
     def num_queries(self) -> int:
@@ -120,13 +120,56 @@ def temporal_pair_edges(layout: QueryLayout, min_offset: int, max_offset: int) -
 
 
 def mode_edges(num_pairs: int, num_modes: int, device: torch.device | None = None) -> Tensor:
-    """Complete graph without self-loops among the ``K`` queries of each pair: ``[2, P*K*(K-1)]``."""
-    k_src, k_dst = torch.meshgrid(
-        torch.arange(num_modes, device=device), torch.arange(num_modes, device=device), indexing="ij"
-    )
-    off = k_src != k_dst  # [K, K]
+    """Complete graph without self-loops among the ``K`` queries of each pair: ``[2, P*K*(K-1)]``,
+    by pair, then source mode, then destination mode."""
+    off = [(a, b) for a in range(num_modes) for b in range(num_modes) if a != b]  # K (K - 1) mode pairs
+    k_src, k_dst = torch.tensor(off, dtype=torch.long, device=device).view(-1, 2).unbind(1)  # [K (K - 1)] each
     base = torch.arange(num_pairs, device=device).view(-1, 1) * num_modes  # [P, 1]
-    return torch.stack([(base + k_src[off]).reshape(-1), (base + k_dst[off]).reshape(-1)])  # [2, E]
+    return torch.stack([(base + k_src).reshape(-1), (base + k_dst).reshape(-1)])  # [2, E]
+
+
+@dataclass
+class RadiusCandidates:
+    """Candidate tables for radius searches whose shapes do not depend on the positions (the form an
+    exported graph holds, see :mod:`gamdtp.export`): a search then tests every candidate of a row
+    (:func:`candidate_radius`) instead of binning the points into a grid.
+
+    Attributes:
+        lanes: ``[B, M_max]`` int64, the visible lanes (indices into the lane nodes) of each scene,
+            ascending, ``-1`` padded.
+        groups: ``[G, N_max]`` int64, the pairs of each (scene, step) group that has one, ascending,
+            ``-1`` padded.
+        pair_group: ``[P]`` int64, the row of ``groups`` that holds each pair.
+    """
+
+    lanes: Tensor
+    groups: Tensor
+    pair_group: Tensor
+
+    @classmethod
+    def build(cls, layout: QueryLayout, lane_scene: Tensor) -> RadiusCandidates:
+        """The tables of the pairs of ``layout`` and of lanes in the scenes ``lane_scene [M']``."""
+        lanes = sequences_from_ids(lane_scene)  # [B', M_max] by scene id, lanes ascending
+        lane_rows = torch.full((layout.num_scenes, max(lanes.size(1), 1)), -1, dtype=torch.long, device=lanes.device)
+        if lanes.numel():
+            lane_rows[torch.unique(lane_scene), : lanes.size(1)] = lanes  # [B, M_max], scenes without lanes: -1
+        group_id = torch.unique(layout.group, return_inverse=True)[1]  # [P] contiguous group ids
+        return cls(lane_rows, sequences_from_ids(group_id), group_id)
+
+
+def candidate_radius(source: Tensor, target: Tensor, candidates: Tensor, r: float) -> Tensor:
+    """Edges ``source i -> target j`` for the candidates ``i`` of each target with
+    ``((source_i - target_j) ** 2).sum() < r ** 2`` (the rule of :mod:`gamdtp.layers.neighbors`).
+
+    ``source [S, 2]``, ``target [T, 2]``, ``candidates [T, C]`` int64 source indices per target
+    (``-1`` padded). Returns ``[2, E]`` sorted by target, then by candidate column (the order of
+    :func:`grouped_radius` where the candidates are ascending)."""
+    valid = candidates >= 0  # [T, C]
+    padded = torch.cat([source, source.new_zeros(1, source.size(1))])  # [S + 1, 2]: padding reads row S (S may be 0)
+    offset = padded[torch.where(valid, candidates, source.size(0))] - target.unsqueeze(1)  # [T, C, 2]
+    near = valid & ((offset**2).sum(-1) < r**2)  # [T, C]
+    dst, column = near.nonzero(as_tuple=True)  # [E], [E]
+    return torch.stack([candidates[dst, column], dst])  # [2, E]
 
 
 def grouped_radius_graph(position: Tensor, group: Tensor, r: float, max_num_neighbors: int | None = None) -> Tensor:

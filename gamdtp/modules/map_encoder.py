@@ -11,6 +11,8 @@ Occluded lanes (``lane.visible_mask`` false) send no message.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor, nn
 from torch_geometric.data import HeteroData
@@ -38,38 +40,48 @@ class MapEncoder(nn.Module):
         self.lane_to_lane = GAMLayer(hidden_dim, **kwargs)
 
     def forward(self, data: HeteroData) -> Tensor:
-        lane = data["lane"]
+        return self.embed(
+            data["lane"], data["lane_piece"], data["lane_piece", "to", "lane"].edge_index, self.lane_edges(data)
+        )  # [M, D]
+
+    def embed(
+        self, lane: Any, piece: Any, piece_edge_index: Tensor, lane_edges: tuple[Tensor, Tensor, Tensor]
+    ) -> Tensor:
+        """The lane embeddings ``[M, D]`` from the ``lane`` and ``lane_piece`` stores (any objects with their
+        attributes), the piece -> lane edges ``[2, E_p]`` and the lane -> lane edges of :meth:`lane_edges`
+        (no step here depends on the values of the edges, so an exported graph holds it)."""
         x_lane = self.lane_encoder(
             lane.length, [lane.type, lane.is_intersection, lane.turn_direction, lane.traffic_control]
         )  # [M, D]
-        x_lane = self._pieces_to_lanes(data, x_lane)  # [M, D]
-        edge_index, edge_attr = self._lane_edges(data)
-        return self.lane_to_lane(x_lane, edge_index, edge_attr=edge_attr)  # [M, D]
-
-    def _pieces_to_lanes(self, data: HeteroData, x_lane: Tensor) -> Tensor:
-        piece, lane = data["lane_piece"], data["lane"]
-        edge_index = data["lane_piece", "to", "lane"].edge_index  # [2, E]
         x_piece = self.piece_encoder(piece.length, piece.side)  # [S, D]
+        src, dst = piece_edge_index
         geometry = relative_pose(
-            piece.position[edge_index[0]],
-            piece.heading[edge_index[0]],
-            lane.position[edge_index[1]],
-            lane.heading[edge_index[1]],
+            piece.position[src], piece.heading[src], lane.position[dst], lane.heading[dst]
         )  # [E, 3]
-        return self.piece_to_lane(
-            x_lane, edge_index, edge_attr=self.piece_edge_encoder(geometry), x_src=x_piece
+        x_lane = self.piece_to_lane(
+            x_lane, piece_edge_index, edge_attr=self.piece_edge_encoder(geometry), x_src=x_piece
         )  # [M, D]
-
-    def _lane_edges(self, data: HeteroData) -> tuple[Tensor, Tensor]:
-        lane = data["lane"]
-        relations = [data["lane", name, "lane"].edge_index for name in LANE_RELATIONS]
-        hops = [1, 1, self.lane_hops, self.lane_hops]
-        edge_index, relation, hop = lane_relation_edges(relations, lane.num_nodes, hops)
-        if "visible_mask" in lane:
-            keep = lane.visible_mask[edge_index[0]]  # [E]
-            edge_index, relation, hop = edge_index[:, keep], relation[keep], hop[keep]
+        edge_index, relation, hop = lane_edges
         src, dst = edge_index
         geometry = relative_pose(lane.position[src], lane.heading[src], lane.position[dst], lane.heading[dst])  # [E, 3]
         one_hot = torch.nn.functional.one_hot(relation, len(LANE_RELATIONS)).to(geometry.dtype)  # [E, R]
         extra = torch.cat([hop.to(geometry.dtype).unsqueeze(-1), one_hot], dim=-1)  # [E, 1 + R]
-        return edge_index, self.lane_edge_encoder(geometry, extra)
+        return self.lane_to_lane(x_lane, edge_index, edge_attr=self.lane_edge_encoder(geometry, extra))  # [M, D]
+
+    def lane_edges(self, data: HeteroData) -> tuple[Tensor, Tensor, Tensor]:
+        """:func:`lane_edges` of ``data`` with this encoder's ``lane_hops``."""
+        return lane_edges(data, self.lane_hops)
+
+
+def lane_edges(data: HeteroData, lane_hops: int) -> tuple[Tensor, Tensor, Tensor]:
+    """The lane -> lane edges ``[2, E]`` of the scenario's relations (left / right neighbours 1 hop,
+    predecessors / successors up to ``lane_hops`` hops), with the relation ``[E]`` and hop count ``[E]``
+    of each; occluded source lanes dropped."""
+    lane = data["lane"]
+    relations = [data["lane", name, "lane"].edge_index for name in LANE_RELATIONS]
+    hops = [1, 1, lane_hops, lane_hops]
+    edge_index, relation, hop = lane_relation_edges(relations, lane.num_nodes, hops)
+    if "visible_mask" in lane:
+        keep = lane.visible_mask[edge_index[0]]  # [E]
+        edge_index, relation, hop = edge_index[:, keep], relation[keep], hop[keep]
+    return edge_index, relation, hop

@@ -49,6 +49,8 @@ from gamdtp.layers.gam import GAMLayer, SequenceLayout, neighbourhood_sequences
 from gamdtp.modules.backbone import BackboneGraphs, GAMBackbone, Relation
 from gamdtp.modules.edges import (
     QueryLayout,
+    RadiusCandidates,
+    candidate_radius,
     expand_over_modes,
     expand_rows_over_modes,
     grouped_radius,
@@ -110,6 +112,7 @@ class StageContext:
     agent_sequences: SequenceLayout | None  # [G * K, L] queries along agents, a row per (scene, t, k) with a pair;
     # None: per-query neighbourhoods
     mode_sequences: SequenceLayout | None  # [P, K] queries along modes, a row per pair; None: per-query neighbourhoods
+    candidates: RadiusCandidates | None = None  # the radius searches test these tables (exported graphs); None: grid
 
 
 @dataclass
@@ -217,14 +220,7 @@ class PredictionStage(nn.Module):
         history = rows.relation(
             history, self.history_edge_encoder(geometry, delta_t), ctx.temporal_sequences, source_is_row=False
         )
-        lanes = grouped_radius(
-            ctx.lanes.position,
-            ctx.lanes.scene,
-            poses.position,
-            rows.scene,
-            r=self.lane_radius,
-            max_num_neighbors=self.max_num_neighbors,
-        )  # [2, E]
+        lanes = rows.lane_edges(ctx, poses, self.lane_radius, self.max_num_neighbors)  # [2, E]
         src, dst = lanes
         geometry = relative_pose(
             ctx.lanes.position[src], ctx.lanes.heading[src], poses.position[dst], poses.heading[dst]
@@ -258,8 +254,8 @@ class PredictionStage(nn.Module):
             extra = (source.time[src] - current.time[dst]).unsqueeze(-1) if timed else None  # [E, 1]
             return rows.relation(edge_index, encoder(geometry, extra), sequences)
 
-        agent = grouped_radius_graph(
-            poses.position, rows.group, r=self.agent_radius, max_num_neighbors=self.max_num_neighbors
+        agent = rows.agent_edges(
+            ctx, poses, self.agent_radius, self.max_num_neighbors
         )  # [2, E] (n', t, k) -> (n, t, k)
         historical = rows.from_pair_edges(ctx.historical_edges)  # [2, E] (n, t', k) -> (n, t, k)
         modes = mode_edges(layout.num_pairs, layout.num_modes, poses.position.device)  # [2, E] (n, t, k') -> (n, t, k)
@@ -299,6 +295,24 @@ class _Rows:
             self.scene = layout.expand(layout.scene)  # [Q]
             self.group = layout.expand(layout.group) * self.k + modes  # [Q] (scene, t, k)
 
+    def lane_edges(self, ctx: StageContext, poses: QueryPoses, r: float, max_num_neighbors: int | None) -> Tensor:
+        """Lane -> row edges ``[2, E]``: the lanes of the row's scene within ``r`` of the row's position."""
+        if ctx.candidates is None:
+            return grouped_radius(ctx.lanes.position, ctx.lanes.scene, poses.position, self.scene, r, max_num_neighbors)
+        _no_cap_with_candidates(max_num_neighbors)
+        return candidate_radius(ctx.lanes.position, poses.position, ctx.candidates.lanes[self.scene], r)
+
+    def agent_edges(self, ctx: StageContext, poses: QueryPoses, r: float, max_num_neighbors: int | None) -> Tensor:
+        """Row -> row edges ``[2, E]`` within each (scene, step[, mode]) group closer than ``r``, no self-loops."""
+        if ctx.candidates is None:
+            return grouped_radius_graph(poses.position, self.group, r, max_num_neighbors)
+        _no_cap_with_candidates(max_num_neighbors)
+        table = ctx.candidates.groups[ctx.candidates.pair_group]  # [P, N_max] the pairs of each pair's group
+        if not self.shared:
+            table = expand_rows_over_modes(table, self.k)  # [Q, N_max] the same mode's queries
+        own = torch.arange(table.size(0), device=table.device).unsqueeze(-1)  # [R, 1]
+        return candidate_radius(poses.position, poses.position, torch.where(table == own, -1, table), r)
+
     def from_pairs(self, values: Tensor) -> Tensor:
         """Per-pair ``values [P, ...]`` at row level ``[R, ...]``."""
         return values if self.shared else self.layout.expand(values)
@@ -325,3 +339,8 @@ class _Rows:
         if not self.shared:
             return Relation(edge_index, edge_attr, sequences)
         return Relation(edge_index, edge_attr, sequences, group_size=self.k, grouped_source=source_is_row)
+
+
+def _no_cap_with_candidates(max_num_neighbors: int | None) -> None:
+    if max_num_neighbors is not None:
+        raise ValueError("max_num_neighbors is not supported with RadiusCandidates (exported graphs); set it to None")
