@@ -13,6 +13,9 @@ _EXTRA_OF: dict[str, str] = {
     "tensorboard": "tensorboard",
     "nbformat": "notebook",
     "nbclient": "notebook",
+    "onnx": "export",
+    "onnxscript": "export",
+    "onnxruntime": "export",
 }
 
 

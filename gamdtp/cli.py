@@ -34,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "validate-submission": ("gamdtp.submission.validate:main", "check a leaderboard file before upload"),
     "demo": ("gamdtp.demo:main", "run the end-to-end demo"),
     "plot": ("gamdtp.viz.cli:main", "draw scenes and predictions into PNG files"),
+    "export": ("gamdtp.export.cli:main", "export a checkpoint as ONNX or a PT2 (AOTInductor) package"),
 }
 LIGHTNING_COMMANDS = frozenset({"fit", "validate", "test", "predict"})
 DEBUG_VARIABLE = "GAMDTP_DEBUG"
@@ -177,6 +178,9 @@ def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
             f"objects and may be a crafted file, nothing in it was run: {_one_line(reason)}"
         )
     if isinstance(error, MissingExtraError):
+        return UserError(_one_line(error))
+    export = sys.modules.get("gamdtp.export.formats")
+    if export is not None and isinstance(error, export.ExportError):
         return UserError(_one_line(error))
     if isinstance(error, UnwritableFolderError):
         return UserError(_one_line(error), status=1)

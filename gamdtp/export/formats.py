@@ -1,0 +1,226 @@
+"""Write the exported graph (ONNX or PT2 / AOTInductor) and run it again without the model code.
+
+``export_network(network, "onnx" | "pt2", path)`` traces :class:`~gamdtp.export.program.GAMDTPProgram`
+once with ``torch.export`` (every size dynamic, from :func:`~gamdtp.export.example.example_scene`) and then
+
+* ``onnx``: converts the traced program with the dynamo-based ``torch.onnx.export`` (for onnxruntime);
+* ``pt2``: compiles it with AOTInductor into a package (``torch._inductor.aoti_compile_and_package``)
+  that ``torch._inductor.aoti_load_package`` runs with no Python model code.
+
+Next to the file, ``<path>.json`` holds the format, the input and output names and the network's
+config; :class:`ExportedGAMDTP` reads both and runs a :class:`~datamodules.graph.ScenarioData` through
+:func:`~gamdtp.export.inputs.prepare` and the graph.
+
+A failure of the exporter is re-raised as :class:`ExportError`, naming the sub-module (its path in the
+network and its class) and the operator where it happened, not as the exporter's traceback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+from collections.abc import Callable, Iterator
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+from torch_geometric.data import Batch, HeteroData
+
+from datamodules._optional import require
+from gamdtp.export.example import example_scene
+from gamdtp.export.inputs import prepare
+from gamdtp.export.program import GAMDTPProgram
+from gamdtp.network import GAMDTP, GAMDTPConfig
+
+FORMATS: tuple[str, ...] = ("onnx", "pt2")
+
+
+class ExportError(RuntimeError):
+    """The exporter could not carry a part of the network; the message names the module and operator."""
+
+
+def example_inputs(config: GAMDTPConfig) -> dict[str, Tensor]:
+    """The prepared tensors of a batch of two :func:`~gamdtp.export.example.example_scene` scenes (every
+    dynamic size at least 2, so that ``torch.export`` specialises none)."""
+    scenes = [example_scene(config.num_historical_steps, config.num_future_steps, seed) for seed in (0, 1)]
+    # copies, not views: torch.export would otherwise guard on the sizes of the tensors they view
+    return {name: value.clone() for name, value in prepare(config, Batch.from_data_list(scenes)).items()}
+
+
+def export_network(network: GAMDTP, format: str, path: str | Path) -> Path:
+    """Export ``network`` (float32, eval mode) to ``path`` in ``format`` and write ``<path>.json``."""
+    if format not in FORMATS:
+        raise ValueError(f"format must be one of {FORMATS}, got {format!r}")
+    path = Path(path)
+    network = network.float().eval()
+    inputs = example_inputs(network.config)
+    program = GAMDTPProgram(network, list(inputs)).eval()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if format == "pt2":
+        exported = trace(program, inputs)
+        with _exporter_errors("AOTInductor", lambda: exported):
+            torch._inductor.aoti_compile_and_package(exported, package_path=str(path))
+    else:
+        for module in ("onnx", "onnxscript"):
+            require(module, "ONNX export")
+        # the exporter traces the module itself (an ExportedProgram's guard function breaks its decompositions)
+        with _exporter_errors("the ONNX exporter", lambda: trace(program, inputs)), _ModuleStack(program) as stack:
+            try:
+                onnx_program = torch.onnx.export(
+                    program,
+                    tuple(inputs.values()),
+                    dynamic_shapes=(_dynamic(inputs),),
+                    dynamo=True,
+                    input_names=list(inputs),
+                    output_names=list(program.output_names),
+                    verbose=False,
+                )
+            except Exception as error:
+                if stack.stack:  # failed while tracing
+                    raise ExportError(f"torch.export cannot trace {stack.where()}: {_first_line(error)}") from error
+                raise
+        onnx_program.save(str(path))
+    _metadata_path(path).write_text(
+        json.dumps(
+            {
+                "format": format,
+                "inputs": list(inputs),
+                "outputs": list(program.output_names),
+                "config": asdict(network.config),
+                "torch": torch.__version__,
+            },
+            indent=2,
+        )
+    )
+    return path
+
+
+def trace(program: GAMDTPProgram, inputs: dict[str, Tensor]) -> torch.export.ExportedProgram:
+    """``torch.export`` of ``program`` on ``inputs`` with every dimension dynamic (:class:`ExportError`
+    naming the innermost module being traced when it fails)."""
+    with _ModuleStack(program) as stack, torch.no_grad():
+        try:
+            return torch.export.export(
+                program, tuple(inputs.values()), dynamic_shapes=(_dynamic(inputs),), strict=False
+            )
+        except Exception as error:
+            raise ExportError(f"torch.export cannot trace {stack.where()}: {_first_line(error)}") from error
+
+
+def _dynamic(inputs: dict[str, Tensor]) -> tuple[dict[int, Any], ...]:
+    """Every dimension of every input dynamic (``Dim.AUTO``: constant where the graph needs it)."""
+    return tuple({dim: torch.export.Dim.AUTO for dim in range(value.dim())} for value in inputs.values())
+
+
+class ExportedGAMDTP:
+    """An exported GAMDTP (``.onnx`` or ``.pt2`` with its ``.json``), run on scenes.
+
+    ``threads``: intra-op threads of onnxruntime (the pt2 runner uses torch's setting)."""
+
+    def __init__(self, path: str | Path, threads: int = 1) -> None:
+        self.path = Path(path)
+        meta_path = _metadata_path(self.path)
+        if not meta_path.is_file():
+            raise FileNotFoundError(f"{meta_path} is missing: export writes it next to {self.path.name}")
+        meta = json.loads(meta_path.read_text())
+        self.format, self.input_names, self.output_names = meta["format"], meta["inputs"], meta["outputs"]
+        self.config = GAMDTPConfig(**meta["config"])
+        if self.format == "pt2":
+            self._runner: Any = torch._inductor.aoti_load_package(str(self.path))
+        else:
+            ort = require("onnxruntime", "running an ONNX export")
+            options = ort.SessionOptions()
+            options.intra_op_num_threads = threads
+            self._runner = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+
+    def prepare(self, data: HeteroData) -> dict[str, Tensor]:
+        """The graph's inputs for ``data`` (see :func:`~gamdtp.export.inputs.prepare`)."""
+        return prepare(self.config, data)
+
+    def run(self, inputs: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The outputs (:data:`~gamdtp.export.inputs.OUTPUTS`) for prepared ``inputs``."""
+        missing = [name for name in self.input_names if name not in inputs]
+        if missing:
+            raise ValueError(f"{self.path.name}: inputs missing {missing}")
+        tensors = [inputs[name] for name in self.input_names]
+        if self.format == "pt2":
+            outputs = self._runner(*tensors)
+        else:
+            feeds = {name: tensor.detach().cpu().numpy() for name, tensor in zip(self.input_names, tensors)}
+            outputs = [torch.from_numpy(value) for value in self._runner.run(self.output_names, feeds)]
+        return dict(zip(self.output_names, outputs))
+
+    def __call__(self, data: HeteroData) -> dict[str, Tensor]:
+        return self.run(self.prepare(data))
+
+
+class _ModuleStack:
+    """Which sub-modules are being traced (forward hooks on every module of ``root``)."""
+
+    def __init__(self, root: nn.Module) -> None:
+        self.root, self.stack, self.handles = root, [], []
+
+    def __enter__(self) -> _ModuleStack:
+        for name, module in self.root.named_modules():
+            self.handles.append(module.register_forward_pre_hook(self._enter(name, module)))
+            self.handles.append(module.register_forward_hook(self._leave))
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for handle in self.handles:
+            handle.remove()
+
+    def _enter(self, name: str, module: nn.Module) -> Any:
+        def hook(*_: Any) -> None:
+            self.stack.append(f"{name or 'program'} ({type(module).__name__})")
+
+        return hook
+
+    def _leave(self, *_: Any) -> None:
+        self.stack.pop()
+
+    def where(self) -> str:
+        return f"module {self.stack[-1]}" if self.stack else "the program"
+
+
+@contextlib.contextmanager
+def _exporter_errors(exporter: str, traced: Callable[[], torch.export.ExportedProgram]) -> Iterator[None]:
+    """Re-raise a failure of ``exporter`` as :class:`ExportError` naming the module that holds the graph
+    node it names (``nn_module_stack`` of that node in the program ``traced()`` returns)."""
+    try:
+        yield
+    except ExportError:
+        raise
+    except Exception as error:
+        text = " ".join(str(part) for part in _chain(error))
+        node = re.search(r"node %(\w+)", text)
+        where, operator = "the program", ""
+        if node is not None:
+            found = [n for n in traced().graph.nodes if n.name == node.group(1)]
+            if found:
+                operator = f" at {found[0].target}"
+                stack = found[0].meta.get("nn_module_stack") or {}
+                if stack:
+                    path, cls = list(stack.values())[-1]
+                    where = f"module {path or 'program'} ({getattr(cls, '__name__', str(cls).rsplit('.', 1)[-1])})"
+        raise ExportError(f"{exporter} cannot convert {where}{operator}: {_first_line(_chain(error)[-1])}") from error
+
+
+def _chain(error: BaseException) -> list[BaseException]:
+    """``error`` and its causes, outermost first."""
+    chain = [error]
+    while chain[-1].__cause__ is not None and len(chain) < 20:
+        chain.append(chain[-1].__cause__)
+    return chain
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {text[0] if text else ''}"
+
+
+def _metadata_path(path: Path) -> Path:
+    return path.with_name(path.name + ".json")
