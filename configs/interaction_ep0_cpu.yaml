@@ -38,6 +38,12 @@ model:
     prediction_window: 10
     gam_residual: single
     mode_anchor_std: 2.0
+    # the measured best of the accuracy comparison (README "GAMDTP against HPNet, measured"; the
+    # benchmarks/plans runs pin their own values): both Mamba orders reversed (the focal agent and
+    # mode 0 read all other agents / modes) and the losses on the scored cars only (HPNet's rule)
+    agent_order: reverse
+    mode_order: reverse
+    loss_agents: scored
     lr: 1.0e-3
     weight_decay: 0.05
     schedule_interval: step

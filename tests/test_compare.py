@@ -8,7 +8,16 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.compare import Run, budget_overlay, mean_std, metric_at_steps, plan_runs, read_metrics, table
+from benchmarks.compare import (
+    Run,
+    budget_overlay,
+    load_plan,
+    mean_std,
+    metric_at_steps,
+    plan_runs,
+    read_metrics,
+    table,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -101,3 +110,43 @@ def test_metric_at_step_reads_the_last_validation_at_or_before_it(tmp_path: Path
     assert metric_at_steps(runs[1].folder, "val_minJointFDE", (59,)) == [None]
     row = table(runs, [], ["val_"], "val_minJointFDE", (50, 130)).splitlines()[2]
     assert row == "| gamdtp | 2 | 164 ± 22 | 2.000 | 2.000 ± 0.707 |"  # step 50: seed 0 alone; 130: 1.5 and 2.5
+
+
+PAPER = {"agent_order": "forward", "mode_order": "forward", "loss_agents": "all"}  # GAMDTP as the paper describes it
+BEST = {"agent_order": "reverse", "mode_order": "reverse", "loss_agents": "scored"}  # the measured best
+
+
+@pytest.mark.parametrize("recipe", ["interaction_ep0_cpu.yaml", "interaction_two_sites_cpu.yaml"])
+def test_the_cpu_recipes_default_to_the_measured_best(recipe: str, tmp_path: Path) -> None:
+    from gamdtp.lightning_cli import build
+
+    cli = build(["--config", str(ROOT / "configs" / recipe), "--data.root", str(tmp_path)])
+    assert {name: cli.model.hparams[name] for name in BEST} == BEST
+
+
+@pytest.mark.parametrize("plan_name", ["ep0", "two_sites", "ep0_screen"])
+def test_every_plan_variant_pins_what_its_kept_runs_were_trained_with(plan_name: str, tmp_path: Path) -> None:
+    """The recipes' defaults changed after the runs: each variant states its orders and supervised agents."""
+    from gamdtp.lightning_cli import build
+
+    expected = {
+        "hpnet": {"loss_agents": "all"},
+        "gamdtp": PAPER,
+        "gamdtp_best": BEST,
+        "gamdtp_agent_reverse": {**PAPER, "agent_order": "reverse"},
+        "gamdtp_agent_bidirectional": {**PAPER, "agent_order": "bidirectional", "mode_order": "bidirectional"},
+        "gamdtp_neighbourhood": {**PAPER, "agent_order": "neighbourhood", "mode_order": "neighbourhood"},
+        "reverse": {**PAPER, "agent_order": "reverse", "mode_order": "reverse"},
+        "bidirectional": {**PAPER, "agent_order": "bidirectional", "mode_order": "bidirectional"},
+        "neighbourhood": {**PAPER, "agent_order": "neighbourhood", "mode_order": "neighbourhood"},
+        "scored": {**PAPER, "loss_agents": "scored"},
+        "expand1": PAPER,
+    }
+    plan = load_plan(ROOT / "benchmarks" / "plans" / f"{plan_name}.yaml")
+    for run in plan_runs(plan, tmp_path, root=str(tmp_path), cache_dir=None)[: len(plan["variants"])]:
+        args = run.command[2:]  # after "gamdtp fit"
+        budget = args.index(str(run.folder / "budget.yaml"))
+        del args[budget - 1 : budget + 1]  # the budget overlay (written when the run starts)
+        cli = build([str(ROOT / arg) if arg.startswith("configs/") else arg for arg in args])
+        got = {name: cli.model.hparams[name] for name in expected[run.variant]}
+        assert got == expected[run.variant], (plan_name, run.variant)

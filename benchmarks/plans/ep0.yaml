@@ -4,11 +4,13 @@ recipe: configs/interaction_ep0_cpu.yaml
 cpu_time: "00:00:30:00"
 seeds: [0, 1, 2]
 monitor: val_minJointFDE
+# the recipes now default to agent_order / mode_order reverse and loss_agents scored (the measured
+# best); every variant pins what its kept runs were trained with
 variants:
-  hpnet: {configs: [configs/ablation/hpnet.yaml]}
-  gamdtp: {}
+  hpnet: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, all]}
+  gamdtp: {args: [--model.init_args.agent_order, forward, --model.init_args.mode_order, forward, --model.init_args.loss_agents, all]}
   # the EP0 screening's closest options together (benchmarks/plans/ep0_screen.yaml): both orders reversed, cars only in the loss
   gamdtp_best: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored]}
-  gamdtp_agent_reverse: {args: [--model.init_args.agent_order, reverse]}
-  gamdtp_agent_bidirectional: {args: [--model.init_args.agent_order, bidirectional, --model.init_args.mode_order, bidirectional]}
-  gamdtp_neighbourhood: {args: [--model.init_args.agent_order, neighbourhood, --model.init_args.mode_order, neighbourhood]}
+  gamdtp_agent_reverse: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, forward, --model.init_args.loss_agents, all]}
+  gamdtp_agent_bidirectional: {args: [--model.init_args.agent_order, bidirectional, --model.init_args.mode_order, bidirectional, --model.init_args.loss_agents, all]}
+  gamdtp_neighbourhood: {args: [--model.init_args.agent_order, neighbourhood, --model.init_args.mode_order, neighbourhood, --model.init_args.loss_agents, all]}

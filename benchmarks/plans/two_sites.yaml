@@ -6,8 +6,10 @@ recipe: configs/interaction_two_sites_cpu.yaml
 cpu_time: "00:00:30:00"
 seeds: [0, 1, 2]
 monitor: val_minJointFDE
+# the recipes now default to agent_order / mode_order reverse and loss_agents scored (the measured
+# best); every variant pins what its kept runs were trained with
 variants:
-  hpnet: {configs: [configs/ablation/hpnet.yaml]}
-  gamdtp: {}
+  hpnet: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, all]}
+  gamdtp: {args: [--model.init_args.agent_order, forward, --model.init_args.mode_order, forward, --model.init_args.loss_agents, all]}
   # the EP0 screening's closest options together (benchmarks/plans/ep0_screen.yaml): both orders reversed, cars only in the loss
   gamdtp_best: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored]}
