@@ -80,7 +80,7 @@ def export_network(network: GAMDTP, format: str, path: str | Path) -> Path:
                 )
             except Exception as error:
                 if stack.stack:  # failed while tracing
-                    raise ExportError(f"torch.export cannot trace {stack.where()}: {_first_line(error)}") from error
+                    raise _trace_error(stack, error) from error
                 raise
         onnx_program.save(str(path))
     _metadata_path(path).write_text(
@@ -107,7 +107,12 @@ def trace(program: GAMDTPProgram, inputs: dict[str, Tensor]) -> torch.export.Exp
                 program, tuple(inputs.values()), dynamic_shapes=(_dynamic(inputs),), strict=False
             )
         except Exception as error:
-            raise ExportError(f"torch.export cannot trace {stack.where()}: {_first_line(error)}") from error
+            raise _trace_error(stack, error) from error
+
+
+def _trace_error(stack: _ModuleStack, error: BaseException) -> ExportError:
+    """A failure of ``torch.export`` named by the innermost module being traced."""
+    return ExportError(f"torch.export cannot trace {stack.where()}: {_first_line(error)}")
 
 
 def _dynamic(inputs: dict[str, Tensor]) -> tuple[dict[int, Any], ...]:

@@ -407,9 +407,7 @@ class SequenceLayout:
         ended = torch.cat(nodes_out) if nodes_out else torch.zeros(0, dtype=torch.long, device=device)
         if readout == "last" and ended.numel() and int(torch.bincount(ended, minlength=num_nodes).max()) > 1:
             raise ValueError("a node ends more than one row of sequences (sequence_readout='last')")
-        covered = torch.zeros(num_nodes, dtype=torch.bool, device=device)
-        covered[ended] = True
-        singles = torch.nonzero(~covered).flatten()  # [N_s] nodes whose output no row gives
+        singles = _uncovered(ended, num_nodes)  # [N_s] nodes whose output no row gives
         if singles.numel():
             calls.append((singles, None, (singles.numel(), 1)))
             nodes_out.append(singles)
@@ -484,14 +482,19 @@ def _with_single_rows(sequences: Tensor, num_nodes: int, readout: Readout) -> Te
         has_entry = valid.any(dim=1)  # [S]
         last = (valid.long() * torch.arange(valid.size(1), device=valid.device)).argmax(dim=1)  # [S]
         ended = sequences[has_entry, last[has_entry]]
-    covered = torch.zeros(num_nodes, dtype=torch.bool, device=sequences.device)
-    covered[ended] = True
-    singles = torch.nonzero(~covered).flatten()  # [N_s]
+    singles = _uncovered(ended, num_nodes)  # [N_s]
     rows = torch.full((singles.numel(), max(sequences.size(1), 1)), -1, dtype=torch.long, device=sequences.device)
     rows[:, 0] = singles
     if sequences.size(1) == 0:
         return rows
     return torch.cat([sequences, rows])  # [S + N_s, L]
+
+
+def _uncovered(ended: Tensor, num_nodes: int) -> Tensor:
+    """The nodes ``0..num_nodes-1`` not in ``ended`` (the nodes whose output no row gives), ascending."""
+    covered = torch.zeros(num_nodes, dtype=torch.bool, device=ended.device)
+    covered[ended] = True
+    return torch.nonzero(~covered).flatten()
 
 
 def _length_buckets(sequences: Tensor, valid: Tensor, max_buckets: int = 4, min_saving: float = 0.125) -> list[Tensor]:

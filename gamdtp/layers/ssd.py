@@ -139,9 +139,24 @@ def ssd_scan(
         ``[batch, heads, head_dim, d_state]`` in the compute dtype (fp32, or fp64 for fp64 inputs), or ``None``
         when ``return_final_state`` is ``False``.
     """
-    _check_inputs(x, dt, A, B, C, initial_state, mask)
     if chunk_size < 1:
         raise ValueError(f"ssd_scan: chunk_size must be >= 1, got {chunk_size}")
+    return _scan(x, dt, A, B, C, chunk_size, initial_state, mask, return_final_state)
+
+
+def _scan(
+    x: Tensor,
+    dt: Tensor,
+    A: Tensor,
+    B: Tensor,
+    C: Tensor,
+    chunk_size: int | None,
+    initial_state: Tensor | None,
+    mask: Tensor | None,
+    return_final_state: bool,
+) -> tuple[Tensor, Tensor | None]:
+    """The scan of :func:`ssd_scan` in chunks of ``chunk_size``, or as one chunk when it is ``None``."""
+    _check_inputs(x, dt, A, B, C, initial_state, mask)
     batch, length, heads, head_dim = x.shape
     groups, d_state = B.shape[2:]
     rep = heads // groups  # heads per group
@@ -160,14 +175,17 @@ def ssd_scan(
         state = initial_state.to(cdtype).reshape(batch, groups, rep, head_dim, d_state)  # [b, G, R, P, N]
 
     cutoff = _log_decay_cutoff(cdtype)
-    causal = torch.ones(chunk_size, chunk_size, dtype=torch.bool, device=x.device).tril()  # [Q, Q]
+    chunk = length if chunk_size is None else chunk_size
+    causal = torch.ones(chunk, chunk, dtype=torch.bool, device=x.device).tril()  # [Q, Q]
     ys: list[Tensor] = []
-    # split (not slicing) so that the backward joins the chunk gradients with one cat
-    chunks = (
-        list(zip(x_dt.split(chunk_size, 3), a.split(chunk_size, -1), B.split(chunk_size, 2), C.split(chunk_size, 2)))
-        if length > 0
-        else []
-    )
+    if length == 0:
+        chunks = []
+    elif chunk_size is None:  # one chunk, no split: no shape here depends on the length's value
+        chunks = [(x_dt, a, B, C)]
+    else:  # split (not slicing) so that the backward joins the chunk gradients with one cat
+        chunks = list(
+            zip(x_dt.split(chunk_size, 3), a.split(chunk_size, -1), B.split(chunk_size, 2), C.split(chunk_size, 2))
+        )
     for index, (x_c, a_c, B_c, C_c) in enumerate(chunks):  # [b, G, R, q, P], [b, G, R, q], [b, G, q, N] x 2
         q = x_c.shape[3]
         s = a_c.cumsum(-1)  # s_l = Σ_{k≤l} a_k, [b, G, R, q]
@@ -224,45 +242,7 @@ def ssd_scan_quadratic(
     (``torch.export``) holds for every length; it costs :math:`O(L^2)` per row, against :math:`O(LQ)` for
     :func:`ssd_scan`: the same where :math:`L \le Q` (one chunk), more for the agent sequences of crowded scenes.
     Same arguments, masking and results as :func:`ssd_scan` (to rounding)."""
-    _check_inputs(x, dt, A, B, C, initial_state, mask)
-    batch, length, heads, head_dim = x.shape
-    groups, d_state = B.shape[2:]
-    rep = heads // groups  # heads per group
-    cdtype = _compute_dtype(x.dtype)
-
-    dt = dt.to(cdtype)  # [b, L, H]
-    if mask is not None:
-        dt = dt * mask.unsqueeze(-1).to(cdtype)  # Δ_t = 0 at invalid steps: decay 1, no input
-    a = (dt * A.to(cdtype)).view(batch, length, groups, rep).permute(0, 2, 3, 1)  # a_t = Δ_t A, [b, G, R, L]
-    x_dt = (x.to(cdtype) * dt.unsqueeze(-1)).view(batch, length, groups, rep, head_dim)  # x̃_t = Δ_t x_t
-    x_dt = x_dt.permute(0, 2, 3, 1, 4)  # [b, G, R, L, P]
-    B = B.to(cdtype).transpose(1, 2)  # [b, G, L, N]
-    C = C.to(cdtype).transpose(1, 2)  # [b, G, L, N]
-    cutoff = _log_decay_cutoff(cdtype)
-    s = a.cumsum(-1)  # s_l = Σ_{k≤l} a_k, [b, G, R, L]
-    # 1. Y = (exp(seg) ∘ C Bᵀ) X̃, seg_ls = s_l − s_s, C Bᵀ zero above the diagonal
-    seg = F.threshold((s.unsqueeze(-1) - s.unsqueeze(-2)).clamp(max=0.0), cutoff, float("-inf"))  # [b, G, R, L, L]
-    scores = torch.tril(C @ B.transpose(-1, -2))  # C_l · B_s (l ≥ s), [b, G, L, L]
-    y = (seg.exp() * scores.unsqueeze(2)) @ x_dt  # [b, G, R, L, P]
-    state = None
-    if initial_state is not None:
-        state = initial_state.to(cdtype).reshape(batch, groups, rep, head_dim, d_state)  # [b, G, R, P, N]
-        # 2. y_l += h_{-1} (exp(s_l) C_l)
-        C_w = C.unsqueeze(2) * _flushed_exp(s, cutoff).unsqueeze(-1)  # [b, G, R, L, N]
-        y = y + C_w @ state.transpose(-1, -2)  # [b, G, R, L, P]
-    y = y.permute(0, 3, 1, 2, 4).reshape(batch, length, heads, head_dim)  # [b, L, H, P]
-    if mask is not None:
-        y = y.masked_fill(~mask[:, :, None, None], 0.0)  # outputs at invalid steps are exactly 0
-    final_state = None
-    if return_final_state:
-        # 3. h_{L-1} = exp(s_last) h_{-1} + Σ_s exp(s_last − s_s) x̃_s B_sᵀ
-        last = s[..., -1:] if length > 0 else s.new_zeros(*s.shape[:-1], 1)  # [b, G, R, 1]
-        B_w = B.unsqueeze(2) * _flushed_exp(last - s, cutoff).unsqueeze(-1)  # [b, G, R, L, N]
-        final = x_dt.transpose(-1, -2) @ B_w  # [b, G, R, P, N]
-        if state is not None:
-            final = final + state * _flushed_exp(last, cutoff).unsqueeze(-1)
-        final_state = final.reshape(batch, heads, head_dim, d_state)  # [b, H, P, N]
-    return y.to(x.dtype), final_state
+    return _scan(x, dt, A, B, C, None, initial_state, mask, return_final_state)
 
 
 def ssd_step(

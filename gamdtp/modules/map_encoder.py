@@ -41,14 +41,17 @@ class MapEncoder(nn.Module):
 
     def forward(self, data: HeteroData) -> Tensor:
         return self.embed(
-            data["lane"], data["lane_piece"], data["lane_piece", "to", "lane"].edge_index, self.lane_edges(data)
+            data["lane"],
+            data["lane_piece"],
+            data["lane_piece", "to", "lane"].edge_index,
+            lane_edges(data, self.lane_hops),
         )  # [M, D]
 
     def embed(
-        self, lane: Any, piece: Any, piece_edge_index: Tensor, lane_edges: tuple[Tensor, Tensor, Tensor]
+        self, lane: Any, piece: Any, piece_edge_index: Tensor, lane_graph: tuple[Tensor, Tensor, Tensor]
     ) -> Tensor:
         """The lane embeddings ``[M, D]`` from the ``lane`` and ``lane_piece`` stores (any objects with their
-        attributes), the piece -> lane edges ``[2, E_p]`` and the lane -> lane edges of :meth:`lane_edges`
+        attributes), the piece -> lane edges ``[2, E_p]`` and the lane -> lane edges of :func:`lane_edges`
         (no step here depends on the values of the edges, so an exported graph holds it)."""
         x_lane = self.lane_encoder(
             lane.length, [lane.type, lane.is_intersection, lane.turn_direction, lane.traffic_control]
@@ -61,16 +64,12 @@ class MapEncoder(nn.Module):
         x_lane = self.piece_to_lane(
             x_lane, piece_edge_index, edge_attr=self.piece_edge_encoder(geometry), x_src=x_piece
         )  # [M, D]
-        edge_index, relation, hop = lane_edges
+        edge_index, relation, hop = lane_graph
         src, dst = edge_index
         geometry = relative_pose(lane.position[src], lane.heading[src], lane.position[dst], lane.heading[dst])  # [E, 3]
         one_hot = torch.nn.functional.one_hot(relation, len(LANE_RELATIONS)).to(geometry.dtype)  # [E, R]
         extra = torch.cat([hop.to(geometry.dtype).unsqueeze(-1), one_hot], dim=-1)  # [E, 1 + R]
         return self.lane_to_lane(x_lane, edge_index, edge_attr=self.lane_edge_encoder(geometry, extra))  # [M, D]
-
-    def lane_edges(self, data: HeteroData) -> tuple[Tensor, Tensor, Tensor]:
-        """:func:`lane_edges` of ``data`` with this encoder's ``lane_hops``."""
-        return lane_edges(data, self.lane_hops)
 
 
 def lane_edges(data: HeteroData, lane_hops: int) -> tuple[Tensor, Tensor, Tensor]:
