@@ -131,6 +131,7 @@ def test_every_plan_variant_pins_what_its_kept_runs_were_trained_with(plan_name:
 
     expected = {
         "hpnet": {"loss_agents": "all"},
+        "hpnet_scored": {"loss_agents": "scored"},
         "gamdtp": PAPER,
         "gamdtp_best": BEST,
         "gamdtp_agent_reverse": {**PAPER, "agent_order": "reverse"},

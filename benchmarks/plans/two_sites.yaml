@@ -10,6 +10,8 @@ monitor: val_minJointFDE
 # best); every variant pins what its kept runs were trained with
 variants:
   hpnet: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, all]}
+  # HPNet's own supervision rule (the cars the benchmark scores), the same rule as gamdtp_best
+  hpnet_scored: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, scored]}
   gamdtp: {args: [--model.init_args.agent_order, forward, --model.init_args.mode_order, forward, --model.init_args.loss_agents, all]}
   # the EP0 screening's closest options together (benchmarks/plans/ep0_screen.yaml): both orders reversed, cars only in the loss
   gamdtp_best: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored]}
