@@ -9,9 +9,12 @@ CPU thread through
 * ``program``: the eager :class:`~gamdtp.export.GAMDTPProgram` on the prepared tensors,
 * ``onnxruntime`` and ``aotinductor``: the exported graphs on the prepared tensors,
 
-and per streaming frame through the eager :class:`~gamdtp.streaming.StreamingPredictor` (the streaming
-step is not exported; see the README). Printed: median and 95th percentile per scene (ms) and the
-ratios of the medians to ``eager`` measured in this process; the exports' own durations.
+and per streaming frame (every history step of half of the scenes, the four predictors in turn on
+each frame) through the eager :class:`~gamdtp.streaming.StreamingPredictor`, the eager step program
+(:func:`gamdtp.export.streaming.eager_streaming`) and the exported step (``--streaming`` exports) in
+onnxruntime and AOTInductor. Printed: median and 95th percentile per scene or frame (ms) and the
+ratios of the medians to ``eager`` (per scene) and to ``eager streaming frame`` (per frame) measured
+in this process; the exports' own durations.
 
 Usage::
 
@@ -39,7 +42,8 @@ from benchmarks.bench_model import QUICK, SIZES  # noqa: E402
 from benchmarks.common import scenarios  # noqa: E402
 from datamodules.graph import build_graph  # noqa: E402
 from gamdtp.export import GAMDTPProgram, prepare  # noqa: E402
-from gamdtp.export.formats import ExportedGAMDTP, export_network  # noqa: E402
+from gamdtp.export.formats import ExportedGAMDTP, ExportedStreaming, export_network  # noqa: E402
+from gamdtp.export.streaming import eager_streaming  # noqa: E402
 from gamdtp.network import GAMDTP, GAMDTPConfig  # noqa: E402
 from gamdtp.streaming import Frame, StreamingPredictor  # noqa: E402
 
@@ -74,12 +78,16 @@ def main(argv: list[str] | None = None) -> int:
     net = net.eval()
     print(f"scenes: {len(graphs)} {source}, H={h}, F={f}; model {net.config}")
     with tempfile.TemporaryDirectory() as tmp:
-        runners = {}
+        runners, streaming = {}, {}
         for format, name in (("onnx", "onnxruntime"), ("pt2", "aotinductor")):
             start = time.perf_counter()
             path = export_network(net, format, Path(tmp) / f"gamdtp.{format}")
             print(f"export {format}: {time.perf_counter() - start:.0f} s")
             runners[name] = ExportedGAMDTP(path, threads=1)
+            start = time.perf_counter()
+            path = export_network(net, format, Path(tmp) / f"step.{format}", streaming=True)
+            print(f"export {format} --streaming: {time.perf_counter() - start:.0f} s")
+            streaming[f"{name} streaming frame"] = ExportedStreaming(path, threads=1).predictor
         prepared = [prepare(net.config, data) for data in graphs]
         program = GAMDTPProgram(net, list(prepared[0]))
         times: dict[str, list[float]] = defaultdict(list)
@@ -92,15 +100,19 @@ def main(argv: list[str] | None = None) -> int:
                     for name, runner in runners.items():
                         times[name].append(timed(lambda: runner.run(inputs)))
             for data in graphs[: max(1, len(graphs) // 2)]:
-                predictor = StreamingPredictor(net, data)
+                predictors = {"eager streaming frame": StreamingPredictor(net, data)}
+                predictors["step program streaming frame"] = eager_streaming(net, data)
+                predictors.update({name: make(data) for name, make in streaming.items()})
                 for t in range(h):
-                    times["eager streaming frame"].append(timed(lambda: predictor.step(Frame.from_data(data, t))))
-    eager = statistics.median(times["eager"])
-    print(f"\nper scene, one thread, {args.repeats} rounds (ms)")
-    print(f"{'':<24}{'median':>10}{'p95':>10}{'/ eager':>10}")
+                    frame = Frame.from_data(data, t)
+                    for name, predictor in predictors.items():
+                        times[name].append(timed(lambda: predictor.step(frame)))
+    print(f"\none thread, {args.repeats} rounds per scene (ms)")
+    print(f"{'':<32}{'median':>10}{'p95':>10}{'/ eager':>10}")
     for name, values in times.items():
+        baseline = statistics.median(times["eager streaming frame" if "frame" in name else "eager"])
         median = statistics.median(values)
-        print(f"{name:<24}{median:>10.2f}{percentile(values, 0.95):>10.2f}{median / eager:>10.2f}")
+        print(f"{name:<32}{median:>10.2f}{percentile(values, 0.95):>10.2f}{median / baseline:>10.2f}")
     return 0
 
 

@@ -158,8 +158,8 @@ class StreamingPredictor:
             focal=self.static.focal_mask[n],
             states=AgentStates(*states),  # [S] the last W_h frames' states, oldest first, then this frame's
             lanes=self.lanes,
-            history_edges=_window_edges(history, n),
-            historical_edges=_window_edges(historical, n),
+            history_edges=window_edges(history, n),
+            historical_edges=window_edges(historical, n),
             temporal_sequences=torch.arange(layout.num_queries, device=device).view(-1, 1),
         )
         slots = (n.unsqueeze(-1) * k + torch.arange(k, device=device)).reshape(-1)  # [Q]
@@ -188,7 +188,7 @@ class StreamingPredictor:
         return earlier + ([record] if include_current else [])
 
 
-def _window_edges(records: list[dict[str, Tensor]], agent: Tensor) -> Tensor:
+def window_edges(records: list[dict[str, Tensor]], agent: Tensor) -> Tensor:
     """Edges from the rows of the current agents ``agent [P]`` in the concatenated rows of the frame
     ``records`` (in order) to the current pairs ``0..P-1``. ``[2, E]``."""
     sources, targets, offset = [], [], 0

@@ -47,6 +47,29 @@ def renamed_sample_data(sample_data: Path, tmp_path_factory: pytest.TempPathFact
     return root
 
 
+@pytest.fixture(scope="session")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A checkpoint of a tiny GAMDTPModule (random weights, ``tests.test_export.EXPORT_NET``): what the export
+    tests export."""
+    import lightning
+
+    from gamdtp.model import GAMDTPModule
+    from tests.test_export import EXPORT_NET
+
+    torch.manual_seed(0)
+    module = GAMDTPModule(dataset="interaction", **EXPORT_NET)
+    ckpt = tmp_path_factory.mktemp("export") / "tiny.ckpt"
+    torch.save(
+        {
+            "state_dict": module.state_dict(),
+            "hyper_parameters": dict(module.hparams),
+            "pytorch-lightning_version": lightning.__version__,
+        },
+        ckpt,
+    )
+    return ckpt
+
+
 @pytest.fixture(params=["samples", "renamed"])
 def sample_layout(request: pytest.FixtureRequest) -> Path:
     """The samples, then their renamed copy: for tests that must find their files from the layout."""

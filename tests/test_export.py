@@ -13,7 +13,6 @@ import os
 from collections.abc import Callable
 from pathlib import Path
 
-import lightning
 import numpy as np
 import pytest
 import torch
@@ -190,23 +189,6 @@ AOTI = pytest.mark.skipif(
     not SLOW, reason="an AOTInductor compile takes 4-7 minutes on this CPU; GAMDTP_SLOW_TESTS=1 runs it"
 )
 FORMATS = ["onnx", "torch.export", pytest.param("pt2", marks=AOTI)]
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A checkpoint of a tiny GAMDTPModule (random weights)."""
-    torch.manual_seed(0)
-    module = GAMDTPModule(dataset="interaction", **EXPORT_NET)
-    ckpt = tmp_path_factory.mktemp("export") / "tiny.ckpt"
-    torch.save(
-        {
-            "state_dict": module.state_dict(),
-            "hyper_parameters": dict(module.hparams),
-            "pytorch-lightning_version": lightning.__version__,
-        },
-        ckpt,
-    )
-    return ckpt
 
 
 class _TracedProgram:

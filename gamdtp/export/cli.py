@@ -4,7 +4,9 @@
         --format onnx --output gamdtp.onnx
 
 writes ``gamdtp.onnx`` and ``gamdtp.onnx.json`` (input / output names and the network's config);
-:class:`gamdtp.export.ExportedGAMDTP` runs them on scenes.
+:class:`gamdtp.export.ExportedGAMDTP` runs them on scenes. With ``--streaming`` it writes the streaming
+step (``gamdtp.onnx``), the map encoder (``gamdtp.map.onnx``) and the ``.json`` with the cache keys;
+:class:`gamdtp.export.formats.ExportedStreaming` runs them frame by frame.
 """
 
 from __future__ import annotations
@@ -28,6 +30,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--format", required=True, choices=FORMATS)
     parser.add_argument("--output", required=True, type=Path, help="the file to write (and <output>.json)")
+    parser.add_argument(
+        "--streaming",
+        action="store_true",
+        help="export the streaming step (one frame at a time, its caches as inputs and outputs) and the map "
+        "encoder (<stem>.map<suffix>) instead of the whole network; run them with gamdtp.export.ExportedStreaming",
+    )
     return parser
 
 
@@ -62,6 +70,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_exportable(module.net.config)
     except ValueError as error:
         raise UserError(f"{args.ckpt_path}: {error}") from error
-    path = export_network(module.net, args.format, args.output)
-    print(f"gamdtp export: wrote {path} and {path.name}.json")
+    path = export_network(module.net, args.format, args.output, streaming=args.streaming)
+    also = f", {path.stem}.map{path.suffix}" if args.streaming else ""
+    print(f"gamdtp export: wrote {path}{also} and {path.name}.json")
     return 0

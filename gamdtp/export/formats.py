@@ -11,6 +11,11 @@ Next to the file, ``<path>.json`` holds the format, the input and output names a
 config; :class:`ExportedGAMDTP` reads both and runs a :class:`~datamodules.graph.ScenarioData` through
 :func:`~gamdtp.export.inputs.prepare` and the graph.
 
+``export_network(..., streaming=True)`` exports the streaming step instead
+(:mod:`gamdtp.export.streaming`: the step graph at ``path``, the map encoder's graph at
+``<stem>.map<suffix>``, the cache keys in the ``.json``); :class:`ExportedStreaming` runs it frame by
+frame.
+
 A failure of the exporter is re-raised as :class:`ExportError`, naming the sub-module (its path in the
 network and its class) and the operator where it happened, not as the exporter's traceback.
 """
@@ -33,6 +38,13 @@ from datamodules._optional import require
 from gamdtp.export.example import example_scene
 from gamdtp.export.inputs import prepare
 from gamdtp.export.program import GAMDTPProgram
+from gamdtp.export.streaming import (
+    MapProgram,
+    ProgramStreamingPredictor,
+    StreamingProgram,
+    StreamingSpec,
+    example_step_inputs,
+)
 from gamdtp.network import GAMDTP, GAMDTPConfig
 
 FORMATS: tuple[str, ...] = ("onnx", "pt2")
@@ -50,64 +62,95 @@ def example_inputs(config: GAMDTPConfig) -> dict[str, Tensor]:
     return {name: value.clone() for name, value in prepare(config, Batch.from_data_list(scenes)).items()}
 
 
-def export_network(network: GAMDTP, format: str, path: str | Path) -> Path:
-    """Export ``network`` (float32, eval mode) to ``path`` in ``format`` and write ``<path>.json``."""
+def export_network(network: GAMDTP, format: str, path: str | Path, streaming: bool = False) -> Path:
+    """Export ``network`` (float32, eval mode) to ``path`` in ``format`` and write ``<path>.json``.
+
+    ``streaming``: the streaming step (:class:`~gamdtp.export.streaming.StreamingProgram`) at ``path``
+    and the map encoder (:class:`~gamdtp.export.streaming.MapProgram`) next to it, at
+    ``<stem>.map<suffix>``, instead of the whole network on whole scenes."""
     if format not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {format!r}")
     path = Path(path)
     network = network.float().eval()
-    inputs = example_inputs(network.config)
-    program = GAMDTPProgram(network, list(inputs)).eval()
+    meta: dict[str, Any] = {"format": format, "program": "streaming" if streaming else "scene"}
+    if streaming:
+        spec, map_inputs, inputs = example_step_inputs(network)
+        program: nn.Module = StreamingProgram(network, spec, list(inputs)).eval()
+        map_program = MapProgram(network).eval()
+        _write_graph(map_program, map_inputs, format, _map_path(path))
+        meta["map"] = {
+            "file": _map_path(path).name,
+            "inputs": list(map_program.input_names),
+            "outputs": list(map_program.output_names),
+        }
+        meta["spec"] = spec.to_json()
+    else:
+        inputs = example_inputs(network.config)
+        program = GAMDTPProgram(network, list(inputs)).eval()
+    _write_graph(program, inputs, format, path)
+    meta.update(
+        {
+            "inputs": list(inputs),
+            "outputs": list(program.output_names),
+            "config": asdict(network.config),
+            "torch": torch.__version__,
+        }
+    )
+    _metadata_path(path).write_text(json.dumps(meta, indent=2))
+    return path
+
+
+def _write_graph(program: nn.Module, inputs: dict[str, Tensor], format: str, path: Path) -> None:
+    """``program`` (its ``output_names``) traced on ``inputs`` and written to ``path`` in ``format``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     if format == "pt2":
         exported = trace(program, inputs)
         with _exporter_errors("AOTInductor", lambda: exported):
             torch._inductor.aoti_compile_and_package(exported, package_path=str(path))
-    else:
-        for module in ("onnx", "onnxscript"):
-            require(module, "ONNX export")
-        # the exporter traces the module itself (an ExportedProgram's guard function breaks its decompositions)
-        with _exporter_errors("the ONNX exporter", lambda: trace(program, inputs)), _ModuleStack(program) as stack:
-            try:
-                onnx_program = torch.onnx.export(
-                    program,
-                    tuple(inputs.values()),
-                    dynamic_shapes=(_dynamic(inputs),),
-                    dynamo=True,
-                    input_names=list(inputs),
-                    output_names=list(program.output_names),
-                    verbose=False,
-                )
-            except Exception as error:
-                if stack.stack:  # failed while tracing
-                    raise _trace_error(stack, error) from error
-                raise
-        onnx_program.save(str(path))
-    _metadata_path(path).write_text(
-        json.dumps(
-            {
-                "format": format,
-                "inputs": list(inputs),
-                "outputs": list(program.output_names),
-                "config": asdict(network.config),
-                "torch": torch.__version__,
-            },
-            indent=2,
-        )
-    )
-    return path
+        return
+    for module in ("onnx", "onnxscript"):
+        require(module, "ONNX export")
+    # the exporter traces the module itself (an ExportedProgram's guard function breaks its decompositions)
+    with (
+        _exporter_errors("the ONNX exporter", lambda: trace(program, inputs)),
+        _ModuleStack(program) as stack,
+        _size_oblivious(),
+    ):
+        try:
+            onnx_program = torch.onnx.export(
+                program,
+                tuple(inputs.values()),
+                dynamic_shapes=(_dynamic(inputs),),
+                dynamo=True,
+                input_names=list(inputs),
+                output_names=list(program.output_names),
+                verbose=False,
+            )
+        except Exception as error:
+            if stack.stack:  # failed while tracing
+                raise _trace_error(stack, error) from error
+            raise
+    onnx_program.save(str(path))
 
 
-def trace(program: GAMDTPProgram, inputs: dict[str, Tensor]) -> torch.export.ExportedProgram:
+def trace(program: nn.Module, inputs: dict[str, Tensor]) -> torch.export.ExportedProgram:
     """``torch.export`` of ``program`` on ``inputs`` with every dimension dynamic (:class:`ExportError`
     naming the innermost module being traced when it fails)."""
-    with _ModuleStack(program) as stack, torch.no_grad():
+    with _ModuleStack(program) as stack, torch.no_grad(), _size_oblivious():
         try:
             return torch.export.export(
                 program, tuple(inputs.values()), dynamic_shapes=(_dynamic(inputs),), strict=False
             )
         except Exception as error:
             raise _trace_error(stack, error) from error
+
+
+def _size_oblivious() -> contextlib.AbstractContextManager:
+    """Trace without assuming away sizes 0 and 1 (no guard that a size is at least 2): a frame's first
+    step has no historical edges, a scene may have one agent or no lane."""
+    import torch.fx.experimental._config as fx_config
+
+    return fx_config.patch(backed_size_oblivious=True)
 
 
 def _trace_error(stack: _ModuleStack, error: BaseException) -> ExportError:
@@ -120,33 +163,21 @@ def _dynamic(inputs: dict[str, Tensor]) -> tuple[dict[int, Any], ...]:
     return tuple({dim: torch.export.Dim.AUTO for dim in range(value.dim())} for value in inputs.values())
 
 
-class ExportedGAMDTP:
-    """An exported GAMDTP (``.onnx`` or ``.pt2`` with its ``.json``), run on scenes.
+class _Graph:
+    """One exported graph (``.onnx`` in onnxruntime with ``threads`` intra-op threads, or a ``.pt2``
+    AOTInductor package), run on named tensors."""
 
-    ``threads``: intra-op threads of onnxruntime (the pt2 runner uses torch's setting)."""
-
-    def __init__(self, path: str | Path, threads: int = 1) -> None:
-        self.path = Path(path)
-        meta_path = _metadata_path(self.path)
-        if not meta_path.is_file():
-            raise FileNotFoundError(f"{meta_path} is missing: export writes it next to {self.path.name}")
-        meta = json.loads(meta_path.read_text())
-        self.format, self.input_names, self.output_names = meta["format"], meta["inputs"], meta["outputs"]
-        self.config = GAMDTPConfig(**meta["config"])
-        if self.format == "pt2":
-            self._runner: Any = torch._inductor.aoti_load_package(str(self.path))
+    def __init__(self, path: Path, format: str, input_names: list[str], output_names: list[str], threads: int) -> None:
+        self.path, self.format, self.input_names, self.output_names = path, format, input_names, output_names
+        if format == "pt2":
+            self._runner: Any = torch._inductor.aoti_load_package(str(path))
         else:
             ort = require("onnxruntime", "running an ONNX export")
             options = ort.SessionOptions()
             options.intra_op_num_threads = threads
-            self._runner = ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
-
-    def prepare(self, data: HeteroData) -> dict[str, Tensor]:
-        """The graph's inputs for ``data`` (see :func:`~gamdtp.export.inputs.prepare`)."""
-        return prepare(self.config, data)
+            self._runner = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
     def run(self, inputs: dict[str, Tensor]) -> dict[str, Tensor]:
-        """The outputs (:data:`~gamdtp.export.inputs.OUTPUTS`) for prepared ``inputs``."""
         missing = [name for name in self.input_names if name not in inputs]
         if missing:
             raise ValueError(f"{self.path.name}: inputs missing {missing}")
@@ -158,8 +189,62 @@ class ExportedGAMDTP:
             outputs = [torch.from_numpy(value) for value in self._runner.run(self.output_names, feeds)]
         return dict(zip(self.output_names, outputs))
 
+
+def _read_metadata(path: Path, program: str) -> dict[str, Any]:
+    """The ``.json`` of an export of ``program`` ("scene" or "streaming")."""
+    meta_path = _metadata_path(path)
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"{meta_path} is missing: export writes it next to {path.name}")
+    meta = json.loads(meta_path.read_text())
+    found = meta.get("program", "scene")
+    if found != program:
+        loader = {"scene": "ExportedGAMDTP", "streaming": "ExportedStreaming"}[found]
+        raise ValueError(f"{path} is a {found} export (load it with gamdtp.export.{loader})")
+    return meta
+
+
+class ExportedGAMDTP:
+    """An exported GAMDTP (``.onnx`` or ``.pt2`` with its ``.json``), run on scenes.
+
+    ``threads``: intra-op threads of onnxruntime (the pt2 runner uses torch's setting)."""
+
+    def __init__(self, path: str | Path, threads: int = 1) -> None:
+        self.path = Path(path)
+        meta = _read_metadata(self.path, "scene")
+        self.format, self.input_names, self.output_names = meta["format"], meta["inputs"], meta["outputs"]
+        self.config = GAMDTPConfig(**meta["config"])
+        self._graph = _Graph(self.path, self.format, self.input_names, self.output_names, threads)
+
+    def prepare(self, data: HeteroData) -> dict[str, Tensor]:
+        """The graph's inputs for ``data`` (see :func:`~gamdtp.export.inputs.prepare`)."""
+        return prepare(self.config, data)
+
+    def run(self, inputs: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The outputs (:data:`~gamdtp.export.inputs.OUTPUTS`) for prepared ``inputs``."""
+        return self._graph.run(inputs)
+
     def __call__(self, data: HeteroData) -> dict[str, Tensor]:
         return self.run(self.prepare(data))
+
+
+class ExportedStreaming:
+    """An exported streaming step (``gamdtp export --streaming``: the step graph, its map graph and the
+    ``.json``), run frame by frame: :meth:`predictor` gives a
+    :class:`~gamdtp.export.streaming.ProgramStreamingPredictor` of one scene."""
+
+    def __init__(self, path: str | Path, threads: int = 1) -> None:
+        self.path = Path(path)
+        meta = _read_metadata(self.path, "streaming")
+        self.format, self.config = meta["format"], GAMDTPConfig(**meta["config"])
+        self.spec = StreamingSpec.from_json(meta["spec"])
+        self.step_graph = _Graph(self.path, self.format, meta["inputs"], meta["outputs"], threads)
+        map_meta = meta["map"]
+        map_path = self.path.with_name(map_meta["file"])
+        self.map_graph = _Graph(map_path, self.format, map_meta["inputs"], map_meta["outputs"], threads)
+
+    def predictor(self, scene: HeteroData) -> ProgramStreamingPredictor:
+        """A streaming predictor of the one-scene ``scene`` (as :class:`~gamdtp.streaming.StreamingPredictor`)."""
+        return ProgramStreamingPredictor(self.config, self.spec, scene, self.map_graph.run, self.step_graph.run)
 
 
 class _ModuleStack:
@@ -225,6 +310,11 @@ def _chain(error: BaseException) -> list[BaseException]:
 def _first_line(error: BaseException) -> str:
     text = str(error).strip().splitlines()
     return f"{type(error).__name__}: {text[0] if text else ''}"
+
+
+def _map_path(path: Path) -> Path:
+    """Where a streaming export's map graph goes: ``<stem>.map<suffix>`` next to ``path``."""
+    return path.with_name(f"{path.stem}.map{path.suffix}")
 
 
 def _metadata_path(path: Path) -> Path:

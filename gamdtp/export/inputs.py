@@ -69,7 +69,7 @@ def prepare(config: GAMDTPConfig, data: HeteroData) -> dict[str, Tensor]:
     check_exportable(config)
     c = config
     h, k = c.num_historical_steps, c.num_modes
-    agent, lane, piece = data["agent"], data["lane"], data["lane_piece"]
+    agent = data["agent"]
     if agent.position.size(1) < h:
         raise ValueError(f"the model expects {h} historical steps, the data has only {agent.position.size(1)} steps")
     num_scenes = int(data.num_graphs) if isinstance(data, Batch) else 1
@@ -87,12 +87,27 @@ def prepare(config: GAMDTPConfig, data: HeteroData) -> dict[str, Tensor]:
             "pair.time": data.timestamps.view(num_scenes, -1)[layout.scene, t],  # [P]
         }
     )
-    tensors.update({f"lane.{name}": lane[name] for name in LANE_FIELDS})
+    tensors.update(map_tensors(c, data))
+    tensors.update(
+        {
+            "history.edges": temporal_pair_edges(layout, 0, c.history_window),
+            "historical.edges": temporal_pair_edges(layout, 1, c.prediction_window),
+        }
+    )
+    tensors.update(order_tensors(c, layout, pair_position, agent.focal_mask[n], temporal_sequences(layout)))
+    tensors.update(candidate_tensors(layout, tensors["lane.scene"]))
+    return {name: value.contiguous() for name, value in tensors.items()}  # the layout an exported graph expects
+
+
+def map_tensors(config: GAMDTPConfig, data: HeteroData) -> dict[str, Tensor]:
+    """The ``lane.*`` and ``piece.*`` inputs: the map encoder's features and graphs, ``lane.visible [M']``
+    (the visible lanes, which the stages read) and ``lane.scene [M']`` (their scenes)."""
+    lane, piece = data["lane"], data["lane_piece"]
+    tensors = {f"lane.{name}": lane[name] for name in LANE_FIELDS}
     tensors.update({f"piece.{name}": piece[name] for name in PIECE_FIELDS})
     lane_keep = lane.get("visible_mask", torch.ones(lane.num_nodes, dtype=torch.bool, device=lane.position.device))
     visible = lane_keep.nonzero().flatten()  # [M']
-    lane_scene = node_scenes(lane)[visible]  # [M']
-    edge_index, relation, hop = lane_edges(data, c.lane_hops)
+    edge_index, relation, hop = lane_edges(data, config.lane_hops)
     tensors.update(
         {
             "piece.edges": data["lane_piece", "to", "lane"].edge_index,
@@ -100,31 +115,40 @@ def prepare(config: GAMDTPConfig, data: HeteroData) -> dict[str, Tensor]:
             "lane.edges.relation": relation,
             "lane.edges.hop": hop,
             "lane.visible": visible,
-            "lane.scene": lane_scene,
-            "history.edges": temporal_pair_edges(layout, 0, c.history_window),
-            "historical.edges": temporal_pair_edges(layout, 1, c.prediction_window),
+            "lane.scene": node_scenes(lane)[visible],
         }
     )
-    agent_rows, mode_rows = mamba_orders(layout, pair_position, agent.focal_mask[n], c.agent_order, c.mode_order)
-    orders = {
-        "temporal": (temporal_sequences(layout), "forward"),
-        "agent_sequences": (agent_rows, c.agent_order),
-        "mode_sequences": (mode_rows, c.mode_order),
-    }
+    return tensors
+
+
+def order_tensors(
+    config: GAMDTPConfig, layout: QueryLayout, position: Tensor, focal: Tensor, temporal: Tensor | None = None
+) -> dict[str, Tensor]:
+    """The one-call :class:`~gamdtp.layers.gam.SequenceLayout` tensors of the Mamba orders:
+    ``agent_sequences.*`` and ``mode_sequences.*`` from the pairs' ``position [P, 2]`` and ``focal [P]``
+    by the config's orders, and ``temporal.*`` of the ``temporal [S, L]`` rows when given."""
+    c = config
+    agent_rows, mode_rows = mamba_orders(layout, position, focal, c.agent_order, c.mode_order)
+    orders = {} if temporal is None else {"temporal": (temporal, "forward")}
+    orders.update({"agent_sequences": (agent_rows, c.agent_order), "mode_sequences": (mode_rows, c.mode_order)})
+    tensors = {}
     for name, (rows, order) in orders.items():
         sequences = SequenceLayout(rows, layout.num_queries, one_call=True)
         if order == "bidirectional":
             sequences.flipped()  # built now, carried as flipped.*
         tensors.update({f"{name}.{key}": value for key, value in sequences.to_tensors().items()})
+    return tensors
+
+
+def candidate_tensors(layout: QueryLayout, lane_scene: Tensor) -> dict[str, Tensor]:
+    """The ``candidates.*`` inputs (:class:`~gamdtp.modules.edges.RadiusCandidates`) for the pairs of
+    ``layout`` and the visible lanes' scenes ``lane_scene [M']``."""
     candidates = RadiusCandidates.build(layout, lane_scene)
-    tensors.update(
-        {
-            "candidates.lanes": candidates.lanes,
-            "candidates.groups": candidates.groups,
-            "candidates.pair_group": candidates.pair_group,
-        }
-    )
-    return {name: value.contiguous() for name, value in tensors.items()}  # the layout an exported graph expects
+    return {
+        "candidates.lanes": candidates.lanes,
+        "candidates.groups": candidates.groups,
+        "candidates.pair_group": candidates.pair_group,
+    }
 
 
 def _agent_field(agent: Any, name: str) -> Tensor:

@@ -44,9 +44,7 @@ class GAMDTPProgram(nn.Module):
         self.output_names = OUTPUTS if network.quality_score is not None else OUTPUTS[:3]
 
     def forward(self, *tensors: Tensor) -> tuple[Tensor, ...]:
-        if len(tensors) != len(self.input_names):
-            raise ValueError(f"GAMDTPProgram takes {len(self.input_names)} tensors, got {len(tensors)}")
-        x = dict(zip(self.input_names, tensors))
+        x = named_inputs(self, tensors)
         net, c = self.network, self.network.config
         layout = QueryLayout(
             pair_index=x["pair.index"],
@@ -89,6 +87,13 @@ class GAMDTPProgram(nn.Module):
         if score is not None:
             outputs += (_to_dense(score, layout),)
         return outputs
+
+
+def named_inputs(program: nn.Module, tensors: Sequence[Tensor]) -> dict[str, Tensor]:
+    """A program's positional ``tensors`` by its ``input_names``."""
+    if len(tensors) != len(program.input_names):
+        raise ValueError(f"{type(program).__name__} takes {len(program.input_names)} tensors, got {len(tensors)}")
+    return dict(zip(program.input_names, tensors))
 
 
 def _layout(x: dict[str, Tensor], name: str) -> SequenceLayout:

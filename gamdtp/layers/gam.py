@@ -276,7 +276,9 @@ class GAMLayer(nn.Module):
             edges = None if edge_attr is None else self.norm_edge(edge_attr)  # [E, edge_dim] LN(E)
             p_attention = x + self.attention((source, h), edge_index, edges, group_size, grouped_source)  # [N, D] eq. 6
         if self.mamba is not None:
-            if mamba_state is not None or return_mamba_state:  # streaming, from / to the caches of the rows
+            if isinstance(sequences, SequenceLayout) and sequences.one_step and mamba_state is not None:
+                mixed, state = self.mamba.step(h, mamba_state)  # [N, D]: each node one step from its row's caches
+            elif mamba_state is not None or return_mamba_state:  # streaming, from / to the caches of the rows
                 rows = sequences.sequences if isinstance(sequences, SequenceLayout) else sequences
                 mixed, state = self._mamba_along(self.mamba, h, rows, mamba_state, return_mamba_state)  # [N, D]
             else:
@@ -360,6 +362,8 @@ class SequenceLayout:
             nodes whose output no row gives run last, as length-1 sequences ``(N_s, 1)``.
         inverse: ``[N]`` int64, where each node's output lies in the concatenation of the calls'
             outputs flattened over ``(S_b, L_b)``.
+        one_call: the rows run as one padded Mamba2 call (exportable, see :meth:`to_tensors`).
+        one_step: every node is its own length-1 row in node order (:meth:`steps`).
     """
 
     def __init__(
@@ -381,6 +385,7 @@ class SequenceLayout:
         self.sequences = sequences
         self._flipped: SequenceLayout | None = None
         self.one_call = one_call
+        self.one_step = False
         if one_call:
             sequences = _with_single_rows(sequences, num_nodes, readout)  # every node's output in a row
         calls: list[tuple[Tensor, Tensor | None, tuple[int, int]]] = []
@@ -428,20 +433,45 @@ class SequenceLayout:
     def to_tensors(self) -> dict[str, Tensor]:
         """A one-call layout as plain tensors (:meth:`from_tensors` rebuilds it, e.g. inside an exported
         graph): ``sequences [S, L]``, ``nodes [S' * L']``, ``mask [S', L']``, ``inverse [N]``, and the
-        same of :meth:`flipped` under ``flipped.*`` where it was built."""
+        same of :meth:`flipped` under ``flipped.*`` where it was built.
+
+        A call of length ``L' = 1`` is given one more, masked step (``L' = 2``; the scan skips it, the
+        outputs are the same), so that an exported graph never meets a length-1 scan, which its
+        tracer assumes away."""
         if not self.one_call:
             raise ValueError("to_tensors needs a SequenceLayout built with one_call=True")
         ((nodes, mask, _),) = self.calls
-        tensors = {"sequences": self.sequences, "nodes": nodes, "mask": mask, "inverse": self.inverse}
+        inverse = self.inverse
+        if mask.size(1) == 1:
+            nodes = torch.stack([nodes, torch.zeros_like(nodes)], dim=1).flatten()  # [S' * 2]
+            mask = torch.cat([mask, torch.zeros_like(mask)], dim=1)  # [S', 2]
+            inverse = inverse * 2  # position s * 1 -> s * 2
+        tensors = {"sequences": self.sequences, "nodes": nodes, "mask": mask, "inverse": inverse}
         if self._flipped is not None:
             tensors.update({f"flipped.{name}": value for name, value in self._flipped.to_tensors().items()})
         return tensors
 
     @classmethod
+    def steps(cls, num_nodes: int, device: torch.device | None = None) -> SequenceLayout:
+        """Every node its own row of length one, in node order (``one_step``): a streaming frame along
+        time, where :class:`GAMLayer` takes one :meth:`Mamba2.step` per node from its caches. Built with
+        no data-dependent step (traceable, also for a symbolic ``num_nodes``)."""
+        nodes = torch.arange(num_nodes, device=device)  # [N]
+        layout = cls.__new__(cls)
+        layout.sequences, layout.readout, layout.one_call, layout.one_step = nodes.view(-1, 1), "each", True, True
+        layout.num_nodes, layout.calls, layout.inverse, layout._flipped = (
+            num_nodes,
+            ((nodes, None, (num_nodes, 1)),),
+            nodes,
+            None,
+        )
+        return layout
+
+    @classmethod
     def from_tensors(cls, tensors: dict[str, Tensor], readout: Readout = "each") -> SequenceLayout:
         """The layout of :meth:`to_tensors`, with no check and no data-dependent step (traceable)."""
         layout = cls.__new__(cls)
-        layout.sequences, layout.readout, layout.one_call = tensors["sequences"], readout, True
+        layout.sequences, layout.readout, layout.one_call, layout.one_step = tensors["sequences"], readout, True, False
         layout.num_nodes = tensors["inverse"].size(0)
         mask = tensors["mask"]
         layout.calls = ((tensors["nodes"], mask, (mask.size(0), mask.size(1))),)
