@@ -7,11 +7,24 @@ Mamba block and score kept, Table 3 row 3) and ``hpnet`` (``configs/ablation/hpn
 in every module, no Mamba block, no score; the baseline of the ratios and of the targets, GAMDTP
 <= 1.15x HPNet's training step and peak memory, <= 1.10x its inference). For each
 configuration and batch: a **training step** (forward, GAMDTP loss, backward, AdamW step) and an
-**inference** forward (``eval``, ``torch.no_grad``); the time is the minimum over the repeats and
-the peak memory the resident high-water mark above the resident size before the call; the
-repeats run round robin over all cases
-(:func:`benchmarks.common.peak_memory_mib`). ``--profile`` prints the top operators of one GAMDTP
+**inference** forward (``eval``, ``torch.no_grad``). The repeats run in rounds, round robin over all cases, so that
+every configuration meets a batch seconds after the others; a ratio to HPNet is computed within
+each round (the sum over the batches) and reported as the median and range over the rounds, which
+a slow or fast minute of a shared machine moves far less than a ratio of separate minima. The
+peak memory is the resident high-water mark above the resident size before the call
+(:func:`benchmarks.common.peak_memory_mib`); ``kept`` is what a training forward and its loss
+leave allocated for the backward (:func:`held_mib`, the profiler's allocation records: exact). ``--profile`` prints the top operators of one GAMDTP
 training step (``torch.autograd.profiler``) and the modules that call ``aten::mul``.
+
+``--floor`` adds two measuring instruments, not models: GAMDTP with every Mamba2 layer cut down to
+its input and output projections (``floor_projections``: the two matrix products that any Mamba2
+implementation computes for every sequence step, without the convolution, the scan and the norm) and
+GAMDTP whose Mamba2 layers return zeros at no cost (``floor_no_mamba``: the gates, the Mamba block's
+and the score's plumbing and the sequence layouts alone). Their ratios to HPNet bound from below what
+a faster Mamba2 can reach with this model. ``--clock process`` times with the process CPU clock
+instead of the wall clock (steadier where other virtual machines share the host). ``--recompute``
+adds GAMDTP with ``mamba_kwargs: {recompute: true}`` (every Mamba2 layer recomputes its inside in
+the backward instead of keeping it: less training memory for more time).
 
 Scenes: the real samples of ``--dataset`` when ``GAMDTP_SAMPLE_DATA`` is set, generated Argoverse 2
 scenes otherwise.
@@ -23,6 +36,7 @@ Usage::
     GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset interaction --size ep0 --breakdown
     python benchmarks/bench_model.py --quick            # generated scenes, small model, 2 repeats
     python benchmarks/bench_model.py --quick --profile
+    GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset av1 --floor --clock process
     GAMDTP_SAMPLE_DATA=/work/shared/data python benchmarks/bench_model.py --dataset interaction --size ep0 --compile
 """
 
@@ -35,15 +49,18 @@ import time
 from collections import defaultdict
 from functools import partial
 from pathlib import Path
+from statistics import median
 from typing import Any
 
 import torch
+from torch import Tensor, nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import batches, min_time_ms, peak_memory_mib, scenarios  # noqa: E402
 from gamdtp.benchmarks import benchmark  # noqa: E402
 from gamdtp.compile import compile_mamba_layers  # noqa: E402
+from gamdtp.layers.mamba2 import Mamba2  # noqa: E402
 from gamdtp.losses import GAMDTPLoss  # noqa: E402
 from gamdtp.network import GAMDTP, GAMDTPConfig  # noqa: E402
 
@@ -82,6 +99,35 @@ BREAKDOWN: dict[str, dict[str, Any]] = {  # HPNet plus one of GAMDTP's three add
     "score_only": {"fusion": "attention", "num_mamba_layers": 0},
 }
 TARGETS = {"train": 1.15, "infer": 1.10, "memory": 1.15}  # GAMDTP / HPNet
+MODES = ("train", "infer")
+
+
+class ProjectionsOnly(nn.Module):
+    """A Mamba2 layer's two projections alone, ``out_proj(in_proj(x)[..., :d_inner])`` (the floor)."""
+
+    def __init__(self, mamba: Mamba2) -> None:
+        super().__init__()
+        self.mamba = mamba
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        out = self.mamba.out_proj(self.mamba.in_proj(x)[..., : self.mamba.d_inner])  # [b, L, D]
+        return out if mask is None else out.masked_fill(~mask.unsqueeze(-1), 0.0)
+
+
+class NoMamba(nn.Module):
+    """A Mamba2 stand-in that returns zeros and costs nothing."""
+
+    def forward(self, x: Tensor, mask: Tensor | None = None) -> Tensor:
+        return x.new_zeros(x.shape)
+
+
+def floor(net: GAMDTP, kind: str) -> GAMDTP:
+    """``net`` with every Mamba2 layer replaced by :class:`ProjectionsOnly` or :class:`NoMamba`."""
+    for module in list(net.modules()):
+        for name, child in list(module.named_children()):
+            if isinstance(child, Mamba2) and not isinstance(module, ProjectionsOnly):
+                setattr(module, name, ProjectionsOnly(child) if kind == "projections" else NoMamba())
+    return net
 
 
 def build(
@@ -101,6 +147,22 @@ def train_step(net: GAMDTP, optimizer: torch.optim.Optimizer, loss_fn: GAMDTPLos
     loss.backward()
     optimizer.step()
     return float(loss.detach())
+
+
+def held_mib(net: GAMDTP, loss_fn: GAMDTPLoss, batch) -> float:
+    """MiB that a training forward and its loss leave allocated for the backward (the activations kept),
+    from the profiler's allocation records: exact and free of the allocator's and the kernel's noise."""
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as memory_profile
+
+    net.train()
+    agent = batch["agent"]
+    with memory_profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+        out = net(batch)
+        loss = loss_fn(out, agent.target, agent.target_mask, agent.predict_mask, agent.batch).total
+    held = sum(event.self_cpu_memory_usage for event in prof.key_averages())  # allocated minus freed
+    del out, loss
+    return held / 2**20
 
 
 def inference(net: GAMDTP, batch) -> None:
@@ -148,6 +210,17 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also GAMDTP with its Mamba2 layers torch.compile'd (gamdtp.compile; prints the warm-up time)",
     )
+    parser.add_argument(
+        "--floor",
+        action="store_true",
+        help="also GAMDTP with its Mamba2 layers cut to their projections / to nothing (lower bounds)",
+    )
+    parser.add_argument(
+        "--recompute", action="store_true", help="also GAMDTP with Mamba2 recompute (activation checkpointing)"
+    )
+    parser.add_argument(
+        "--clock", choices=["wall", "process"], default="wall", help="time with the wall or the process CPU clock"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     config = QUICK if args.quick else SIZES[args.size]
@@ -161,6 +234,14 @@ def main(argv: list[str] | None = None) -> int:
     loss_fn = GAMDTPLoss(joint=benchmark(raws[0].dataset).joint)
     configurations = {**CONFIGURATIONS, **(BREAKDOWN if args.breakdown else {})}
     models = {name: build(overrides, config, h, f, seed=0) for name, overrides in configurations.items()}
+    if args.recompute:
+        recompute = {**config, "mamba_kwargs": {**config.get("mamba_kwargs", {}), "recompute": True}}
+        models["gamdtp_recompute"] = build(CONFIGURATIONS["gamdtp"], recompute, h, f, seed=0)
+    if args.floor:
+        for kind in ("projections", "no_mamba"):
+            net, _ = build(CONFIGURATIONS["gamdtp"], config, h, f, seed=0)
+            floor(net, kind)
+            models[f"floor_{kind}"] = net, torch.optim.AdamW(net.parameters(), lr=1e-4)
     if args.compile:
         models["gamdtp_compiled"] = build(CONFIGURATIONS["gamdtp"], config, h, f, seed=0)
         compile_mamba_layers(models["gamdtp_compiled"][0])
@@ -177,30 +258,45 @@ def main(argv: list[str] | None = None) -> int:
         inference(net, data[0])
     cases = {}
     for i, batch in enumerate(data):
-        for fusion, (net, optimizer) in models.items():
-            cases[fusion, "train", i] = partial(train_step, net, optimizer, loss_fn, batch)
-            cases[fusion, "infer", i] = partial(inference, net, batch)
-    best: dict[tuple[str, str, int], float] = defaultdict(lambda: float("inf"))
-    for _ in range(repeats):  # round robin, so that a change of the machine's load hits every case alike
-        for key, case in cases.items():
-            best[key] = min(best[key], min_time_ms(case, 1))
-    time_ms: dict[tuple[str, str], float] = defaultdict(float)
+        for name, (net, optimizer) in models.items():
+            cases[name, "train", i] = partial(train_step, net, optimizer, loss_fn, batch)
+            cases[name, "infer", i] = partial(inference, net, batch)
+    clock = time.process_time if args.clock == "process" else time.perf_counter
+    rounds: list[dict[tuple[str, str], float]] = []
+    for _ in range(repeats):  # round robin: every configuration on a batch right after the others
+        times: dict[tuple[str, str], float] = defaultdict(float)
+        for (name, mode, _), case in cases.items():
+            times[name, mode] += min_time_ms(case, 1, clock)
+        rounds.append(times)
     memory: dict[tuple[str, str], float] = defaultdict(float)
-    for (fusion, mode, _), value in best.items():
-        time_ms[fusion, mode] += value
-    for (fusion, mode, _), case in cases.items():  # memory after all timings (benchmarks.common.peak_memory_mib)
-        memory[fusion, mode] = max(memory[fusion, mode], peak_memory_mib(case))
+    for (name, mode, _), case in cases.items():  # memory after all timings (benchmarks.common.peak_memory_mib)
+        memory[name, mode] = max(memory[name, mode], peak_memory_mib(case))
+    held = {name: max(held_mib(net, loss_fn, batch) for batch in data) for name, (net, _) in models.items()}
+    ratios = {  # per round, then the median and range over the rounds
+        (name, mode): sorted(r[name, mode] / r["hpnet", mode] for r in rounds) for name in models for mode in MODES
+    }
     params = {name: sum(p.numel() for p in net.parameters()) for name, (net, _) in models.items()}
     print("parameters: " + ", ".join(f"{name} {count:,}" for name, count in params.items()))
-    print(f"{'mode':<6} {'config':<15} {'scenes/s':>9} {'peak MiB':>9} {'time / hpnet':>13} {'memory / hpnet':>15}")
-    for mode in ("train", "infer"):
+    print(
+        f"times: the {args.clock} clock; time / hpnet is the median (and range) over {repeats} rounds of the"
+        " ratio within a round; scenes/s from the fastest round"
+    )
+    print(
+        f"{'mode':<6} {'config':<17} {'scenes/s':>9} {'peak MiB':>9} {'time / hpnet':>13} {'(range)':>13}"
+        f" {'memory / hpnet':>15} {'kept MiB':>9} {'kept / hpnet':>13}"
+    )
+    for mode in MODES:
         for name in models:
-            t = time_ms[name, mode] / time_ms["hpnet", mode]
+            spread = ratios[name, mode]
             m = memory[name, mode] / max(memory["hpnet", mode], 1e-9)
-            rate = 1e3 * num_scenes / time_ms[name, mode]
-            print(f"{mode:<6} {name:<15} {rate:9.2f} {memory[name, mode]:9.1f} {t:12.2f}x {m:14.2f}x")
-    for mode in ("train", "infer"):
-        t = time_ms["gamdtp", mode] / time_ms["hpnet", mode]
+            rate = 1e3 * num_scenes / min(r[name, mode] for r in rounds)
+            kept = f" {held[name]:9.1f} {held[name] / held['hpnet']:12.2f}x" if mode == "train" else ""
+            print(
+                f"{mode:<6} {name:<17} {rate:9.2f} {memory[name, mode]:9.1f} {median(spread):12.2f}x"
+                f" {spread[0]:5.2f}-{spread[-1]:.2f}x {m:14.2f}x{kept}"
+            )
+    for mode in MODES:
+        t = median(ratios["gamdtp", mode])
         m = memory["gamdtp", mode] / max(memory["hpnet", mode], 1e-9)
         verdict = "ok" if t <= TARGETS[mode] else f"ABOVE the {TARGETS[mode]}x target"
         memory_verdict = "ok" if m <= TARGETS["memory"] else f"ABOVE the {TARGETS['memory']}x target"

@@ -83,12 +83,13 @@ def peak_memory_mib(fn: Callable[[], object]) -> float:
     return (_status_kib("VmHWM") - before) / 1024.0
 
 
-def min_time_ms(fn: Callable[[], object], repeats: int) -> float:
+def min_time_ms(fn: Callable[[], object], repeats: int, clock: Callable[[], float] = time.perf_counter) -> float:
+    """The least time (ms) of ``repeats`` calls of ``fn``, read on ``clock`` (wall clock by default)."""
     best = float("inf")
     for _ in range(repeats):
-        start = time.perf_counter()
+        start = clock()
         fn()
-        best = min(best, 1e3 * (time.perf_counter() - start))
+        best = min(best, 1e3 * (clock() - start))
     return best
 
 

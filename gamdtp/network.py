@@ -67,7 +67,8 @@ class GAMDTPConfig:
             (at most ``H``, clamped like ``history_window``).
         lane_hops: predecessor/successor hops of the lane-lane graph.
         max_num_neighbors: optional cap of neighbours per query in the radius searches.
-        mamba_kwargs: forwarded to every Mamba2 layer (``d_state``, ``head_dim``, ``expand``, ...), over
+        mamba_kwargs: forwarded to every Mamba2 layer (``d_state``, ``head_dim``, ``expand``,
+            ``recompute`` to trade training time for activation memory, ...), over
             :data:`MAMBA_DEFAULTS` (``expand=1``: the paper gives no Mamba sizes; the GAT-Mamba block it
             builds on uses ``expand=1``, which also keeps a training step at 1.2-1.4x the attention-only
             cost, against 1.5x with mamba_ssm's ``expand=2``; see the README benchmark).

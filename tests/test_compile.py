@@ -79,9 +79,9 @@ def test_module_option_compiles_once_when_the_trainer_sets_up() -> None:
     assert not any(getattr(m, "_compiled_call_impl", None) for m in plain.modules() if isinstance(m, Mamba2))
 
 
-def _mamba2_matches_eager_over_two_lengths(backend: str, atol: float) -> None:
+def _mamba2_matches_eager_over_two_lengths(backend: str, atol: float, recompute: bool = False) -> None:
     torch.manual_seed(0)
-    layer = Mamba2(16, d_state=8, head_dim=8, chunk_size=8)
+    layer = Mamba2(16, d_state=8, head_dim=8, chunk_size=8, recompute=recompute)
     inputs = [torch.randn(5, 7, 16), torch.randn(3, 6, 16)]  # a second size: reused or recompiled, same values
     mask = torch.rand(3, 6) > 0.3
     expected = []
@@ -98,8 +98,10 @@ def _mamba2_matches_eager_over_two_lengths(backend: str, atol: float) -> None:
         assert torch.allclose(y, out, atol=atol) and torch.allclose(x.grad, grad, atol=atol / 10)
 
 
-def test_compiled_mamba2_matches_eager_over_two_lengths() -> None:
-    _mamba2_matches_eager_over_two_lengths("aot_eager", 1e-6)
+@pytest.mark.parametrize("recompute", [False, True])
+def test_compiled_mamba2_matches_eager_over_two_lengths(recompute: bool) -> None:
+    """Also with ``recompute`` (its activation checkpoint inside the compiled layer)."""
+    _mamba2_matches_eager_over_two_lengths("aot_eager", 1e-6, recompute)
 
 
 @SLOW

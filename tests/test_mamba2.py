@@ -219,3 +219,52 @@ def test_bad_arguments_raise_clear_errors() -> None:
         layer(torch.randn(2, 5, D_MODEL + 1, dtype=torch.float64))
     with pytest.raises(ValueError, match="mask must be bool"):
         layer(torch.randn(2, 5, D_MODEL, dtype=torch.float64), torch.ones(2, 4, dtype=torch.bool))
+
+
+def _saved_bytes(fn) -> tuple[torch.Tensor, int]:  # type: ignore[no-untyped-def]
+    """``fn()`` and the bytes autograd keeps for its backward (tensors packed by saved_tensors_hooks)."""
+    total = [0]
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        total[0] += t.numel() * t.element_size()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        out = fn()
+    return out, total[0]
+
+
+@pytest.mark.parametrize("chunk_size", [4, 64])
+def test_recompute_gives_the_same_outputs_and_gradients_and_keeps_less(chunk_size: int) -> None:
+    """recompute=True (activation checkpointing between the projections) changes neither outputs nor
+    gradients, on padded rows of every layout and with several chunks, and keeps under half the bytes."""
+    layer = make_layer(chunk_size=chunk_size)
+    recomputed = Mamba2(D_MODEL, d_state=6, head_dim=8, n_groups=2, chunk_size=chunk_size, recompute=True).double()
+    recomputed.load_state_dict(layer.state_dict())
+    mask = padded_batch(19)
+    u = torch.randn(mask.shape[0], 19, D_MODEL, dtype=torch.float64, requires_grad=True)
+    target = torch.randn(mask.shape[0], 19, D_MODEL, dtype=torch.float64)
+    results = []
+    for module in (layer, recomputed):
+        y, kept = _saved_bytes(lambda module=module: module(u, mask))
+        grads = torch.autograd.grad((y * target).sum(), [u, *module.parameters()])
+        results.append((y, kept, grads))
+    (y, kept, grads), (y_r, kept_r, grads_r) = results
+    assert torch.equal(y_r, y)
+    for g, g_r in zip(grads, grads_r):
+        torch.testing.assert_close(g_r, g, rtol=1e-12, atol=1e-12)
+    assert kept_r < 0.5 * kept, (kept_r, kept)
+
+
+def test_recompute_leaves_streaming_and_inference_alone() -> None:
+    layer = make_layer()
+    recomputed = Mamba2(D_MODEL, d_state=6, head_dim=8, n_groups=2, chunk_size=8, recompute=True).double()
+    recomputed.load_state_dict(layer.state_dict())
+    u = torch.randn(3, 9, D_MODEL, dtype=torch.float64)
+    y, state = layer(u, return_state=True)
+    y_r, state_r = recomputed(u, return_state=True)
+    torch.testing.assert_close(y_r, y, rtol=0, atol=0)
+    assert_states_close(state_r, state, tol=0)
+    with torch.no_grad():
+        torch.testing.assert_close(recomputed(u), layer(u), rtol=0, atol=0)
+    assert "recompute=True" in repr(recomputed) and "recompute" not in repr(layer)

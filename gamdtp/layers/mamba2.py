@@ -12,6 +12,7 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from gamdtp.layers.causal_conv import causal_depthwise_conv1d
 from gamdtp.layers.ssd import ssd_step
@@ -91,6 +92,13 @@ class Mamba2(nn.Module):
 
     dt, A and the scan run in fp32 (fp64 when the module is fp64: nothing is downcast).
 
+    Memory (``recompute=True``): a training forward keeps, for the backward, only the input, the
+    input projection and the normalised output (activation checkpointing of everything between the
+    two projections, :func:`torch.utils.checkpoint.checkpoint`): the convolution, the scan and the
+    norm run a second time in the backward, which costs their forward time once more and spares
+    their intermediates (the scan's ``[L, L]`` decay blocks per head among them). Outputs and
+    gradients are the same; streaming and no-grad calls are unaffected.
+
     Args:
         d_model: input and output width.
         d_state: :math:`N`, SSM state size per head.
@@ -103,6 +111,7 @@ class Mamba2(nn.Module):
         dt_init_floor: lower clamp of the initial :math:`\Delta`.
         A_init_range: range of the uniform initial :math:`-A`.
         norm_eps: epsilon of the gated RMSNorm (groups of ``d_inner // n_groups`` channels).
+        recompute: recompute the layer's inside in the backward instead of keeping it (see Memory).
 
     Shapes:
         - forward: ``x [batch, length, d_model]``, ``mask [batch, length]`` bool -> ``[batch, length, d_model]``
@@ -123,6 +132,7 @@ class Mamba2(nn.Module):
         dt_init_floor: float = 1e-4,
         A_init_range: tuple[float, float] = (1, 16),
         norm_eps: float = 1e-5,
+        recompute: bool = False,
     ) -> None:
         super().__init__()
         d_inner = expand * d_model
@@ -143,6 +153,7 @@ class Mamba2(nn.Module):
         self.n_heads = n_heads
         self.n_groups = n_groups
         self.chunk_size = chunk_size
+        self.recompute = recompute
         self.dt_min, self.dt_max, self.dt_init_floor = dt_min, dt_max, dt_init_floor
         self.A_init_range = A_init_range
         self.conv_dim = d_inner + 2 * n_groups * d_state
@@ -245,8 +256,35 @@ class Mamba2(nn.Module):
     ) -> tuple[Tensor, Mamba2State | None]:
         """The layer for sequences whose valid steps form a prefix of each row (outputs after it are garbage)."""
         batch, length, _ = x.shape
-        z, xBC, dt = self.in_proj(x).split([self.d_inner, self.conv_dim, self.n_heads], dim=-1)  # xBC: [b, L, C]
-        conv_state = ssm_state = None
+        projected = self.in_proj(x)  # [z, xBC, dt], [b, L, 2 d_inner + 2 G N + H]
+        if self.recompute and initial_state is None and not return_state and torch.is_grad_enabled():
+            normed = checkpoint(self._mix, projected, mask, use_reentrant=False)[0]  # [b, L, d_inner]
+            return self.out_proj(normed), None  # [b, L, d_model]
+        normed, new_ssm_state = self._mix(projected, mask, initial_state, return_state)  # [b, L, d_inner]
+        out = self.out_proj(normed)  # [b, L, d_model]
+        if not return_state:
+            return out, None
+        # conv cache: the last d_conv inputs up to the last valid step (context columns, then the sequence)
+        xBC = projected[..., self.d_inner : self.d_inner + self.conv_dim]  # [b, L, conv_dim]
+        conv_state = xBC.new_zeros(batch, self.conv_dim, self.d_conv) if initial_state is None else initial_state[0]
+        history = torch.cat([conv_state.to(xBC.dtype), xBC.transpose(1, 2)], dim=-1)  # [b, conv_dim, d_conv + L]
+        n_valid = torch.full((batch,), length, device=x.device) if mask is None else mask.sum(dim=1)  # [b]
+        window = n_valid.unsqueeze(-1) + torch.arange(self.d_conv, device=x.device)  # [b, d_conv]
+        new_conv_state = history.gather(2, window.unsqueeze(1).expand(-1, self.conv_dim, -1))  # [b, conv_dim, d_conv]
+        assert new_ssm_state is not None
+        return out, (new_conv_state, new_ssm_state)
+
+    def _mix(
+        self,
+        projected: Tensor,
+        mask: Tensor | None,
+        initial_state: Mamba2State | None = None,
+        return_state: bool = False,
+    ) -> tuple[Tensor, Tensor | None]:
+        """Everything between the two projections: ``projected [b, L, 2 d_inner + 2 G N + H]`` -> the
+        gated, normalised SSD output ``[b, L, d_inner]`` (and the final SSM state when ``return_state``)."""
+        z, xBC, dt = projected.split([self.d_inner, self.conv_dim, self.n_heads], dim=-1)  # xBC: [b, L, C]
+        ssm_state = None
         if initial_state is not None:
             conv_state, ssm_state = initial_state
             context = conv_state[..., 1:].transpose(1, 2).to(xBC.dtype)  # last d_conv - 1 inputs, [b, d_conv - 1, C]
@@ -270,18 +308,8 @@ class Mamba2(nn.Module):
             return_final_state=return_state,
         )  # [b, L, H, P], [b, H, P, N] | None
         y = y + x_ssm * self.D.unsqueeze(-1).to(x_ssm.dtype)  # D skip, [b, L, H, P]
-        out = self.out_proj(self.norm(y.flatten(-2), z))  # [b, L, d_model]
-        if not return_state:
-            return out, None
-        # conv cache: the last d_conv inputs up to the last valid step (context columns, then the sequence)
-        if conv_state is None:
-            conv_state = xBC.new_zeros(batch, self.conv_dim, self.d_conv)
-        history = torch.cat([conv_state.to(xBC.dtype), xBC.transpose(1, 2)], dim=-1)  # [b, conv_dim, d_conv + L]
-        n_valid = torch.full((batch,), length, device=x.device) if mask is None else mask.sum(dim=1)  # [b]
-        window = n_valid.unsqueeze(-1) + torch.arange(self.d_conv, device=x.device)  # [b, d_conv]
-        new_conv_state = history.gather(2, window.unsqueeze(1).expand(-1, self.conv_dim, -1))  # [b, conv_dim, d_conv]
-        assert new_ssm_state is not None
-        return out, (new_conv_state, new_ssm_state)
+        normed = self.norm(y.flatten(-2), z)  # [b, L, d_inner]
+        return normed, new_ssm_state
 
     def step(self, x_t: Tensor, state: Mamba2State, mask_t: Tensor | None = None) -> tuple[Tensor, Mamba2State]:
         """Advance by one step from cached states (streaming inference).
@@ -334,6 +362,7 @@ class Mamba2(nn.Module):
         return (
             f"d_model={self.d_model}, d_state={self.d_state}, d_conv={self.d_conv}, d_inner={self.d_inner}, "
             f"head_dim={self.head_dim}, n_heads={self.n_heads}, n_groups={self.n_groups}, chunk_size={self.chunk_size}"
+            + (", recompute=True" if self.recompute else "")
         )
 
 
