@@ -150,10 +150,12 @@ def test_argoverse2_renormalises_float32_probabilities() -> None:
 
 
 # ----------------------------------------------------------------------------- INTERACTION
+# Location names here are invented ones shaped like the dataset's (``DR_<country>_<kind>_<site>``, some sites
+# ending in a digit): the writers only split them; the real example is discovered from the layout below.
 def _interaction_predictions(with_yaw: bool = True) -> Predictions:
     return make_predictions(
         "interaction",
-        ["DR_USA_Roundabout_FT_1", "DR_USA_Roundabout_FT_2", "DR_CHN_Merging_ZS0_1"],
+        ["DR_XYZ_Roundabout_AB_1", "DR_XYZ_Roundabout_AB_2", "DR_XYZ_Merging_CD0_1"],
         agents_per_scenario=3,
         case_ids=[1, 2, 1],
         with_yaw=with_yaw,
@@ -164,7 +166,7 @@ def test_interaction_zip_round_trip(tmp_path: Path) -> None:
     predictions = _interaction_predictions()
     path = write_interaction_zip(predictions, tmp_path / "sub.zip")
     with zipfile.ZipFile(path) as archive:
-        assert sorted(archive.namelist()) == ["DR_CHN_Merging_ZS0_sub.csv", "DR_USA_Roundabout_FT_sub.csv"]
+        assert sorted(archive.namelist()) == ["DR_XYZ_Merging_CD0_sub.csv", "DR_XYZ_Roundabout_AB_sub.csv"]
     tables = read_interaction_submission(path)
     for scenario, (scenario_id, case_id) in enumerate(zip(predictions.scenario_ids, predictions.case_ids)):
         table = tables[f"{interaction_location(scenario_id, case_id)}_sub.csv"]
@@ -248,10 +250,10 @@ def test_interaction_keeps_the_six_most_confident_joint_modes() -> None:
 
 
 def test_interaction_location_names() -> None:
-    assert interaction_location("DR_USA_Roundabout_FT_12", 12) == "DR_USA_Roundabout_FT"
-    assert interaction_location("DR_CHN_Merging_ZS0/3", 3) == "DR_CHN_Merging_ZS0"
-    assert interaction_location("DR_CHN_Merging_ZS0", 0) == "DR_CHN_Merging_ZS0"  # "ZS0" is not a "_0" suffix
-    assert interaction_location("DR_USA_Intersection_EP0", 1) == "DR_USA_Intersection_EP0"
+    assert interaction_location("DR_XYZ_Roundabout_AB_12", 12) == "DR_XYZ_Roundabout_AB"
+    assert interaction_location("DR_XYZ_Merging_CD0/3", 3) == "DR_XYZ_Merging_CD0"
+    assert interaction_location("DR_XYZ_Merging_CD0", 0) == "DR_XYZ_Merging_CD0"  # "CD0" is not a "_0" suffix
+    assert interaction_location("DR_XYZ_Intersection_EF0", 1) == "DR_XYZ_Intersection_EF0"
 
 
 # ----------------------------------------------------------------------------- parts and merging
