@@ -7,14 +7,15 @@ Mamba block and score kept, Table 3 row 3) and ``hpnet`` (``configs/ablation/hpn
 in every module, no Mamba block, no score; the baseline of the ratios and of the targets, GAMDTP
 <= 1.15x HPNet's training step and peak memory, <= 1.10x its inference). For each
 configuration and batch: a **training step** (forward, GAMDTP loss, backward, AdamW step) and an
-**inference** forward (``eval``, ``torch.no_grad``). The repeats run in rounds, round robin over all cases, so that
-every configuration meets a batch seconds after the others; a ratio to HPNet is computed within
-each round (the sum over the batches) and reported as the median and range over the rounds, which
-a slow or fast minute of a shared machine moves far less than a ratio of separate minima. The
-peak memory is the resident high-water mark above the resident size before the call
-(:func:`benchmarks.common.peak_memory_mib`); ``kept`` is what a training forward and its loss
-leave allocated for the backward (:func:`held_mib`, the profiler's allocation records: exact). ``--profile`` prints the top operators of one GAMDTP
-training step (``torch.autograd.profiler``) and the modules that call ``aten::mul``.
+**inference** forward (``eval``, ``torch.no_grad``). The repeats run in rounds, round robin over
+all cases, so that every configuration meets a batch seconds after the others; a ratio to HPNet is
+computed within each round (the sum over the batches) and reported as the median and range over
+the rounds, which a slow or fast minute of a shared machine moves far less than a ratio of separate
+minima. The peak memory is the resident high-water mark above the resident size before the call
+(:func:`benchmarks.common.peak_memory_mib`); ``kept`` is what a training forward and its loss leave
+allocated for the backward (:func:`held_mib`, the profiler's allocation records: exact).
+``--profile`` prints the top operators of one GAMDTP training step (``torch.autograd.profiler``)
+and the modules that call ``aten::mul``.
 
 ``--floor`` adds two measuring instruments, not models: GAMDTP with every Mamba2 layer cut down to
 its input and output projections (``floor_projections``: the two matrix products that any Mamba2

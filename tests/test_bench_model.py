@@ -11,18 +11,14 @@ from datamodules.graph import build_graph
 from datamodules.transforms import TargetBuilder
 from gamdtp.layers.mamba2 import Mamba2
 from gamdtp.losses import GAMDTPLoss
+from tests.test_streaming import _double
 
 H, F = 6, 4
 TINY = {"hidden_dim": 16, "num_heads": 2, "num_modes": 2, "num_rep": 1, "mamba_kwargs": {"d_state": 8, "head_dim": 8}}
 
 
-def _batch(dtype: torch.dtype = torch.float32) -> Batch:
-    batch = Batch.from_data_list([TargetBuilder(2)(build_graph(random_raw(seed, H, F))) for seed in (1, 2)])
-    for store in batch.stores:
-        for key, value in store.items():
-            if torch.is_tensor(value) and value.is_floating_point():
-                store[key] = value.to(dtype)
-    return batch
+def _batch() -> Batch:
+    return Batch.from_data_list([TargetBuilder(2)(build_graph(random_raw(seed, H, F))) for seed in (1, 2)])
 
 
 def test_projections_only_is_the_two_matrix_products_and_masks_padding() -> None:
@@ -55,7 +51,7 @@ def test_floors_replace_every_mamba2_layer_and_still_train() -> None:
 def test_recompute_network_equals_the_plain_one() -> None:
     """``mamba_kwargs: {recompute: true}`` (the benchmark's gamdtp_recompute row) reaches every Mamba2
     layer of the network and gives the same loss and gradients."""
-    batch = _batch(torch.float64)
+    batch = _double(_batch())
     results = []
     for recompute in (False, True):
         config = {**TINY, "mamba_kwargs": {**TINY["mamba_kwargs"], "recompute": recompute}}
