@@ -11,6 +11,7 @@ from datamodules.graph import build_graph
 from datamodules.transforms import TargetBuilder
 from gamdtp.layers.mamba2 import Mamba2
 from gamdtp.losses import GAMDTPLoss
+from tests.test_compile import _loss_and_grads
 from tests.test_streaming import _double
 
 H, F = 6, 4
@@ -60,11 +61,7 @@ def test_recompute_network_equals_the_plain_one() -> None:
         layers = [m for m in net.modules() if isinstance(m, Mamba2)]
         assert layers and all(m.recompute == recompute for m in layers)
         torch.manual_seed(1)  # the same dropout masks
-        agent = batch["agent"]
-        out = net(batch)
-        loss = GAMDTPLoss()(out, agent.target, agent.target_mask, agent.predict_mask, agent.batch).total
-        loss.backward()
-        results.append((loss.detach(), {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}))
+        results.append(_loss_and_grads(net, batch)[1:])
     (loss, grads), (loss_r, grads_r) = results
     torch.testing.assert_close(loss_r, loss, rtol=1e-10, atol=1e-10)
     assert grads_r.keys() == grads.keys()
