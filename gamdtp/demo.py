@@ -9,7 +9,8 @@ elapsed seconds:
 
 1. preprocess both splits through the package's cache (:class:`datamodules.datamodule.GAMDTPDataModule`);
 2. train a small :class:`gamdtp.model.GAMDTPModule` on the CPU for ``--time-budget`` seconds
-   (Lightning ``max_time``);
+   (Lightning ``max_time``), printing the elapsed time against the budget, the step and the mean
+   training loss about every tenth of the budget (:class:`BudgetProgress`);
 3. evaluate it and the constant-velocity baseline (:class:`gamdtp.baselines.ConstantVelocity`)
    with the same Lightning ``validate`` loop and :class:`gamdtp.evaluation.Evaluator` (the
    official Argoverse 2 focal-agent metrics, K = 6);
@@ -34,7 +35,7 @@ import shutil
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,68 @@ class _Clock:
 
     def say(self, message: str) -> None:
         print(f"[demo {self.elapsed:7.1f} s] {message}", flush=True)
+
+
+class BudgetProgress:
+    """The training's progress against its time budget, as demo lines (:meth:`as_callback`: for Lightning).
+
+    A line ``training  12.0 / 120 s, 85 steps (epoch 2), loss 3.214`` every ``min(budget / 10, 30 s)``
+    (the loss is the mean training loss of the steps since the previous line), and a last one when
+    training ends. It replaces Lightning's progress bar, whose epoch count (``Epoch 2/9999``) and
+    ``v_num`` say nothing about a run that a time budget stops."""
+
+    def __init__(self, budget_seconds: float, say: Callable[[str], None], max_interval: float = 30.0) -> None:
+        self.budget = max(1.0, float(budget_seconds))
+        self.interval = min(self.budget / 10, max_interval)
+        self.say = say
+        self.start = time.perf_counter()
+        self.next_line = self.interval
+        self.losses: list[float] = []
+
+    def as_callback(self) -> Any:
+        """This progress as a ``lightning.pytorch.callbacks.Callback`` instance."""
+        from lightning.pytorch.callbacks import Callback
+
+        progress = self
+
+        class _Callback(Callback):
+            def on_train_start(self, trainer: Any, pl_module: Any) -> None:
+                progress.started()
+
+            def on_train_batch_end(
+                self, trainer: Any, pl_module: Any, outputs: Any, batch: Any, batch_idx: int
+            ) -> None:
+                progress.step(trainer.global_step, trainer.current_epoch, outputs)
+
+            def on_train_end(self, trainer: Any, pl_module: Any) -> None:
+                progress.finished(trainer.global_step, trainer.current_epoch)
+
+        return _Callback()
+
+    def started(self) -> None:
+        self.start, self.next_line, self.losses = time.perf_counter(), self.interval, []
+
+    def step(self, global_step: int, epoch: int, outputs: Any) -> None:
+        """After a training step: keep its loss, and print a line when the next interval is reached."""
+        loss = outputs.get("loss") if isinstance(outputs, dict) else outputs
+        if isinstance(loss, torch.Tensor) and loss.numel() == 1:
+            self.losses.append(float(loss.detach()))
+        elapsed = time.perf_counter() - self.start
+        if elapsed >= self.next_line:
+            self._line(elapsed, global_step, epoch)
+            while self.next_line <= elapsed:
+                self.next_line += self.interval
+
+    def finished(self, global_step: int, epoch: int) -> None:
+        if self.losses:
+            self._line(time.perf_counter() - self.start, global_step, epoch)
+
+    def _line(self, elapsed: float, global_step: int, epoch: int) -> None:
+        loss = f"loss {sum(self.losses) / len(self.losses):.3f}" if self.losses else "no loss yet"
+        self.say(
+            f"training {elapsed:5.1f} / {self.budget:g} s, {_plural(global_step, 'step')} (epoch {epoch + 1}), {loss}"
+        )
+        self.losses = []
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -254,7 +317,8 @@ def train_and_evaluate(args: argparse.Namespace, data_root: Path, clock: _Clock)
         logger=CSVLogger(str(args.output), name="logs"),
         log_every_n_steps=1,
         enable_checkpointing=False,
-        callbacks=_progress_bar(),
+        enable_progress_bar=False,  # BudgetProgress says how far the budget is
+        callbacks=[BudgetProgress(args.time_budget, clock.say).as_callback()],
     )
     train_start = time.perf_counter()
     trainer.fit(model, datamodule=datamodule)

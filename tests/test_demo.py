@@ -32,6 +32,7 @@ def _constant_velocity_by_hand(val_dir: Path) -> dict[str, float]:
     return {"minADE": float(np.mean(ade)), "minFDE": float(np.mean(fde)), "MR": float(np.mean(np.array(fde) > 2.0))}
 
 
+@pytest.mark.slow
 def test_demo_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     output = tmp_path / "demo"
     argv = ["--num-train", "3", "--num-val", "2", "--time-budget", "8", "--output", str(output), "--seed", "5"]
@@ -47,6 +48,10 @@ def test_demo_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
     for name in ("GAMDTP", "ConstantVelocity"):
         assert any(line.startswith(name) for line in printed.splitlines())
     assert "brier-minFDE" in printed and "[demo" in printed
+    # training progress against the time budget, with the loss (not Lightning's "Epoch 2/9999", "v_num")
+    progress = [line for line in printed.splitlines() if "] training " in line and " / 8 s, " in line]
+    assert progress and all("loss " in line for line in progress), printed
+    assert "/9999" not in printed and "v_num" not in printed
     # the baseline's row is the official metric of the plain extrapolation (one mode, probability 1)
     expected = _constant_velocity_by_hand(output / "data" / "val")
     baseline = report["results"]["ConstantVelocity"]
@@ -99,3 +104,26 @@ def test_real_root_and_subset(sample_data: Path, tmp_path: Path, monkeypatch: py
     assert demo._link_subset(root / "train", tmp_path / "train", 100) == len(available)
     assert sorted(p.name for p in (tmp_path / "train").iterdir()) == available
     assert demo._link_subset(root / "train", tmp_path / "train", 1) == 1
+
+
+def test_budget_progress_lines(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A line per tenth of the budget (at most every 30 s) with the mean loss of the steps since the last one."""
+    import torch
+
+    now = [100.0]
+    monkeypatch.setattr(demo.time, "perf_counter", lambda: now[0])
+    lines: list[str] = []
+    progress = demo.BudgetProgress(120, lines.append)
+    progress.started()
+    for step, (seconds, loss) in enumerate([(5.0, 4.0), (11.0, 2.0), (12.5, 3.0), (40.0, 1.0)], start=1):
+        now[0] = 100.0 + seconds
+        progress.step(step, 0, {"loss": torch.tensor(loss)})
+    assert lines == [
+        "training  12.5 / 120 s, 3 steps (epoch 1), loss 3.000",
+        "training  40.0 / 120 s, 4 steps (epoch 1), loss 1.000",
+    ]
+    now[0] = 100.0 + 121.0
+    progress.step(5, 1, torch.tensor(5.0))
+    progress.finished(5, 1)  # nothing new since the last line
+    assert lines[-1] == "training 121.0 / 120 s, 5 steps (epoch 2), loss 5.000" and len(lines) == 3
+    assert demo.BudgetProgress(3600, lines.append).interval == 30.0

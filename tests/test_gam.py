@@ -95,14 +95,87 @@ def test_matches_hand_assembled_equations(fusion: str, residual: str, ffn: bool)
 
 
 def test_paper_gate_is_literal_eq8() -> None:
-    """The default keeps eq. 8's second P: out = 2P + G*A + (1-G)*M."""
-    paper, single = _layer(ffn=False), _layer(ffn=False, residual="single")
+    """residual="paper" keeps eq. 8's second P: out = 2P + G*A + (1-G)*M."""
+    paper, single = _layer(ffn=False, residual="paper"), _layer(ffn=False, residual="single")
     single.load_state_dict(paper.state_dict())
     x = torch.randn(9, D, dtype=torch.float64)
     edge_index, edge_attr = _graph(9, 20)
     sequences = torch.tensor(SEQUENCES)
     difference = paper(x, edge_index, sequences, edge_attr) - single(x, edge_index, sequences, edge_attr)
     torch.testing.assert_close(difference, x)
+
+
+def _mean_norms(residual: str | None, num_layers: int = 4) -> list[float]:
+    """The mean node-feature norm before and after each of ``num_layers`` stacked fresh layers."""
+    torch.manual_seed(0)
+    options = {} if residual is None else {"residual": residual}
+    layers = [GAMLayer(D, num_heads=4, mamba_kwargs=MAMBA, **options).eval() for _ in range(num_layers)]
+    x = torch.randn(40, D)
+    edge_index, edge_attr = _graph(40, 120)
+    sequences = sequences_from_ids(torch.arange(40) // 8)
+    norms = [x.norm(dim=-1).mean().item()]
+    with torch.no_grad():
+        for layer in layers:
+            x = layer(x, edge_index, sequences, edge_attr.float())
+            norms.append(x.norm(dim=-1).mean().item())
+    return norms
+
+
+def test_default_residual_keeps_the_scale_of_stacked_layers() -> None:
+    """For reuse the default is one residual P: four stacked layers do not double the features each time."""
+    assert GAMLayer(D, num_heads=4, mamba_kwargs=MAMBA).residual == "single"
+    default, paper = _mean_norms(None), _mean_norms("paper")
+    assert default == _mean_norms("single")
+    assert default[-1] < 3 * default[0], default
+    assert paper[-1] > 8 * paper[0], paper  # eq. 8 as written: about 2x per layer
+
+
+def test_gamdtp_keeps_the_papers_residual_unless_its_config_says_otherwise() -> None:
+    """The network passes GAMDTPConfig.gam_residual ("paper" by default) to every fused layer."""
+    from gamdtp.network import GAMDTP, GAMDTPConfig
+
+    assert GAMDTPConfig().gam_residual == "paper"
+    tiny = {"hidden_dim": 8, "num_heads": 2, "num_rep": 1, "mamba_kwargs": {"d_state": 4, "head_dim": 4}}
+    for expected, options in (("paper", {}), ("single", {"gam_residual": "single"})):
+        layers = [m for m in GAMDTP(**tiny, **options).modules() if isinstance(m, GAMLayer)]
+        fused = [m for m in layers if m.fusion in ("gate", "sum")]
+        assert fused and all(m.residual == expected for m in fused)
+        # the map encoder's layers are attention-only, where the residual form makes no difference
+        assert all(m.fusion == "attention" for m in layers if m not in fused)
+
+
+def test_bad_inputs_name_the_argument_and_the_expected_shape() -> None:
+    torch.manual_seed(0)
+    layer = GAMLayer(D, num_heads=4, mamba_kwargs=MAMBA)
+    x, edge_index = torch.randn(6, D), torch.randint(0, 6, (2, 10))
+    edge_attr = torch.randn(10, D)
+    cases = [
+        (
+            (torch.randn(6, 8), edge_index, None, edge_attr),
+            rf"x must have shape \[N, {D}\] \(hidden_dim={D}\), got \[6, 8\]",
+        ),
+        ((torch.randn(D), edge_index, None, edge_attr), rf"x must have shape \[N, {D}\].*got \[{D}\]"),
+        (
+            (x, edge_index, None, torch.randn(10, 8)),
+            rf"edge_attr must have shape \[E, {D}\] \(edge_dim={D}\), got \[10, 8\]",
+        ),
+        ((x, edge_index, None, edge_attr[:9]), "edge_attr has 9 rows but edge_index has 10 edges"),
+        (
+            (x.double(), edge_index, None, edge_attr),
+            "x is torch.float64 but the GAMLayer's parameters are torch.float32",
+        ),
+        ((x, edge_index, None, edge_attr.double()), "edge_attr is torch.float64 but .* torch.float32"),
+        ((x, edge_index.float(), None, edge_attr), "edge_index must be int64"),
+        ((x, edge_index, None, edge_attr, torch.randn(6, 8)), rf"x_src must have shape \[N_src, {D}\]"),
+    ]
+    for arguments, message in cases:
+        with pytest.raises(ValueError, match=message):
+            layer(*arguments)
+    bipartite = GAMLayer(D, num_heads=4, bipartite=True, src_dim=8, mamba_kwargs=MAMBA)
+    with pytest.raises(ValueError, match=r"x_src must have shape \[N_src, 8\] \(src_dim=8\), got \[5, 16\]"):
+        bipartite(x, torch.randint(0, 5, (2, 10)), None, edge_attr, torch.randn(5, D))
+    assert bipartite(x, torch.randint(0, 5, (2, 10)), None, edge_attr, torch.randn(5, 8)).shape == (6, D)
+    assert layer.double()(x.double(), edge_index, None, edge_attr.double()).dtype == torch.float64
 
 
 def test_bipartite_matches_hand_assembled() -> None:
@@ -220,6 +293,10 @@ def test_sequences_from_ids_matches_python_sort() -> None:
     assert sequences_from_ids(-torch.ones(4, dtype=torch.long)).shape == (0, 0)
     with pytest.raises(ValueError, match="position"):
         sequences_from_ids(seq_id, position[:3])
+    for ids in (torch.tensor([0.0, 0.0, 1.5]), torch.tensor([True, False])):
+        with pytest.raises(ValueError, match=rf"seq_id must hold integer sequence ids .*got {ids.dtype}"):
+            sequences_from_ids(ids)
+    assert torch.equal(sequences_from_ids(torch.tensor([1, 0, 1], dtype=torch.int32)), torch.tensor([[1, -1], [0, 2]]))
 
 
 def test_bad_arguments() -> None:

@@ -279,6 +279,87 @@ def test_plot_scenarios_grid_and_radius():
     assert len(figure.legends) == 1
 
 
+def _joint_scene(seed: int):
+    """A generated scene with at least two predicted agents, read as an INTERACTION (joint) scene."""
+    for candidate in range(seed, seed + 50):
+        data = _scene(random_raw(candidate))
+        if len(_predicted_rows(data)) >= 2:
+            data.dataset = "interaction"
+            return data
+    raise AssertionError("no generated scene with two predicted agents")
+
+
+def _legend_labels(ax) -> list[str]:
+    legend = ax.figure.legends[0] if ax.figure.legends else ax.get_legend()
+    return [text.get_text() for text in legend.get_texts()]
+
+
+def test_joint_modes_have_one_colour_each_and_their_probability_in_the_legend():
+    data = _joint_scene(0)
+    k = 4
+    trajectories, probabilities = _random_modes(data, k, seed=1)
+    rows = _predicted_rows(data)
+    ax = plot_scenario(data, (trajectories, probabilities), frame="world")
+    candidates = (trajectories[rows].double() + data.origin.view(1, 1, 1, 2)).reshape(-1, trajectories.shape[2], 2)
+    colour, alpha = {}, {}
+    for line in _mode_lines(ax):
+        agent, mode = divmod(_match(line, candidates.numpy()), k)
+        colour[agent, mode] = matplotlib.colors.to_hex(line.get_color())
+        alpha[agent, mode] = line.get_alpha()
+    assert len(colour) == k * len(rows)
+    for mode in range(k):  # the same colour and opacity for every agent of a joint mode ...
+        assert len({colour[a, mode] for a in range(len(rows))}) == 1
+        assert len({round(alpha[a, mode], 9) for a in range(len(rows))}) == 1
+    assert len({colour[0, mode] for mode in range(k)}) == k  # ... and one colour per joint mode
+    joint_p = probabilities[rows].double().mean(0).numpy()  # [K]
+    labels = _legend_labels(ax)
+    expected = [f"joint mode {m + 1}: p = {joint_p[m]:.2f}" for m in np.argsort(-joint_p, kind="stable")]
+    assert [label for label in labels if label.startswith("joint mode ")] == expected
+    assert any("mean over agents" in label for label in labels)
+    assert not [t for t in ax.texts if t.get_gid() == "mode_probability"]  # the legend holds the probabilities
+    # the marginal colouring of the same scene: orange / purple by agent, labels p=...
+    marginal = plot_scenario(data, (trajectories, probabilities), joint=False)
+    assert {matplotlib.colors.to_hex(line.get_color()) for line in _mode_lines(marginal)} <= {"#ff7f0e", "#9467bd"}
+
+
+def test_predictions_are_drawn_above_the_agent_boxes_and_below_the_ground_truth():
+    data = _scene(random_raw(0))
+    ax = plot_scenario(data, _random_modes(data, 3))
+    boxes = [c for c in ax.collections if isinstance(c, matplotlib.collections.PolyCollection) and c.get_zorder() > 1]
+    assert boxes
+    truth = [c for c in ax.collections if c.get_gid() == "ground_truth"]
+    lowest_mode = min(line.get_zorder() for line in _mode_lines(ax))
+    highest_mode = max(line.get_zorder() for line in _mode_lines(ax))
+    assert max(c.get_zorder() for c in boxes) < lowest_mode
+    assert all(c.get_zorder() > highest_mode for c in truth)
+
+
+def test_marginal_probability_labels_say_what_they_are_and_the_title_names_the_folder():
+    data = _scene(random_raw(5))
+    ax = plot_scenario(data, _random_modes(data, 3))
+    labels = [t.get_text() for t in ax.texts if t.get_gid() == "mode_probability"]
+    assert labels and all(label.startswith("p=") for label in labels)
+    assert any("p=, opacity: mode probability" in label for label in _legend_labels(ax))
+    title = ax.figure.get_suptitle()
+    assert title.startswith(f"av2 {data.scenario_id}") and title.endswith(f"\nread from {data.split}/")
+
+
+def test_plot_scenarios_of_joint_scenes_give_each_panel_its_probabilities():
+    scenes = [_joint_scene(seed) for seed in (0, 10)]
+    predictions = [_random_modes(scene, 3, seed) for seed, scene in enumerate(scenes)]
+    figure = plot_scenarios(scenes, predictions, ncols=2)
+    shared = [text.get_text() for text in figure.legends[0].get_texts()]
+    assert [label for label in shared if label.startswith("joint mode ")] == [
+        "joint mode 1",
+        "joint mode 2",
+        "joint mode 3",
+    ]
+    for ax, scene, (_, probabilities) in zip(figure.get_axes(), scenes, predictions):
+        joint_p = probabilities[_predicted_rows(scene)].double().mean(0).numpy()
+        panel = [text.get_text() for text in ax.get_legend().get_texts()]
+        assert f"joint mode {int(joint_p.argmax()) + 1}: p = {joint_p.max():.2f}" == panel[1]
+
+
 # ---------------------------------------------------------------------------------------------
 # gamdtp plot
 

@@ -4,7 +4,9 @@
         --format onnx --output gamdtp.onnx
 
 writes ``gamdtp.onnx`` and ``gamdtp.onnx.json`` (input / output names and the network's config);
-:class:`gamdtp.export.ExportedGAMDTP` runs them on scenes. With ``--streaming`` it writes the streaming
+:class:`gamdtp.export.formats.ExportedGAMDTP` runs them on scenes. Tracing and converting take a minute
+or more on a CPU: each phase is printed to stderr as it starts, with the elapsed seconds, and a line
+every :data:`HEARTBEAT_SECONDS` while one runs; the written paths are printed last, to stdout. With ``--streaming`` it writes the streaming
 step (``gamdtp.onnx``), the map encoder (``gamdtp.map.onnx``) and the ``.json`` with the cache keys;
 :class:`gamdtp.export.formats.ExportedStreaming` runs them frame by frame.
 """
@@ -13,10 +15,17 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import sys
+import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
+from types import TracebackType
 
 from gamdtp.export.formats import FORMATS
+
+HEARTBEAT_SECONDS = 30.0
+"""While a phase of the export runs, a line every this many seconds says it still does."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -57,6 +66,44 @@ def _module_class(config: str | None) -> type:
     return cls
 
 
+class _Progress:
+    """Lines ``gamdtp export [  12.3 s] <phase>`` on stderr, and ``... still <phase>`` every
+    :data:`HEARTBEAT_SECONDS` while that phase runs (a daemon thread, stopped on exit)."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.phase = ""
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, name="gamdtp-export-progress", daemon=True)
+
+    @property
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.start
+
+    def __call__(self, phase: str) -> None:
+        with self._lock:
+            self.phase = phase
+            self._print(phase)
+
+    def _print(self, text: str) -> None:
+        print(f"gamdtp export [{self.elapsed:6.1f} s] {text}", file=sys.stderr, flush=True)
+
+    def _beat(self) -> None:
+        while not self._stop.wait(HEARTBEAT_SECONDS):
+            with self._lock:
+                if self.phase:
+                    self._print(f"... still running: {self.phase}")
+
+    def __enter__(self) -> _Progress:
+        self._thread.start()
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, error: BaseException | None, tb: TracebackType | None) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from gamdtp.cli import UserError
     from gamdtp.export.formats import export_network
@@ -65,12 +112,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not args.ckpt_path.is_file():
         raise FileNotFoundError(f"--ckpt_path {args.ckpt_path} does not exist")
-    module = _module_class(args.config).load_from_checkpoint(args.ckpt_path, map_location="cpu", weights_only=True)
-    try:
-        check_exportable(module.net.config)
-    except ValueError as error:
-        raise UserError(f"{args.ckpt_path}: {error}") from error
-    path = export_network(module.net, args.format, args.output, streaming=args.streaming)
-    also = f", {path.stem}.map{path.suffix}" if args.streaming else ""
-    print(f"gamdtp export: wrote {path}{also} and {path.name}.json")
+    with _Progress() as progress:
+        progress(f"loading {args.ckpt_path}")
+        module = _module_class(args.config).load_from_checkpoint(args.ckpt_path, map_location="cpu", weights_only=True)
+        try:
+            check_exportable(module.net.config)
+        except ValueError as error:
+            raise UserError(f"{args.ckpt_path}: {error}") from error
+        path = export_network(module.net, args.format, args.output, streaming=args.streaming, progress=progress)
+    files = [path] + ([path.with_name(f"{path.stem}.map{path.suffix}")] if args.streaming else [])
+    files.append(path.with_name(f"{path.name}.json"))
+    names = ", ".join(str(file) for file in files[:-1]) + f" and {files[-1]}"
+    loader = "ExportedStreaming" if args.streaming else "ExportedGAMDTP"
+    print(
+        f"gamdtp export: wrote {names} in {progress.elapsed:.1f} s "
+        f"(run it with gamdtp.export.formats.{loader}({str(path)!r}))",
+        flush=True,
+    )
     return 0

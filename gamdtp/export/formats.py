@@ -62,22 +62,32 @@ def example_inputs(config: GAMDTPConfig) -> dict[str, Tensor]:
     return {name: value.clone() for name, value in prepare(config, Batch.from_data_list(scenes)).items()}
 
 
-def export_network(network: GAMDTP, format: str, path: str | Path, streaming: bool = False) -> Path:
+def export_network(
+    network: GAMDTP,
+    format: str,
+    path: str | Path,
+    streaming: bool = False,
+    progress: Callable[[str], None] | None = None,
+) -> Path:
     """Export ``network`` (float32, eval mode) to ``path`` in ``format`` and write ``<path>.json``.
 
     ``streaming``: the streaming step (:class:`~gamdtp.export.streaming.StreamingProgram`) at ``path``
     and the map encoder (:class:`~gamdtp.export.streaming.MapProgram`) next to it, at
-    ``<stem>.map<suffix>``, instead of the whole network on whole scenes."""
+    ``<stem>.map<suffix>``, instead of the whole network on whole scenes.
+
+    ``progress``: called with a short line as each phase starts (``gamdtp export`` prints them)."""
     if format not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {format!r}")
+    say = progress or (lambda _: None)
     path = Path(path)
     network = network.float().eval()
     meta: dict[str, Any] = {"format": format, "program": "streaming" if streaming else "scene"}
     if streaming:
+        say("running one eager streaming step on the example scene (finds the cache keys)")
         spec, map_inputs, inputs = example_step_inputs(network)
         program: nn.Module = StreamingProgram(network, spec, list(inputs)).eval()
         map_program = MapProgram(network).eval()
-        _write_graph(map_program, map_inputs, format, _map_path(path))
+        _write_graph(map_program, map_inputs, format, _map_path(path), say, "the map encoder")
         meta["map"] = {
             "file": _map_path(path).name,
             "inputs": list(map_program.input_names),
@@ -85,9 +95,10 @@ def export_network(network: GAMDTP, format: str, path: str | Path, streaming: bo
         }
         meta["spec"] = spec.to_json()
     else:
+        say("preparing the example inputs (two synthetic scenes)")
         inputs = example_inputs(network.config)
         program = GAMDTPProgram(network, list(inputs)).eval()
-    _write_graph(program, inputs, format, path)
+    _write_graph(program, inputs, format, path, say, "the streaming step" if streaming else "the network")
     meta.update(
         {
             "inputs": list(inputs),
@@ -100,16 +111,27 @@ def export_network(network: GAMDTP, format: str, path: str | Path, streaming: bo
     return path
 
 
-def _write_graph(program: nn.Module, inputs: dict[str, Tensor], format: str, path: Path) -> None:
-    """``program`` (its ``output_names``) traced on ``inputs`` and written to ``path`` in ``format``."""
+def _write_graph(
+    program: nn.Module,
+    inputs: dict[str, Tensor],
+    format: str,
+    path: Path,
+    say: Callable[[str], None] = lambda _: None,
+    what: str = "the program",
+) -> None:
+    """``program`` (its ``output_names``) traced on ``inputs`` and written to ``path`` in ``format``;
+    ``say`` is told of each phase (``what``: the program's name in those lines)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     if format == "pt2":
+        say(f"tracing {what} with torch.export (every size dynamic)")
         exported = trace(program, inputs)
+        say(f"compiling {what} with AOTInductor (a C++ compilation: the longest step) -> {path}")
         with _exporter_errors("AOTInductor", lambda: exported):
             torch._inductor.aoti_compile_and_package(exported, package_path=str(path))
         return
     for module in ("onnx", "onnxscript"):
         require(module, "ONNX export")
+    say(f"tracing {what} with torch.export and converting it to ONNX (the longest step)")
     # the exporter traces the module itself (an ExportedProgram's guard function breaks its decompositions)
     with (
         _exporter_errors("the ONNX exporter", lambda: trace(program, inputs)),
@@ -130,6 +152,7 @@ def _write_graph(program: nn.Module, inputs: dict[str, Tensor], format: str, pat
             if stack.stack:  # failed while tracing
                 raise _trace_error(stack, error) from error
             raise
+    say(f"writing {path}")
     onnx_program.save(str(path))
 
 

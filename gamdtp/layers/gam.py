@@ -22,8 +22,9 @@ def sequences_from_ids(seq_id: Tensor, position: Tensor | None = None) -> Tensor
     """Build the ``[num_sequences, length]`` order tensor of :class:`GAMLayer` from per-node ids.
 
     Args:
-        seq_id: ``[N]`` int64, the sequence of each node, or ``-1`` for a node in no sequence. Ids
-            need not be contiguous.
+        seq_id: ``[N]`` integer (int64, or any integer dtype), the sequence of each node, or ``-1`` for
+            a node in no sequence. Ids need not be contiguous. Float ids are refused (an id such as
+            ``1.5`` has no sequence).
         position: ``[N]`` (any real dtype) sort key of each node inside its sequence, e.g. the time
             step or a distance rank; ties are broken by the node index. ``None``: the node index.
 
@@ -36,6 +37,11 @@ def sequences_from_ids(seq_id: Tensor, position: Tensor | None = None) -> Tensor
         raise ValueError(
             f"seq_id must be [N] and position [N], got {list(seq_id.shape)} and "
             f"{None if position is None else list(position.shape)}"
+        )
+    if seq_id.is_floating_point() or seq_id.is_complex() or seq_id.dtype == torch.bool:
+        raise ValueError(
+            f"seq_id must hold integer sequence ids (int64, -1 for no sequence), got {seq_id.dtype}: "
+            "cast whole-number ids with seq_id.long()"
         )
     node = torch.nonzero(seq_id >= 0).flatten()  # [N'] ascending
     sid = seq_id[node]  # [N']
@@ -106,8 +112,13 @@ class GAMLayer(nn.Module):
     features in keys and values, output projection, dropout on the attention weights).
 
     Note that eq. 8 taken literally carries :math:`P` twice: :math:`P^G = 2P + G\odot\mathrm{GAT} +
-    (1-G)\odot\mathrm{Mamba2}`. ``residual="paper"`` (default) keeps that; ``residual="single"``
-    removes the duplicate :math:`P` so the residual stream is not doubled by every layer.
+    (1-G)\odot\mathrm{Mamba2}`. ``residual="single"`` (the default, for reuse in other models)
+    removes the duplicate :math:`P`, so that stacked layers keep the scale of their input;
+    ``residual="paper"`` keeps eq. 8 as written, which doubles the residual stream at every layer (the
+    mean feature norm of a stack of four grows about 2x per layer, against about 1.2x with ``"single"``).
+    GAMDTP itself builds its layers with :attr:`gamdtp.network.GAMDTPConfig.gam_residual`, which is
+    ``"paper"`` unless a config sets ``gam_residual: single`` (the CPU recipes do), so the network, its
+    configs and its checkpoints do not depend on this default.
 
     ``fusion`` selects the paper's ablations (``A = P^A - P``, ``M = P^M - P``):
 
@@ -161,14 +172,18 @@ class GAMLayer(nn.Module):
             destinations ``x``; otherwise the nodes attend to each other (or to ``x_src`` of the same
             kind, see Streaming).
         src_dim: width of ``x_src`` in the bipartite case (default ``hidden_dim``).
-        residual: ``"paper"`` or ``"single"`` (see above).
+        residual: ``"single"`` (default: one residual :math:`P`) or ``"paper"`` (eq. 8 literally, two),
+            see above.
         direction: ``"forward"`` (causal scan) or ``"bidirectional"`` (see above).
         mamba_kwargs: keyword arguments of :class:`~gamdtp.layers.Mamba2` (``d_state``, ``head_dim``, ...).
 
     Shapes:
-        - **input:** ``x`` ``[N_dst, D]``; ``edge_index`` ``[2, E]`` (row 0 source, row 1 destination
-          index); ``sequences`` ``[S, L]`` int64 or ``None``; ``edge_attr`` ``[E, edge_dim]``;
-          ``x_src`` ``[N_src, src_dim]``; ``mamba_state`` ``(conv [S, C, d_conv], ssm [S, H, P, N])``;
+        - **input:** ``x`` ``[N_dst, D]``; ``edge_index`` ``[2, E]`` int64 (row 0 source, row 1
+          destination index); ``sequences`` ``[S, L]`` int64 or ``None``; ``edge_attr`` ``[E, edge_dim]``;
+          ``x_src`` ``[N_src, src_dim]``; ``x``, ``x_src`` and ``edge_attr`` in the dtype of the
+          layer's parameters (float32 unless converted, e.g. ``layer.double()``; any dtype under
+          ``torch.autocast``), a wrong shape or dtype being a ``ValueError`` naming the argument;
+          ``mamba_state`` ``(conv [S, C, d_conv], ssm [S, H, P, N])``;
           ``group_size`` / ``grouped_source``: edges shared by groups of destination (and source)
           nodes, see :class:`~gamdtp.layers.GraphAttention` (``edge_index`` and ``edge_attr`` at
           group level).
@@ -186,7 +201,7 @@ class GAMLayer(nn.Module):
         ffn: bool = True,
         bipartite: bool = False,
         src_dim: int | None = None,
-        residual: Residual = "paper",
+        residual: Residual = "single",
         mamba_kwargs: dict[str, Any] | None = None,
         direction: Direction = "forward",
     ) -> None:
@@ -201,6 +216,7 @@ class GAMLayer(nn.Module):
             raise ValueError("fusion='mamba' has no attention branch, so a bipartite layer would ignore x_src")
         self.hidden_dim = hidden_dim
         self.edge_dim = hidden_dim if edge_dim is None else edge_dim
+        self.src_dim = hidden_dim if src_dim is None or not bipartite else src_dim
         self.fusion = fusion
         self.bipartite = bipartite
         self.residual = residual
@@ -266,6 +282,7 @@ class GAMLayer(nn.Module):
             raise ValueError(f"sequence_readout must be 'each' or 'last', got {sequence_readout!r}")
         if sequence_readout == "last" and self.mamba_backward is not None:
             raise ValueError("sequence_readout='last' reads a causal scan; it has no bidirectional form")
+        self._check_inputs(x, edge_index, edge_attr, x_src)
         h = self.norm(x)  # [N, D] LN(P)
         p_attention = p_mamba = state = None
         if self.attention is not None:
@@ -297,6 +314,29 @@ class GAMLayer(nn.Module):
         if return_mamba_state:
             return out, state
         return out
+
+    def _check_inputs(self, x: Tensor, edge_index: Tensor, edge_attr: Tensor | None, x_src: Tensor | None) -> None:
+        """A ``ValueError`` naming the argument, its expected shape and dtype, for inputs the layer cannot take."""
+        dtype = self.norm.weight.dtype
+        _check_features("x", x, "N", self.hidden_dim, "hidden_dim", dtype)
+        if x_src is not None:
+            name = "src_dim" if self.bipartite else "hidden_dim"
+            _check_features("x_src", x_src, "N_src", self.src_dim, name, dtype)
+        if self.attention is None:  # fusion="mamba" reads neither edge_index nor edge_attr
+            return
+        if edge_index.dim() != 2 or edge_index.size(0) != 2:
+            raise ValueError(f"edge_index must have shape [2, E], got {list(edge_index.shape)}")
+        if edge_index.is_floating_point() or edge_index.dtype == torch.bool:
+            raise ValueError(f"edge_index must be int64 node indices, got {edge_index.dtype}: cast it with .long()")
+        if edge_attr is not None and self.norm_edge is not None:
+            _check_features("edge_attr", edge_attr, "E", self.edge_dim, "edge_dim", dtype)
+            torch._check_value(
+                edge_attr.size(0) == edge_index.size(1),
+                lambda: (
+                    f"edge_attr has {edge_attr.size(0)} rows but edge_index has {edge_index.size(1)} edges: "
+                    "give one row of edge features per edge (column) of edge_index"
+                ),
+            )
 
     def _fuse(self, x: Tensor, p_attention: Tensor | None, p_mamba: Tensor | None) -> Tensor:
         if p_mamba is None:
@@ -557,6 +597,18 @@ def _length_buckets(sequences: Tensor, valid: Tensor, max_buckets: int = 4, min_
         buckets.append(sequences[by_length[start:stop], :longest])
         start = stop
     return buckets
+
+
+def _check_features(name: str, value: Tensor, rows: str, width: int, width_name: str, dtype: torch.dtype) -> None:
+    """``value`` must be ``[rows, width]`` in ``dtype`` (any floating dtype under ``torch.autocast``, which
+    casts for the layers itself)."""
+    if value.dim() != 2 or value.size(1) != width:
+        raise ValueError(f"{name} must have shape [{rows}, {width}] ({width_name}={width}), got {list(value.shape)}")
+    if value.dtype != dtype and not (value.is_floating_point() and torch.is_autocast_enabled(value.device.type)):
+        raise ValueError(
+            f"{name} is {value.dtype} but the GAMLayer's parameters are {dtype}: "
+            f"pass {name}.to({dtype}) or convert the layer (e.g. layer.to({value.dtype}))"
+        )
 
 
 def _check_sequences(sequences: Tensor, num_nodes: int, unique: bool = True) -> None:

@@ -6,6 +6,6 @@
   predictions, into PNG files.
 """
 
-from gamdtp.viz.plot import default_agent, mode_alphas, plot_scenario, plot_scenarios
+from gamdtp.viz.plot import default_agent, joint_probabilities, mode_alphas, plot_scenario, plot_scenarios
 
-__all__ = ["default_agent", "mode_alphas", "plot_scenario", "plot_scenarios"]
+__all__ = ["default_agent", "joint_probabilities", "mode_alphas", "plot_scenario", "plot_scenarios"]

@@ -9,7 +9,13 @@
   step: an oriented box where length, width and heading are known, a heading arrow where only the
   heading is, a dot otherwise);
 * the ground-truth future of the focal / scored / AV agents (black dashed, where visible);
-* the ``K`` predicted modes of the predicted agents, opacity and drawing order by probability;
+* the ``K`` predicted modes of the predicted agents, above the agents' boxes (so that a short or
+  standing prediction stays visible), opacity and drawing order by probability. **Joint**
+  predictions (INTERACTION: mode ``k`` of every agent is one joint future of the scene) get one
+  colour per joint mode, the same for every agent, and the legend gives each joint mode's
+  probability (the mean of its agents' probabilities, the rule the submission ranks the joint modes
+  by); marginal predictions (Argoverse) are orange for the focal agent, purple for the others, with
+  the focal agent's mode probabilities written at the mode ends (``p=0.42``);
 * a legend, a scale bar in metres and equal axis scales.
 
 ``frame="world"`` plots world coordinates (``origin`` added back, axes in metres);
@@ -49,8 +55,27 @@ OTHER_COLOR = "#8c8c8c"
 TRUTH_COLOR = "#111111"
 FOCAL_MODE_COLOR = "#ff7f0e"
 MODE_COLOR = "#9467bd"
-"""Predicted modes: orange for the focal agent, purple for every other predicted agent (distinct
-from the history colours, so a one-mode prediction never reads as history)."""
+"""Predicted marginal modes: orange for the focal agent, purple for every other predicted agent
+(distinct from the history colours, so a one-mode prediction never reads as history)."""
+JOINT_MODE_COLORS: tuple[str, ...] = (
+    "#9467bd",
+    "#ff7f0e",
+    "#17becf",
+    "#e377c2",
+    "#8c564b",
+    "#bcbd22",
+    "#c5b0d5",
+    "#ffbb78",
+    "#9edae5",
+    "#f7b6d2",
+)
+"""One colour per joint mode ``k`` (cycled past ten), none of them a history or ground-truth colour."""
+BOX_Z = 8.0
+"""Drawing order: agent boxes and markers at ``BOX_Z``; the predicted modes above them (``MODE_Z + p``
+for a mode of probability ``p``), the ground truth above the modes, the probability labels on top."""
+MODE_Z = 9.0
+TRUTH_Z = 10.5
+LABEL_Z = 11.0
 LANE_COLOR = "#9a9a9a"
 CENTERLINE_COLOR = "#c4c4c4"
 SURFACE_COLOR = "#efefef"
@@ -189,6 +214,31 @@ def _modes_from_predictions(data: HeteroData, prediction: Predictions) -> _Modes
         prediction.trajectories.double().cpu().numpy() - origin,
         prediction.probabilities.double().cpu().numpy(),
     )
+
+
+def joint_probabilities(probabilities: np.ndarray) -> np.ndarray:
+    """The probability of each joint mode of one scene: the mean over its predicted agents.
+
+    Args:
+        probabilities: ``[A, K]`` per-agent mode probabilities (rows summing to 1).
+
+    Returns:
+        ``[K]``, summing to 1 (zeros when ``A = 0``): the confidence by which the INTERACTION
+        submission ranks the joint modes.
+    """
+    if len(probabilities) == 0:
+        return np.zeros(probabilities.shape[-1])
+    return probabilities.mean(axis=0)  # [K]
+
+
+def is_joint(data: HeteroData) -> bool:
+    """Whether the benchmark of ``data.dataset`` predicts joint modes (:attr:`gamdtp.benchmarks.Benchmark.joint`;
+    ``False`` for a dataset it does not know)."""
+    from gamdtp.benchmarks import BENCHMARKS
+
+    dataset = data.dataset
+    name = str(dataset[0] if isinstance(dataset, (list, tuple)) else dataset)
+    return name in BENCHMARKS and BENCHMARKS[name].joint
 
 
 def mode_alphas(probabilities: np.ndarray) -> np.ndarray:
@@ -354,14 +404,14 @@ def _draw_agents(ax: Axes, data: HeteroData, view: _View, truth_rows: np.ndarray
                 colors=truth_colors,
                 linewidths=1.2,
                 linestyles=(0, (3, 2)),
-                zorder=6.5,
+                zorder=TRUTH_Z,
                 gid="ground_truth",
             ),
             autolim=False,
         )
         last = [np.flatnonzero(visible[i, h:])[-1] + h for i in future_rows]
         ends = position[future_rows, last]  # [R, 2]
-        ax.scatter(ends[:, 0], ends[:, 1], marker="x", s=16, c=truth_colors, linewidths=1.1, zorder=6.5)
+        ax.scatter(ends[:, 0], ends[:, 1], marker="x", s=16, c=truth_colors, linewidths=1.1, zorder=TRUTH_Z)
     _draw_current(ax, data, view, position[:, current], visible[:, current], colors, rank)
 
 
@@ -401,7 +451,7 @@ def _draw_current(
         )
         ax.add_collection(
             collections.PolyCollection(
-                corners, facecolors=colors[box], edgecolors="#222222", linewidths=0.5, alpha=0.9, zorder=8
+                corners, facecolors=colors[box], edgecolors="#222222", linewidths=0.5, alpha=0.9, zorder=BOX_Z
             ),
             autolim=False,
         )
@@ -416,59 +466,74 @@ def _draw_current(
                 color=colors[i],
                 markeredgecolor="#222222",
                 markeredgewidth=0.5,
-                zorder=8 + 0.1 * rank[i],
+                zorder=BOX_Z + 0.1 * rank[i],
                 linestyle="none",
             )
     if dot.any():
         ax.scatter(
-            position[dot, 0], position[dot, 1], s=12, c=colors[dot], edgecolors="#222222", linewidths=0.4, zorder=8
+            position[dot, 0],
+            position[dot, 1],
+            s=12,
+            c=colors[dot],
+            edgecolors="#222222",
+            linewidths=0.4,
+            zorder=BOX_Z,
         )
 
 
-def _draw_modes(ax: Axes, data: HeteroData, view: _View, modes: _Modes, annotate_agent: int | None) -> None:
-    """Every mode as a line from the current position, opacity and drawing order by probability;
-    the modes of ``annotate_agent`` are labelled with their probability (where labels do not collide)."""
+def _draw_modes(
+    ax: Axes, data: HeteroData, view: _View, modes: _Modes, annotate_agent: int | None, joint: bool
+) -> None:
+    """Every mode as a line from the current position, above the agents' boxes, opacity and drawing
+    order by probability. ``joint``: mode ``k`` in :data:`JOINT_MODE_COLORS` ``[k]`` for every agent,
+    opacity by the joint mode's probability (:func:`joint_probabilities`, given in the legend).
+    Otherwise orange / purple by agent, and the modes of ``annotate_agent`` labelled ``p=<probability>``
+    (where labels do not collide)."""
     store, current = data["agent"], int(data.num_historical_steps) - 1
     _, rank = _roles(data)
-    colors = np.where(rank == 3, FOCAL_MODE_COLOR, MODE_COLOR)  # [N]
     start = view.points(store.position[modes.agents, current].double().cpu().numpy())  # [A, 2]
     paths = view.points(modes.trajectories)  # [A, K, F, 2]
-    alphas = mode_alphas(modes.probabilities)  # [A, K]
+    num_modes = modes.probabilities.shape[1]
+    if joint:
+        joint_p = joint_probabilities(modes.probabilities)  # [K]
+        probabilities = np.broadcast_to(joint_p, modes.probabilities.shape)  # [A, K]: each agent's joint mode
+        alphas = np.broadcast_to(mode_alphas(joint_p[None]), modes.probabilities.shape)  # [A, K]
+    else:
+        probabilities, alphas = modes.probabilities, mode_alphas(modes.probabilities)  # [A, K]
     xlim = ax.get_xlim()
     spacing = 0.06 * (xlim[1] - xlim[0])  # about a label's width
     for a, row in enumerate(modes.agents.tolist()):
-        order = np.argsort(modes.probabilities[a], kind="stable")  # most likely drawn last, on top
+        order = np.argsort(probabilities[a], kind="stable")  # most likely drawn last, on top
         for k in order.tolist():
+            if joint:
+                color = JOINT_MODE_COLORS[k % len(JOINT_MODE_COLORS)]
+            else:
+                color = FOCAL_MODE_COLOR if rank[row] == 3 else MODE_COLOR
             line = np.concatenate([start[a : a + 1], paths[a, k]])  # [F + 1, 2]
-            z = 5 + float(modes.probabilities[a, k])
-            ax.plot(
-                line[:, 0],
-                line[:, 1],
-                color=colors[row],
-                alpha=float(alphas[a, k]),
-                linewidth=1.4,
-                zorder=z,
-                gid="mode",
-            )
-            ax.plot(*line[-1], marker="o", markersize=3, color=colors[row], alpha=float(alphas[a, k]), zorder=z)
-        if row != annotate_agent or modes.probabilities.shape[1] < 2:
+            z = MODE_Z + float(probabilities[a, k])
+            style = {"color": color, "alpha": float(alphas[a, k]), "zorder": z}
+            ax.plot(line[:, 0], line[:, 1], linewidth=1.4, gid="mode", **style)
+            ax.plot(*line[-1], marker="o", markersize=3, **style)
+        if joint or row != annotate_agent or num_modes < 2:
             continue
         placed: list[np.ndarray] = []
+        color = FOCAL_MODE_COLOR if rank[row] == 3 else MODE_COLOR
         for k in order[::-1].tolist():  # most likely first: it keeps its label
             end = paths[a, k, -1]
             if any(np.linalg.norm(end - other) < spacing for other in placed):
                 continue
             placed.append(end)
             ax.annotate(
-                f"{modes.probabilities[a, k]:.2f}",
+                f"p={modes.probabilities[a, k]:.2f}",
                 end,
                 xytext=(3, 3),
                 textcoords="offset points",
                 fontsize=6,
-                color=colors[row],
-                zorder=9,
+                color=color,
+                zorder=LABEL_Z,
                 clip_on=True,
                 annotation_clip=True,
+                gid="mode_probability",
             )
 
 
@@ -530,8 +595,8 @@ def _draw_scale_bar(ax: Axes) -> None:
     ax.add_artist(bar)
 
 
-def _legend_handles(data: HeteroData, modes: _Modes | None) -> list[Any]:
-    """Legend entries for the roles present in the scene, the ground truth and the predictions."""
+def _role_handles(data: HeteroData) -> list[Any]:
+    """Legend entries for the roles present in the scene and the ground truth."""
     lines = require("matplotlib.lines", _PURPOSE)
     store, h = data["agent"], int(data.num_historical_steps)
     handles = []
@@ -549,19 +614,47 @@ def _legend_handles(data: HeteroData, modes: _Modes | None) -> list[Any]:
                 [], [], color=TRUTH_COLOR, linestyle=(0, (3, 2)), marker="x", markersize=4, label="ground truth"
             )
         )
-    if modes is not None and len(modes.agents):
-        focal = store.focal_mask[torch.as_tensor(modes.agents, dtype=torch.long)]  # [A]
-        names = ("focal agent's modes", "other agents' modes") if bool(focal.any()) else ("", "predicted modes")
-        for present, color, name in ((focal.any(), FOCAL_MODE_COLOR, names[0]), ((~focal).any(), MODE_COLOR, names[1])):
-            if bool(present):
-                handles.append(lines.Line2D([], [], color=color, marker="o", markersize=3, label=name))
-        handles.append(lines.Line2D([], [], color="none", label="(opacity = probability)"))
     return handles
 
 
-def legend_handles(data: HeteroData, prediction: PredictionInput = None) -> list[Any]:
-    """The legend entries :func:`plot_scenario` uses for ``data`` (matplotlib ``Line2D`` proxies)."""
-    return _legend_handles(data, _modes(data, prediction))
+def _mode_handles(data: HeteroData, modes: _Modes | None, joint: bool, probabilities: bool = True) -> list[Any]:
+    """Legend entries of the predictions. ``joint``: one per joint mode, most likely first, with its
+    probability when ``probabilities`` (else the colours alone, for a legend shared by several scenes)."""
+    lines = require("matplotlib.lines", _PURPOSE)
+    if modes is None or not len(modes.agents):
+        return []
+    if joint:
+        joint_p = joint_probabilities(modes.probabilities)  # [K]
+        order = np.argsort(-joint_p, kind="stable") if probabilities else np.arange(len(joint_p))
+        header = "joint modes, p = mean over agents:" if probabilities else "joint modes (opacity = p):"
+        handles = [lines.Line2D([], [], color="none", label=header)]
+        for k in order.tolist():
+            label = f"joint mode {k + 1}" + (f": p = {joint_p[k]:.2f}" if probabilities else "")
+            color = JOINT_MODE_COLORS[k % len(JOINT_MODE_COLORS)]
+            handles.append(lines.Line2D([], [], color=color, marker="o", markersize=3, label=label))
+        if probabilities:
+            handles.append(lines.Line2D([], [], color="none", label="(opacity = p)"))
+        return handles
+    store = data["agent"]
+    focal = store.focal_mask[torch.as_tensor(modes.agents, dtype=torch.long)]  # [A]
+    names = ("focal agent's modes", "other agents' modes") if bool(focal.any()) else ("", "predicted modes")
+    handles = []
+    for present, color, name in ((focal.any(), FOCAL_MODE_COLOR, names[0]), ((~focal).any(), MODE_COLOR, names[1])):
+        if bool(present):
+            handles.append(lines.Line2D([], [], color=color, marker="o", markersize=3, label=name))
+    handles.append(lines.Line2D([], [], color="none", label="(p=, opacity: mode probability)"))
+    return handles
+
+
+def _legend_handles(data: HeteroData, modes: _Modes | None, joint: bool) -> list[Any]:
+    """Legend entries for the roles present in the scene, the ground truth and the predictions."""
+    return _role_handles(data) + _mode_handles(data, modes, joint)
+
+
+def legend_handles(data: HeteroData, prediction: PredictionInput = None, joint: bool | None = None) -> list[Any]:
+    """The legend entries :func:`plot_scenario` uses for ``data`` (matplotlib ``Line2D`` proxies);
+    ``joint`` as there."""
+    return _legend_handles(data, _modes(data, prediction), is_joint(data) if joint is None else joint)
 
 
 def plot_scenario(
@@ -575,6 +668,7 @@ def plot_scenario(
     show_lane_ids: bool = False,
     title: str | None = None,
     legend: bool = True,
+    joint: bool | None = None,
 ) -> Axes:
     """Draw one scene (map, agents, ground truth) and optionally its predictions.
 
@@ -595,11 +689,17 @@ def plot_scenario(
             the history, future and predictions of ``agent`` when it is given, else of all the
             focal and scored agents (at least 50 m wide and high).
         show_lane_ids: write each lane's id at its middle point.
-        title: the axes title (default: dataset, split and scenario id).
+        title: the axes title (default: dataset, scenario id, city and the folder the scene was read
+            from on a second line, e.g. ``interaction DR_USA_Intersection_GL_35 (DR_USA_Intersection_GL)``
+            / ``read from train/``; the folder, not the role the scene played in a run: a case of ``train/`` may
+            be a validation case).
         legend: draw the legend.
+        joint: colour the modes by joint mode (one colour per mode ``k`` for all agents, each joint
+            mode's probability in the legend). Default: the benchmark's rule (INTERACTION joint,
+            Argoverse marginal).
 
     Returns:
-        The axes. Predicted mode lines carry ``gid="mode"``.
+        The axes. Predicted mode lines carry ``gid="mode"``, probability labels ``gid="mode_probability"``.
     """
     plt = _matplotlib()
     if isinstance(data, Batch):  # e.g. from a DataLoader with batch_size=1
@@ -615,6 +715,7 @@ def plot_scenario(
         )
     view = _make_view(data, frame, agent)
     modes = _modes(data, prediction)
+    joint = is_joint(data) if joint is None else bool(joint)
     xlim, ylim = _limits(data, view, agent, radius, modes, agent_only=explicit_agent)
     own_figure = ax is None
     if ax is None:
@@ -633,9 +734,9 @@ def plot_scenario(
         compared |= set(modes.agents.tolist())
     _draw_agents(ax, data, view, truth_rows, compared)
     if modes is not None:
-        _draw_modes(ax, data, view, modes, agent)
+        _draw_modes(ax, data, view, modes, agent, joint)
     if legend:
-        handles = _legend_handles(data, modes)
+        handles = _legend_handles(data, modes, joint)
         if own_figure:  # outside the map, to the right (constrained layout makes room)
             ax.figure.legend(handles=handles, loc="outside right center", fontsize=7, frameon=False)
         else:
@@ -665,10 +766,13 @@ def _short(text: object, width: int = 16) -> str:
 
 
 def _default_title(data: HeteroData) -> str:
-    parts = [str(data.dataset), str(data.split), str(data.scenario_id)]
+    """Dataset, scenario id, city and the folder the scene was read from (``split`` names the folder,
+    which says nothing of the role the scene played in a run)."""
+    parts = [str(data.dataset), str(data.scenario_id)]
     if getattr(data, "city", ""):
         parts.append(f"({data.city})")
-    return " ".join(parts)
+    text = " ".join(parts)
+    return f"{text}\nread from {data.split}/" if getattr(data, "split", "") else text
 
 
 def plot_scenarios(
@@ -708,9 +812,14 @@ def plot_scenarios(
     handles: dict[str, Any] = {}
     for index, ax in enumerate(axes.flat):
         if index < len(scenes):
-            plot_scenario(scenes[index], per_scene[index], ax=ax, legend=False, **kwargs)
-            for handle in legend_handles(scenes[index], per_scene[index]):
+            scene, prediction = scenes[index], per_scene[index]
+            plot_scenario(scene, prediction, ax=ax, legend=False, **kwargs)
+            joint = is_joint(scene) if kwargs.get("joint") is None else bool(kwargs["joint"])
+            modes = _modes(scene, prediction)
+            for handle in _role_handles(scene) + _mode_handles(scene, modes, joint, probabilities=False):
                 handles.setdefault(handle.get_label(), handle)
+            if legend and joint and modes is not None and len(modes.agents):  # this scene's joint probabilities
+                ax.legend(handles=_mode_handles(scene, modes, joint)[:-1], loc="best", fontsize=6, framealpha=0.8)
         else:
             ax.set_axis_off()
     if legend:
