@@ -1,6 +1,6 @@
 # GAMDTP on Argoverse 1.1 motion forecasting (HPNet's Argoverse hyper-parameters).
 # Shared values (hidden 128, 8 heads, K 6, N_rep 2, dropout 0.1, 1 Mamba layer, AdamW wd 1e-4,
-# 4 warm-up epochs + cosine over 64) are the GAMDTPModule defaults; `dataset`,
+# 4 warm-up epochs + cosine over trainer.max_epochs) are the GAMDTPModule defaults; `dataset`,
 # `num_historical_steps` and `num_future_steps` are linked from `data` to `model`.
 #   gamdtp fit --config configs/argoverse1.yaml --data.root /path/to/argoverse1
 seed_everything: 1024

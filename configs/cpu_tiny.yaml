@@ -10,8 +10,7 @@ model:
     hidden_dim: 16
     num_heads: 2
     num_rep: 1
-    max_epochs: 2
-    warmup_epochs: 1
+    warmup_epochs: 1  # the cosine schedule then follows trainer.max_epochs
     mamba_kwargs: {d_state: 8, head_dim: 8, expand: 2}
 data:
   train_batch_size: 2

@@ -26,6 +26,15 @@ caches of the dataset's :mod:`~datamodules.sources`, and the loaders batch
           - {name: ep0, split: recorded_trackfiles, options: {windows: val}}
           - {name: gl, split: train, options: {files: [DR_USA_Intersection_GL_train], case_range: [33, 40]}}
 
+* ``part_weights`` mixes the training parts in set proportions instead of concatenating them:
+  ``{ep0: 1, gl: 1}`` (shares ``w / sum(w)``) or ``balanced`` (equal shares); an epoch is then
+  ``epoch_samples`` samples (default: the total size of the training parts), part by part the rounded
+  shares of it, a part smaller than its share repeating its samples
+  (:class:`~datamodules.samplers.Mixture`: reproducible from the seed, resumable mid-epoch, the same
+  number of batches on every DDP rank). The per-epoch count of each part is printed and logged
+  (``train_samples_<part>``). Without ``part_weights`` and ``epoch_samples`` training draws one
+  permutation of all the parts' samples per epoch, as with one part.
+
 Example config (LightningCLI ``data:`` section)::
 
     data:
@@ -49,6 +58,7 @@ from typing import Any, Literal
 
 import torch
 from lightning.pytorch import LightningDataModule
+from lightning.pytorch.utilities import rank_zero_info
 from torch.utils.data import ConcatDataset
 from torch_geometric.loader import DataLoader
 from torch_geometric.transforms import BaseTransform, Compose
@@ -58,7 +68,13 @@ from datamodules.cache import default_cache_dir, read_manifest
 from datamodules.cache_build import ensure_cache
 from datamodules.dataset import ScenarioDataset
 from datamodules.loader import ResumableDataLoader
-from datamodules.samplers import UnrepeatedDistributedSampler
+from datamodules.samplers import (
+    DistributedMixtureSampler,
+    Mixture,
+    MixtureDataLoader,
+    UnrepeatedDistributedSampler,
+    check_part_weights,
+)
 from datamodules.sources import ScenarioSource
 from datamodules.transforms import AgentOcclusion, HorizontalFlip, LaneOcclusion, TargetBuilder
 
@@ -121,6 +137,10 @@ class GAMDTPDataModule(LightningDataModule):
             ``"predict"``), merged over ``source_options``.
         parts: several sources for a role, ``{role: [{name, split, options}, ...]}`` (see the module
             docstring); a role listed here ignores its ``<role>_split`` and ``split_options``.
+        part_weights: sampling weights of the training parts, ``{part name: weight >= 0}`` naming every
+            part of ``parts.train``, or ``"balanced"`` (equal shares); ``None``: no mixing.
+        epoch_samples: samples per training epoch under ``part_weights`` (default: the total size of the
+            training parts); set alone, the parts are drawn in proportion to their sizes.
     """
 
     def __init__(
@@ -151,6 +171,8 @@ class GAMDTPDataModule(LightningDataModule):
         source_options: dict[str, Any] | None = None,
         split_options: dict[str, dict[str, Any]] | None = None,
         parts: dict[str, list[dict[str, Any]]] | None = None,
+        part_weights: dict[str, float] | Literal["balanced"] | None = None,
+        epoch_samples: int | None = None,
     ) -> None:
         super().__init__()
         if dataset not in BENCHMARKS:
@@ -193,6 +215,11 @@ class GAMDTPDataModule(LightningDataModule):
         self.source_options = dict(source_options or {})
         self.split_options = {role: dict(options) for role, options in (split_options or {}).items()}
         self.role_parts = _parse_parts(parts)
+        if part_weights is not None and "train" not in self.role_parts:
+            raise ValueError("data.part_weights weighs the parts of data.parts.train, which is not set")
+        self.part_weights, self.epoch_samples = part_weights, epoch_samples
+        check_part_weights([name or "train" for name in self.part_names("train")], part_weights, epoch_samples)
+        self.mixture: Mixture | None = None  # set by train_mixture()
         for role in self.role_parts:
             self.splits[role] = self.role_parts[role][0].split
         if "predict" not in self.role_parts and "test" in self.role_parts and predict_split is None:
@@ -277,41 +304,62 @@ class GAMDTPDataModule(LightningDataModule):
 
     # --- Lightning hooks -----------------------------------------------------------------------
 
-    def _sources(self) -> list[ScenarioSource]:
-        """The source of every configured part of every role, each cache once (predict shares the test
-        split's cache)."""
+    def _sources(self, roles: tuple[Role, ...] = ROLES) -> list[tuple[Role, ScenarioSource]]:
+        """The source of every configured part of ``roles``, each cache once (predict shares the test
+        split's cache), with the first role that reads it."""
         seen: set[tuple[str, str]] = set()
         sources = []
-        for role in ROLES:
+        for role in roles:
             for part in self.parts(role):
                 source = self.part_source(part)
                 key = (source.cache_name, str(self._cache_dir(source)))
                 if key not in seen:
                     seen.add(key)
-                    sources.append(source)
+                    sources.append((role, source))
         return sources
 
-    def prepare_data(self) -> None:
-        """Convert (or, with ``preprocess=False``, check) the cache of every configured split.
+    def _stage(self) -> str | None:
+        """The trainer's stage (``"fit"``, ``"validate"``, ``"test"``, ``"predict"``), or ``None`` without one."""
+        trainer = self.trainer
+        return None if trainer is None or trainer.state.fn is None else str(trainer.state.fn.value)
 
-        A split whose raw folder does not exist and whose cache is not ready is left out here
-        (with a log line); ``setup`` reports it if a stage needs it. A missing ``root`` with no
+    def prepare_data(self) -> None:
+        """Convert (or, with ``preprocess=False``, check) the caches of the splits the trainer's stage
+        needs (``fit``: train and val; without a trainer every configured split).
+
+        Every split is checked before any is converted: a split folder that does not exist (and has no
+        ready cache) or that holds no scenario of the dataset's layout is an error naming the folder and
+        the layout expected (a split that ends with no scenario after conversion too:
+        :class:`EmptySplitError`). Without a trainer, a split with neither a raw folder nor a ready cache
+        is left out (with a log line); ``setup`` reports it if a stage needs it. A missing ``root`` with no
         ready cache at all is an error.
         """
-        sources = self._sources()
-        ready = [read_manifest(source, self._cache_dir(source))[0] is not None for source in sources]
+        stage = self._stage()
+        sources = self._sources(_STAGE_ROLES[stage] if stage else ROLES)
+        ready = [read_manifest(source, self._cache_dir(source))[0] is not None for _, source in sources]
         if not self.root.is_dir() and not any(ready):
             raise FileNotFoundError(
                 f"data.root {self.root} does not exist and no cache is ready: set data.root to the {self.dataset} "
-                f"folder holding the split folders {sorted({source.split for source in sources})}"
+                f"folder holding the split folders {sorted({source.split for _, source in sources})}"
             )
-        for source, is_ready in zip(sources, ready):
-            if not source.split_dir.is_dir() and not is_ready:
+        convert = []
+        for (role, source), is_ready in zip(sources, ready):
+            if not is_ready and not source.split_dir.is_dir():
+                if stage is not None:
+                    key = f"data.parts.{role}" if role in self.role_parts else f"data.{role}_split"
+                    raise FileNotFoundError(_missing_split_message(source, role, key))
                 log.info(
                     "%s split %r: no raw folder %s and no cache; left out", self.dataset, source.split, source.split_dir
                 )
                 continue
-            _, report = ensure_cache(
+            if not is_ready and not source.keys():
+                raise EmptySplitError(
+                    f"{self.dataset} split {source.split!r}: folder {source.split_dir} holds no {self.dataset} "
+                    f"scenario; expected {source.layout_hint()} (check data.root and data.dataset)"
+                )
+            convert.append(source)
+        for source in convert:
+            manifest, report = ensure_cache(
                 source,
                 self._cache_dir(source),
                 build=self.preprocess,
@@ -320,6 +368,11 @@ class GAMDTPDataModule(LightningDataModule):
             )
             if report is not None:
                 log.info("%s", report.summary())
+            if not manifest["keys"]:
+                raise EmptySplitError(
+                    f"{self.dataset} split {source.split!r}: none of the scenarios of {source.split_dir} could be "
+                    f"converted ({len(manifest['skipped'])} skipped, see the preprocessing report); check the files"
+                )
 
     def setup(self, stage: str | None = None) -> None:
         """Open the caches the stage needs (all configured splits when ``stage`` is ``None``)."""
@@ -351,6 +404,9 @@ class GAMDTPDataModule(LightningDataModule):
             self.setup({"train": "fit", "val": "validate", "test": "test", "predict": "predict"}[role])
         if role not in self.datasets:
             raise ValueError(f"no {role} split is configured (set data.{role}_split)")
+        mixture = self.train_mixture() if role == "train" else None
+        if mixture is not None:
+            return self._mixture_loader(mixture)
         if role == "train" and (self.trainer is None or self.trainer.world_size == 1):
             # resumable mid-epoch; under DDP Lightning injects its own distributed sampler instead
             return ResumableDataLoader(
@@ -365,6 +421,40 @@ class GAMDTPDataModule(LightningDataModule):
             return self._plain_loader(self.datasets[role], role)
         loaders = [self._plain_loader(dataset, role) for dataset in self.part_datasets[role]]
         return loaders[0] if role not in self.role_parts else loaders  # one loader per named part
+
+    def train_mixture(self) -> Mixture | None:
+        """The training parts' :class:`~datamodules.samplers.Mixture` under ``part_weights`` /
+        ``epoch_samples`` (``None`` without either); needs the training data set up."""
+        if self.part_weights is None and self.epoch_samples is None:
+            return None
+        if self.mixture is None:
+            names = [name or "train" for name in self.part_names("train")]
+            sizes = [len(dataset) for dataset in self.part_datasets["train"]]
+            self.mixture = Mixture.build(names, sizes, self.part_weights, self.epoch_samples)
+        return self.mixture
+
+    def _mixture_loader(self, mixture: Mixture) -> DataLoader:
+        """The weighted training loader: resumable on one device, a rank's equal share under DDP; prints
+        and logs the samples each part gives per epoch (``train_samples_<part>``)."""
+        dataset, kwargs = self.datasets["train"], {"num_workers": self.num_workers, "pin_memory": self.pin_memory}
+        kwargs["persistent_workers"] = self.persistent_workers and self.num_workers > 0
+        world_size = 1 if self.trainer is None else self.trainer.world_size
+        if world_size == 1:
+            loader = MixtureDataLoader(dataset, mixture, self.batch_sizes["train"], self.shuffle, **kwargs)
+        else:
+            seed = int(os.environ.get("PL_GLOBAL_SEED", 0))  # the seed Lightning gives its own samplers
+            sampler = DistributedMixtureSampler(
+                dataset, mixture, world_size, self.trainer.global_rank, shuffle=self.shuffle, seed=seed
+            )
+            generator = torch.Generator().manual_seed(0)  # workers' base seeds, as _plain_loader
+            loader = DataLoader(
+                dataset, batch_size=self.batch_sizes["train"], sampler=sampler, generator=generator, **kwargs
+            )
+        rank_zero_info(mixture.describe(len(loader), world_size))
+        if self.trainer is not None and self.trainer.logger is not None:
+            counts = {f"train_samples_{name}": float(count) for name, count in mixture.summary().items()}
+            self.trainer.logger.log_metrics(counts, step=self.trainer.global_step)
+        return loader
 
     def _plain_loader(self, dataset: Any, role: Role) -> DataLoader:
         sampler = None
@@ -396,6 +486,26 @@ class GAMDTPDataModule(LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader("predict")
+
+
+class EmptySplitError(FileNotFoundError):
+    """A split that a stage needs holds no scenario (the message names the folder and the layout expected)."""
+
+
+def _missing_split_message(source: ScenarioSource, role: Role, key: str) -> str:
+    """Why a needed split folder is missing (``key``: the option that names it), and what to set instead
+    (``val``: how to validate on part of another split)."""
+    message = (
+        f"{source.dataset} split {source.split!r}: folder {source.split_dir} does not exist; expected "
+        f"{source.layout_hint()} (check data.root and {key})"
+    )
+    if role == "val":
+        message += (
+            "; to validate on held-out scenes of another split, set data.parts.val (and data.parts.train), e.g. "
+            "cases of a case file with options {files: [<file stem>], case_range: [first, last]}, or "
+            "data.val_split: null to train without validation"
+        )
+    return message
 
 
 def _is_case_selection(options: dict[str, Any]) -> bool:

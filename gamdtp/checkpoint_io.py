@@ -11,11 +11,17 @@ way), and the error is a traceback.
 until the new one is complete, and a folder that cannot be written raises
 :class:`~datamodules.atomic.UnwritableFolderError` naming it. ``gamdtp fit`` installs it unless the config
 gives a checkpoint plugin of its own; remote paths (``s3://`` ...) keep Lightning's writer.
+
+Reading, for ``--ckpt_path``: :class:`CheckpointContents` (a checkpoint's model class, hyper-parameters and
+tensor shapes, read safely), :func:`reconcile_model_options` (whose value each model option takes when the
+checkpoint and the config differ) and :func:`check_state_dict` (a checkpoint that does not fit the
+configured model is one line saying what differs, before anything else runs).
 """
 
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +30,7 @@ from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.fabric.utilities.types import _PATH
 
 from datamodules.atomic import atomic_path
+from gamdtp.cli import UserError
 
 WHAT = "the checkpoint"
 
@@ -42,3 +49,136 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         torch.save(checkpoint, buffer)  # serialised first: a failing write then raises the OSError itself
         with atomic_path(Path(text.removeprefix("file://")), WHAT) as temporary, open(temporary, "wb") as handle:
             handle.write(buffer.getbuffer())
+
+
+class CheckpointMismatchError(UserError):
+    """A checkpoint that does not fit the configured model (another dataset, other steps or sizes); the
+    one-line message says what differs and how to fix it."""
+
+
+@dataclass(frozen=True)
+class CheckpointContents:
+    """What the CLI reads from a checkpoint before loading it: its model class, hyper-parameters and the
+    shape of every tensor of its ``state_dict``."""
+
+    path: Path
+    class_path: str | None
+    hparams: dict[str, Any]
+    shapes: dict[str, tuple[int, ...]]
+
+    @classmethod
+    def read(cls, path: str | Path) -> CheckpointContents:
+        """Read ``path`` with the safe loader (``weights_only=True``, memory-mapped where it can be)."""
+        try:
+            checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        except RuntimeError:  # the legacy (non-zip) format cannot be memory-mapped
+            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        hparams = dict(checkpoint.get("hyper_parameters") or {})
+        hparams.pop("_instantiator", None)
+        class_path = hparams.pop("_class_path", None)
+        shapes = {name: tuple(value.shape) for name, value in (checkpoint.get("state_dict") or {}).items()}
+        return cls(Path(path), class_path, hparams, shapes)
+
+    def run_config(self) -> Path | None:
+        """The ``config.yaml`` of the run that wrote the checkpoint (``<run>/checkpoints/x.ckpt``), if any."""
+        config = self.path.parent.parent / "config.yaml"
+        return config if self.path.parent.name == "checkpoints" and config.is_file() else None
+
+    def fix(self) -> str:
+        """What to do about a mismatch: run with the config the checkpoint was trained with."""
+        config = self.run_config()
+        where = f" (its run's: --config {config})" if config is not None else " (see the hparams.yaml of its run)"
+        return f"pass the config it was trained with{where}"
+
+
+@dataclass(frozen=True)
+class ReconciledOptions:
+    """The model options of a run from a checkpoint (:func:`reconcile_model_options`)."""
+
+    values: dict[str, Any]
+    """The options to build the model with."""
+    warnings: list[str]
+    """One line per group of config values that are not used."""
+
+
+def _values(pairs: list[tuple[str, Any, Any]]) -> str:
+    return ", ".join(f"{key} {used!r} (config: {unused!r})" for key, used, unused in pairs)
+
+
+def reconcile_model_options(
+    checkpoint: CheckpointContents, module_class: type, config: dict[str, Any], command: str
+) -> ReconciledOptions:
+    """The model options for ``gamdtp <command> --ckpt_path``: each of the configured ``config`` options
+    (the parsed ``model.init_args``) from the checkpoint or from the config, by its kind
+    (:meth:`gamdtp.model.ForecastingModule.option_kind`): ``"evaluation"`` and ``"runtime"`` options the
+    config's; ``"network"`` and ``"training"`` options the checkpoint's, with a warning where the config
+    differs (training options in ``fit`` only: the other commands do not read them); ``"data"`` options must
+    agree.
+
+    Raises:
+        CheckpointMismatchError: the checkpoint is of another model class, holds options the class does not
+            take, or was trained for other data (dataset, steps): the message lists what differs.
+    """
+    from gamdtp.model import FROM_CONFIG
+
+    name = f"{module_class.__module__}.{module_class.__qualname__}"
+    if checkpoint.class_path is not None and checkpoint.class_path != name:
+        raise CheckpointMismatchError(
+            f"checkpoint {checkpoint.path} holds a {checkpoint.class_path}, the config names {name}; {checkpoint.fix()}"
+        )
+    unknown = sorted(set(checkpoint.hparams) - set(config))
+    if unknown:
+        raise CheckpointMismatchError(
+            f"checkpoint {checkpoint.path} has model options that {name} does not take: {', '.join(unknown)}; it was "
+            "written by another version of gamdtp"
+        )
+    values, differences = dict(config), {"data": [], "network": [], "training": []}
+    for key, stored in checkpoint.hparams.items():
+        kind = module_class.option_kind(key)
+        if kind in FROM_CONFIG:
+            continue
+        values[key] = stored
+        if stored != config[key]:
+            differences[kind].append((key, stored, config[key]))
+    if differences["data"]:
+        data = differences["data"] + differences["network"]
+        raise CheckpointMismatchError(
+            f"checkpoint {checkpoint.path} was trained for another setup: {_values(data)}; {checkpoint.fix()}"
+        )
+    warnings = []
+    if differences["network"]:
+        warnings.append(
+            f"checkpoint {checkpoint.path}: the model is built with the checkpoint's network options where the config "
+            f"differs: {_values(differences['network'])}"
+        )
+    if differences["training"] and command == "fit":
+        warnings.append(
+            f"checkpoint {checkpoint.path}: the resumed run continues with the checkpoint's training options where "
+            f"the config differs: {_values(differences['training'])}"
+        )
+    return ReconciledOptions(values, warnings)
+
+
+def check_state_dict(checkpoint: CheckpointContents, module: torch.nn.Module) -> None:
+    """Raise :class:`CheckpointMismatchError` unless ``module``'s ``state_dict`` has exactly the checkpoint's
+    tensors with the checkpoint's shapes (the check before Lightning loads it, with its many-line error)."""
+    shapes = {name: tuple(value.shape) for name, value in module.state_dict().items()}
+    differ = [name for name in shapes if name in checkpoint.shapes and shapes[name] != checkpoint.shapes[name]]
+    missing = [name for name in shapes if name not in checkpoint.shapes]
+    unexpected = [name for name in checkpoint.shapes if name not in shapes]
+    if not (differ or missing or unexpected):
+        return
+    found = []
+    if differ:
+        first = differ[0]
+        found.append(
+            f"{len(differ)} tensors differ in shape (e.g. {first}: {list(checkpoint.shapes[first])} in the checkpoint, "
+            f"{list(shapes[first])} in the model)"
+        )
+    if missing:
+        found.append(f"{len(missing)} of the model's tensors are not in it (e.g. {missing[0]})")
+    if unexpected:
+        found.append(f"{len(unexpected)} of its tensors are not in the model (e.g. {unexpected[0]})")
+    raise CheckpointMismatchError(
+        f"checkpoint {checkpoint.path} does not fit the configured model: {'; '.join(found)}; {checkpoint.fix()}"
+    )

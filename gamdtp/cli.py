@@ -3,24 +3,29 @@
 Each sub-command lives in its own module and is imported only when it is used, so ``gamdtp --help``
 is instant and a missing optional dependency only affects the command that needs it.
 
-A known user error (a config file that is not valid YAML or has an unknown key or a value of the
-wrong type, a data root or checkpoint that does not exist, a checkpoint that the safe loader
-refuses, a cache that is not ready or busy, a folder that cannot be written) prints one line to stderr, ``gamdtp <command>: error: ...``,
-saying what to fix, and exits with status 2 (1 for unreadable data); ``GAMDTP_DEBUG=1`` shows the
-traceback instead. Config files are read with a safe YAML loader: ``!!python/...`` tags are refused.
+A known user error (a config file that is not valid YAML; an unknown key, with the closest accepted one;
+a value of the wrong type, or not one of the accepted words, or refused by a module; a data root,
+split or checkpoint that does not exist; a split with no scene; a checkpoint of another setup or that
+the safe loader refuses; a cache that is not ready or busy; a folder that cannot be written) prints one
+line to stderr, ``gamdtp <command>: error: ...``, saying what to fix, and exits with status 2 (1 for
+unreadable data); ``GAMDTP_DEBUG=1`` shows the traceback instead. Config files are read with a safe
+YAML loader: ``!!python/...`` tags are refused.
 """
 
 from __future__ import annotations
 
 import argparse
+import ast
 import contextlib
+import difflib
 import errno
 import importlib
+import inspect
 import os
 import pickle
 import re
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 # sub-command -> ("module:function", one-line help). Each function takes the remaining argv and
@@ -58,7 +63,7 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
-def _one_line(text: str) -> str:
+def one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
@@ -86,18 +91,18 @@ def check_config_file(path: str) -> None:
         mark = error.problem_mark
         where = f" line {mark.line + 1}" if mark is not None else ""
         raise UserError(
-            f"config file {path}{where}: {_one_line(error.problem or error)}; configs are plain YAML read with a "
+            f"config file {path}{where}: {one_line(error.problem or error)}; configs are plain YAML read with a "
             "safe loader, remove the tag"
         ) from error
     except yaml.YAMLError as error:
         mark, context = getattr(error, "problem_mark", None), getattr(error, "context_mark", None)
         where = f" line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = _one_line(getattr(error, "problem", None) or error)
+        problem = one_line(getattr(error, "problem", None) or error)
         if context is not None and getattr(error, "context", None):
             problem += f"; {error.context} started at line {context.line + 1}, column {context.column + 1}"
         raise UserError(f"config file {path}{where}: invalid YAML ({problem}); fix the syntax") from error
     except (OSError, UnicodeDecodeError) as error:
-        raise UserError(f"config file {path} cannot be read ({_one_line(error)})") from error
+        raise UserError(f"config file {path} cannot be read ({one_line(error)})") from error
 
 
 def check_lightning_arguments(argv: Sequence[str]) -> None:
@@ -115,31 +120,142 @@ def check_lightning_arguments(argv: Sequence[str]) -> None:
             )
 
 
-def _parse_error_message(message: str) -> str:
-    """jsonargparse's (multi-line) parse error as one line that says what to fix."""
+def close_match(word: str, candidates: Iterable[str]) -> str | None:
+    """The candidate closest to a misspelt ``word``, if one is close enough."""
+    matches = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.6)
+    return matches[0] if matches else None
+
+
+def choice_error(key: str, value: object, choices: Sequence[object]) -> str:
+    """One line for a value that is not one of ``choices``: the key, the value, the accepted ones and the
+    closest of them."""
+    match = close_match(str(value), [str(choice) for choice in choices])
+    suggestion = f"; did you mean {match!r}?" if match else ""
+    accepted = ", ".join(repr(choice) for choice in choices)
+    return f"invalid value {value!r} for {key}: expected one of {accepted}{suggestion}"
+
+
+def class_options(class_path: str) -> list[str]:
+    """The options (``init_args``) a class takes: its ``__init__`` parameters, and for a
+    :class:`gamdtp.model.ForecastingModule` every classified option (the network's fields included)."""
+    module_name, _, name = class_path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module_name), name)
+        parameters = inspect.signature(cls.__init__).parameters.values()
+    except (ImportError, AttributeError, TypeError, ValueError):
+        return []
+    variadic = (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)
+    names = [p.name for p in parameters if p.name != "self" and p.kind not in variadic]
+    return list(dict.fromkeys([*names, *getattr(cls, "OPTION_KINDS", {})]))
+
+
+def _unknown_option(
+    key: str, options: Sequence[str], what: str, given: str = "", where: str = "", prefix: str = ""
+) -> str:
+    """One line for an unknown option ``prefix + key`` (of ``where``, given the value ``given``, if known): the
+    closest of ``options`` (names after ``prefix``), else the options of ``what`` (when they fit in a line)."""
+    match = close_match(key, options)
+    if match:
+        hint = f"did you mean {prefix}{match}?"
+    elif options and len(options) <= 40:
+        hint = f"{what} takes {', '.join(options)}"
+    else:
+        hint = "`gamdtp <command> --help` lists the options"
+    return (
+        f"unknown option {prefix}{key}{where}{given} (in a config file or on the command line); check the spelling: "
+        f"{hint}"
+    )
+
+
+def _given_value(message: str, name: str) -> str:
+    """The value given to option ``name`` in a jsonargparse message's ``Given value: ...``, or ``""``."""
+    given = re.search(r"Given value: (.*)", message)
+    if not given:
+        return ""
+    text = given.group(1).strip()
+    nested = re.match(r"NestedArg\(key='[^']*', val=(.*)\)$", text)
+    if nested:
+        return f" = {nested.group(1)}"
+    try:
+        value = ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return ""
+    if isinstance(value, dict):
+        value = value.get("init_args", value)
+    return f" = {value[name]!r}" if isinstance(value, dict) and name in value else ""
+
+
+def _class_problem(key: str, class_path: str, problem: str, message: str) -> str | None:
+    """One line for jsonargparse's "Problem with given class_path" of parser key ``key``."""
+    fix = "; fix it in the config or on the command line"
+    unknown = re.search(r"Option '([^']+)' is not accepted", problem)
+    if unknown:
+        name, options, given = unknown.group(1), class_options(class_path), _given_value(message, unknown.group(1))
+        if key == "model":
+            return _unknown_option(name, options, class_path, given, prefix="model.init_args.")
+        return _unknown_option(repr(name), [repr(o) for o in options], class_path, given, f" of {class_path} in {key}")
+    nested = re.search(r'Parser key "([^"]+)":\s*Expected a (.*?)\. Got value: (.*)', problem)
+    if nested:
+        name, expected, value = nested.groups()
+        where = f"model.init_args.{name}" if key == "model" else f"{name!r} of {class_path} in {key}"
+        return f"invalid value {value.strip()!r} for {where} (expected {_expected(expected)}){fix}"
+    missing = re.search(r"module '([^']+)' has no attribute '([^']+)'", problem)
+    if missing:
+        module_name, name = missing.groups()
+        try:
+            names = [n for n, v in vars(importlib.import_module(module_name)).items() if inspect.isclass(v)]
+        except ImportError:
+            names = []
+        match = close_match(name, names)
+        suggestion = f"; did you mean {module_name}.{match}?" if match else ""
+        return f"invalid value for {key}: no class {class_path}{suggestion}"
+    return None
+
+
+def _expected(text: str) -> str:
+    """``<class 'int'>`` -> ``int``; ``typing.Literal['a', 'b']`` -> ``one of 'a', 'b'``."""
+    literal = re.match(r"typing\.Literal\[(.*)\]$", text.strip())
+    if literal:
+        return f"one of {literal.group(1)}"
+    return re.sub(r"<class '([^']+)'>", r"\1", text.strip())
+
+
+def parse_error_message(message: str, known_keys: Sequence[str] = ()) -> str:
+    """jsonargparse's (multi-line) parse error as one line that says what to fix; ``known_keys``: the
+    parser's option names, for a close match to a misspelt one."""
     key = re.match(r'Parser key "([^"]+)":', message)
+    problem = re.search(r"Problem with given class_path '([^']+)':\s*\n(.*?)(?:\n\s*- |\Z)", message, re.DOTALL)
+    if key and problem:
+        line = _class_problem(key.group(1), problem.group(1), problem.group(2), message)
+        if line:
+            return line
+    literal = re.search(r"Expected a typing\.Literal\[(.*)\]\. Got value: (.*)", message)
+    if key and literal:
+        line = choice_error(key.group(1), literal.group(2).strip(), ast.literal_eval(f"[{literal.group(1)}]"))
+        return f"{line}; fix it in the config or on the command line"
     given = re.search(r"(?:Given|Got) value: (.*)", message)
     if key:
         expected = re.findall(r"Expected a <class '([^']+)'>", message)
-        detail = f"expected {' or '.join(expected)}" if expected else _one_line(message.split(":", 1)[1])[:200]
+        detail = f"expected {' or '.join(expected)}" if expected else one_line(message.split(":", 1)[1])[:200]
         value = f" {given.group(1).strip()!r}" if given else ""
         return f"invalid value{value} for {key.group(1)} ({detail}); fix it in the config or on the command line"
-    unknown = re.search(r"does not accept options? (.*)", message)
+    unknown = re.search(r"does not accept options? (.*)|unrecognized arguments: (.*)", message)
     if unknown:
-        return (
-            f"unknown option {_one_line(unknown.group(1))} (in a config file or on the command line); check the "
-            "spelling, `gamdtp <command> --help` lists the options"
+        names = re.findall(r"'([^']+)'|--([\w.]+)", unknown.group(1) or unknown.group(2))
+        options = [next(filter(None, name)) for name in names] or [one_line(unknown.group(1) or unknown.group(2))]
+        return "; ".join(
+            _unknown_option(repr(option), [repr(k) for k in known_keys], "the command") for option in options
         )
-    return _one_line(message)
+    return one_line(message)
 
 
-class _ParseError(Exception):
+class ParseError(Exception):
     """A jsonargparse parse error, raised instead of printing the usage and exiting."""
 
 
 @contextlib.contextmanager
 def _raising_parse_errors() -> Iterator[None]:
-    """Make the top-level jsonargparse parsers raise :class:`_ParseError` instead of exiting.
+    """Make the top-level jsonargparse parsers raise :class:`ParseError` instead of exiting.
 
     Parsers built with ``exit_on_error=False`` (jsonargparse's inner ones) are left alone.
     """
@@ -149,7 +265,7 @@ def _raising_parse_errors() -> Iterator[None]:
 
     def error(self, message: str, ex: Exception | None = None):  # noqa: ANN202 - NoReturn
         if self.exit_on_error:
-            raise _ParseError(message) from ex
+            raise ParseError(message) from ex
         return original(self, message, ex)
 
     jsonargparse.ArgumentParser.error = error  # type: ignore[method-assign]
@@ -166,8 +282,8 @@ def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
 
     if isinstance(error, UserError):
         return error
-    if isinstance(error, (_ParseError, argparse.ArgumentError)):  # the latter from parsers with exit_on_error=False
-        return UserError(_parse_error_message(str(error)))
+    if isinstance(error, (ParseError, argparse.ArgumentError)):  # the latter from parsers with exit_on_error=False
+        return UserError(parse_error_message(str(error)))
     if isinstance(error, pickle.UnpicklingError):
         ckpt = _option_values(argv, ("--ckpt_path",))
         lines = [line.strip() for line in str(error).splitlines() if line.strip()]
@@ -175,17 +291,20 @@ def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
         what = f"checkpoint {ckpt[-1]}" if ckpt else "a file"
         return UserError(
             f"{what} was refused by the safe loader (torch.load(weights_only=True)); it holds arbitrary Python "
-            f"objects and may be a crafted file, nothing in it was run: {_one_line(reason)}"
+            f"objects and may be a crafted file, nothing in it was run: {one_line(reason)}"
         )
     if isinstance(error, MissingExtraError):
-        return UserError(_one_line(error))
+        return UserError(one_line(error))
+    model = sys.modules.get("gamdtp.model")
+    if model is not None and isinstance(error, model.ModuleConfigError):
+        return UserError(one_line(error))
     export = sys.modules.get("gamdtp.export.formats")
     if export is not None and isinstance(error, export.ExportError):
-        return UserError(_one_line(error))
+        return UserError(one_line(error))
     if isinstance(error, UnwritableFolderError):
-        return UserError(_one_line(error), status=1)
+        return UserError(one_line(error), status=1)
     if isinstance(error, OSError) and error.errno in _DISK_ERRNOS:  # a full / read-only disk under a library
-        return UserError(_one_line(f"cannot write {error.filename or 'a file'}: {error.strerror}"), status=1)
+        return UserError(one_line(f"cannot write {error.filename or 'a file'}: {error.strerror}"), status=1)
     data_errors: tuple[type[BaseException], ...] = ()
     if "datamodules.cache_build" in sys.modules:
         from datamodules.cache import CacheFileError
@@ -196,12 +315,12 @@ def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
         data_errors = (CacheFileError, CacheNotReadyError, ScenarioReadError, CacheBusyError)
     if data_errors and isinstance(error, data_errors):
         notes = "; ".join(getattr(error, "__notes__", []))
-        return UserError(_one_line(f"{error}{'; ' + notes if notes else ''}"), status=1)
+        return UserError(one_line(f"{error}{'; ' + notes if notes else ''}"), status=1)
     if isinstance(error, (FileNotFoundError, NotADirectoryError)):
-        return UserError(_one_line(error))
+        return UserError(one_line(error))
     lightning = sys.modules.get("lightning.fabric.utilities.exceptions")
     if lightning is not None and isinstance(error, lightning.MisconfigurationException):
-        return UserError(f"{_one_line(error)}; fix the trainer options in the config")
+        return UserError(f"{one_line(error)}; fix the trainer options in the config")
     return None
 
 

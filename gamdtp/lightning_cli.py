@@ -20,12 +20,27 @@
   writes ``last.ckpt`` and exits with status 143 (:data:`~gamdtp.preemption.PREEMPTED_STATUS`).
   ``--ckpt_path last`` resumes the newest ``last*.ckpt`` or SLURM ``hpc_ckpt_*.ckpt`` of
   ``trainer.default_root_dir``.
+* ``--ckpt_path <file>``: the model's evaluation options (``eval_agents``, ``keep_proposal_below``,
+  ``submission_yaw``, and ``compile_mamba``) are the config's; what shapes the network comes from the
+  checkpoint, a differing config value being a ``warning:`` line; a checkpoint of another setup is one
+  ``error:`` line before anything runs (see :class:`GAMDTPCLI`).
+* Config mistakes are one line naming the key, the value and the accepted names or values (the closest
+  suggested); a run that fails before it wrote anything leaves no ``version_N`` folder; Lightning's
+  advertisement, its deprecation of a torch API and its "monitored key" warning before the first validation
+  are not shown (:data:`QUIET`).
+* ``validate`` / ``test`` / ``predict --ensemble '[a.ckpt, b.ckpt]'``: those checkpoints of the config as
+  one model, each one's modes pooled and reduced back to ``K`` (:mod:`gamdtp.ensemble`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import importlib
+import logging
+import shutil
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,26 +48,176 @@ from jsonargparse import set_parsing_settings
 from lightning.fabric.plugins import CheckpointIO
 from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ProgressBar, RichProgressBar
-from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+from lightning.pytorch.cli import ArgsType, LightningArgumentParser, LightningCLI
 from lightning.pytorch.loggers import CSVLogger
+from lightning.pytorch.utilities import rank_zero_warn
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 
+from datamodules.benchmarks import BENCHMARKS as DATASETS
 from datamodules.datamodule import GAMDTPDataModule
 from gamdtp.benchmarks import benchmark, load
-from gamdtp.checkpoint_io import AtomicCheckpointIO
-from gamdtp.model import ForecastingModule
+from gamdtp.checkpoint_io import AtomicCheckpointIO, CheckpointContents, check_state_dict, reconcile_model_options
+from gamdtp.cli import ParseError, UserError, choice_error, one_line, parse_error_message
+from gamdtp.model import ForecastingModule, SettingWarning
 from gamdtp.preemption import PREEMPTED_STATUS, PreemptionCheckpoint
 from gamdtp.random_state import RandomStateCheckpoint
 
 LINKED = ("dataset", "num_historical_steps", "num_future_steps")
+QUIET = (
+    r".*isinstance\(treespec, LeafSpec\)` is deprecated",  # Lightning's own use of a torch API, every command
+    r".*could not find the monitored key",  # a run that ends before its first validation (Lightning raises after one)
+)
+"""Warnings of Lightning that ``gamdtp`` commands do not show (regular expressions of their messages)."""
+QUIET_OUTSIDE_FIT = (r".*The dirpath has changed from",)
+"""Also hidden in validate / test / predict: a checkpoint callback's state that only ``fit`` would use."""
+QUIET_INFO = ("litlogger", "to estimate number of stepping batches")
+"""Parts of Lightning's info lines that ``gamdtp`` does not show: the advertisement of its cloud logger (every
+trainer) and a note on how it counts the steps of a schedule."""
+RUN_FILES = frozenset({"config.yaml", "hparams.yaml"})
+"""What a run's log folder holds before it has done anything: such a folder is removed when the run fails."""
+
+
+class _QuietInfo(logging.Filter):
+    """Drops Lightning's :data:`QUIET_INFO` lines."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        return not any(part in message for part in QUIET_INFO)
 
 
 class GAMDTPCLI(LightningCLI):
-    """LightningCLI with the data -> model links of :data:`LINKED` and a default submission writer."""
+    """LightningCLI with the data -> model links of :data:`LINKED` and a default submission writer.
+
+    With ``--ckpt_path`` (a file), each model option takes the checkpoint's or the config's value by its
+    kind (:attr:`gamdtp.model.ForecastingModule.OPTION_KINDS`, :func:`gamdtp.checkpoint_io.reconcile_model_options`):
+    evaluation options (``eval_agents``, ``keep_proposal_below``, ``submission_yaw``) and ``compile_mamba``
+    are the config's; the network's come from the checkpoint (a differing config value is a
+    :class:`~gamdtp.model.SettingWarning`), and a checkpoint of another setup (dataset, steps, sizes) is one
+    error line before anything runs. Config mistakes (an unknown or misspelt option, a value that is not
+    one of the accepted words, a value a module refuses) are one :class:`~gamdtp.cli.UserError` line naming
+    the key, with the closest accepted name or value. A run that fails before writing anything leaves no
+    log folder behind.
+    """
+
+    checkpoint: CheckpointContents | None = None
+    """What ``--ckpt_path`` holds (read before the model is built), ``None`` without one."""
+
+    def parse_arguments(self, parser: LightningArgumentParser, args: ArgsType) -> None:
+        """Parse, a parse error being one :class:`~gamdtp.cli.UserError` line (with the closest option name
+        where one is misspelt)."""
+        try:
+            super().parse_arguments(parser, args)
+        except ParseError as error:
+            parsers = [parser, *getattr(self, "_subcommand_parsers", {}).values()]
+            names = sorted({action.dest for p in parsers for action in p._actions if "." in action.dest})
+            raise UserError(parse_error_message(str(error), names)) from error
+
+    def _parse_ckpt_path(self) -> None:
+        """With a checkpoint file, the model options by kind (in place of Lightning's rule, which replaces
+        every configured option by the checkpoint's); differing network / training options are warnings,
+        a checkpoint of another setup is a :class:`~gamdtp.checkpoint_io.CheckpointMismatchError`."""
+        subcommand = self.config.get("subcommand")
+        if not subcommand:
+            return
+        config = self.config[subcommand]
+        ckpt_path = config.get("ckpt_path")
+        if not ckpt_path or not Path(ckpt_path).is_file():
+            return
+        self.checkpoint = CheckpointContents.read(ckpt_path)
+        if not self.checkpoint.hparams:
+            return
+        model = config["model"]
+        module_class = _import(model["class_path"])
+        init_args = model["init_args"]
+        options = {key: init_args[key] for key in init_args.keys()}
+        reconciled = reconcile_model_options(self.checkpoint, module_class, options, subcommand)
+        for key, value in reconciled.values.items():
+            init_args[key] = value
+        for message in reconciled.warnings:
+            rank_zero_warn(message, category=SettingWarning)
+
+    def before_instantiate_classes(self) -> None:
+        """Refuse a data or model option that is not one of its accepted words (one line naming the key, the
+        value, the accepted ones and the closest), before any class is built."""
+        config = self.config[self.config.subcommand] if self.config.get("subcommand") else self.config
+        fix = "; fix it in the config or on the command line"
+        if config["data"]["dataset"] not in DATASETS:
+            raise UserError(choice_error("data.dataset", config["data"]["dataset"], sorted(DATASETS)) + fix)
+        model = config["model"]
+        for key, choices in getattr(_import(model["class_path"]), "OPTION_CHOICES", {}).items():
+            if key in model["init_args"] and model["init_args"][key] not in choices:
+                raise UserError(choice_error(f"model.init_args.{key}", model["init_args"][key], choices) + fix)
+
+    def instantiate_classes(self) -> None:
+        """Build the classes; a ``ValueError`` of one of them (an option value it refuses) is one
+        :class:`~gamdtp.cli.UserError` line with its message."""
+        try:
+            super().instantiate_classes()
+        except ValueError as error:
+            cause = error
+            while cause.__cause__ is not None:
+                cause = cause.__cause__
+            raise UserError(f"{one_line(cause)}; fix it in the config or on the command line") from error
+
+    def _run_subcommand(self, subcommand: str) -> None:
+        """Check that the checkpoint fits the model before anything runs; a failed run leaves no log folder
+        that holds nothing but its config (see :data:`RUN_FILES`)."""
+        if self.checkpoint is not None:
+            check_state_dict(self.checkpoint, self.model)
+        try:
+            super()._run_subcommand(subcommand)
+        except BaseException:
+            self._remove_empty_log_dir()
+            raise
+
+    def _remove_empty_log_dir(self) -> None:
+        """Remove the logger's run folder (and its then empty parent, ``lightning_logs``) if it holds no file
+        but :data:`RUN_FILES`."""
+        trainer = self.trainer
+        folder = trainer.logger.log_dir if trainer.logger is not None and trainer.is_global_zero else None
+        if folder is None or not Path(folder).is_dir():
+            return
+        folder = Path(folder)
+        if any(path.is_file() and path.name not in RUN_FILES for path in folder.rglob("*")):
+            return
+        shutil.rmtree(folder)
+        parent = folder.parent
+        if parent != Path(trainer.default_root_dir) and not any(parent.iterdir()):
+            parent.rmdir()
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
         for name in LINKED:
             parser.link_arguments(f"data.{name}", f"model.init_args.{name}", apply_on="parse")
+        parser.add_argument(
+            "--ensemble",
+            type=list[str] | str | None,
+            default=None,
+            help="validate / test / predict: checkpoints of this config evaluated as one model, their modes "
+            "pooled and reduced (gamdtp.ensemble), '[a.ckpt, b.ckpt]'; replaces --ckpt_path",
+        )
+
+    def _use_ensemble(self) -> None:
+        """``--ensemble``: the configured model becomes a :class:`gamdtp.ensemble.Ensemble` of those
+        checkpoints (validate, test and predict only; in place of ``--ckpt_path``)."""
+        config = self.config_init[self.subcommand]
+        if not config.get("ensemble"):
+            return
+        from gamdtp.ensemble import EnsembleError, load_ensemble
+
+        if self.subcommand == "fit":
+            raise EnsembleError("--ensemble is for validate, test and predict; fit trains one model")
+        if config.get("ckpt_path") is not None:
+            raise EnsembleError("--ensemble replaces --ckpt_path: list every checkpoint in --ensemble")
+        self.model = load_ensemble(self.model, config["ensemble"])
+
+    def before_fit(self) -> None:
+        self._use_ensemble()
+
+    def before_validate(self) -> None:
+        self._use_ensemble()
+
+    def before_test(self) -> None:
+        self._use_ensemble()
 
     def _instantiate_trainer(self, config: dict[str, Any], callbacks: list[Any]) -> Trainer:
         if config.get("logger") in (None, True):  # default: CSV files under default_root_dir (no extra dependency)
@@ -88,6 +253,7 @@ class GAMDTPCLI(LightningCLI):
     def before_predict(self) -> None:
         from gamdtp.submission import SubmissionWriter
 
+        self._use_ensemble()
         if any(isinstance(callback, SubmissionWriter) for callback in self.trainer.callbacks):
             return
         record = benchmark(self.model.dataset)
@@ -111,31 +277,63 @@ def latest_last_checkpoint(root: str | Path) -> Path | None:
     return max(found, key=lambda path: path.stat().st_mtime_ns, default=None)
 
 
-def _cli(args: list[str] | None, run: bool) -> GAMDTPCLI:
+def _import(class_path: str) -> type:
+    module_name, _, name = class_path.rpartition(".")
+    return getattr(importlib.import_module(module_name), name)
+
+
+@contextlib.contextmanager
+def _quiet_warnings(prefix: str, command: str | None) -> Iterator[None]:
+    """Within: Lightning's :data:`QUIET` warnings hidden (and :data:`QUIET_OUTSIDE_FIT` unless ``command`` is
+    ``fit``), its :data:`QUIET_INFO` lines dropped, and each :class:`~gamdtp.model.SettingWarning` one line
+    on stderr, ``<prefix>: warning: <message>``."""
+    info, quiet_info = logging.getLogger("lightning.pytorch.utilities.rank_zero"), _QuietInfo()
+    info.addFilter(quiet_info)
+    with warnings.catch_warnings():
+        for pattern in QUIET if command in (None, "fit") else (*QUIET, *QUIET_OUTSIDE_FIT):
+            warnings.filterwarnings("ignore", message=pattern)
+        show = warnings.showwarning
+
+        def show_setting(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
+            if issubclass(category, SettingWarning):
+                print(f"{prefix}: warning: {one_line(message)}", file=sys.stderr)
+            else:
+                show(message, category, filename, lineno, file, line)
+
+        warnings.showwarning = show_setting
+        try:
+            yield
+        finally:
+            info.removeFilter(quiet_info)
+
+
+def _cli(args: list[str] | None, command: str | None) -> GAMDTPCLI:
+    """The CLI, running ``command`` (``None``: build the objects only)."""
     set_parsing_settings(omegaconf_absolute_to_relative_paths=True)
-    return GAMDTPCLI(
-        ForecastingModule,
-        GAMDTPDataModule,
-        subclass_mode_model=True,
-        parser_kwargs={"parser_mode": "omegaconf+"},
-        save_config_kwargs={"overwrite": True},
-        trainer_defaults={"default_root_dir": "runs"},
-        args=args,
-        run=run,
-    )
+    with _quiet_warnings("gamdtp" if command is None else f"gamdtp {command}", command):
+        return GAMDTPCLI(
+            ForecastingModule,
+            GAMDTPDataModule,
+            subclass_mode_model=True,
+            parser_kwargs={"parser_mode": "omegaconf+"},
+            save_config_kwargs={"overwrite": True},
+            trainer_defaults={"default_root_dir": "runs"},
+            args=args,
+            run=command is not None,
+        )
 
 
 def run(command: str, argv: Sequence[str]) -> GAMDTPCLI:
     """Run one Lightning sub-command (``fit`` ...) with the remaining command-line arguments."""
     args = [command, *argv]
     from_command_line = sys.argv[1:] == args  # `gamdtp <command> ...`: let the CLI read sys.argv itself
-    return _cli(None if from_command_line else args, run=True)
+    return _cli(None if from_command_line else args, command)
 
 
 def build(argv: Sequence[str]) -> GAMDTPCLI:
     """The CLI's ``model``, ``datamodule`` and ``trainer`` from config arguments, without running
     anything (notebooks, scripts): ``build(["--config", "configs/av2.yaml", "--data.root", root])``."""
-    return _cli(list(argv), run=False)
+    return _cli(list(argv), None)
 
 
 def _main(command: str, argv: Sequence[str] | None) -> int:

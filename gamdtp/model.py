@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar, get_args
 
 import torch
 from lightning.pytorch import LightningModule
 from lightning.pytorch.callbacks import Timer
+from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 from torch_geometric.data import HeteroData
 
@@ -23,13 +24,44 @@ from datamodules.graph import node_scenes
 from gamdtp.benchmarks import BENCHMARKS, benchmark
 from gamdtp.budget import CPUTimeBudget
 from gamdtp.compile import compile_mamba_layers
-from gamdtp.evaluation import Evaluator
+from gamdtp.evaluation import EVAL_AGENTS, Evaluator
+from gamdtp.layers.gam import FUSIONS, Residual
 from gamdtp.losses import GAMDTPLoss
+from gamdtp.modules.edges import ORDERS
 from gamdtp.network import GAMDTP, GAMDTPConfig
-from gamdtp.optim import parameter_groups, warmup_cosine, warmup_cosine_over_time
+from gamdtp.optim import cosine_decay, parameter_groups, warmup_cosine, warmup_cosine_over_time
 from gamdtp.prediction import Predictions, predictions_at_step
+from gamdtp.yaw import YAW_RULES
 
 LOSS_AGENTS = ("all", "scored")
+SCHEDULE_INTERVALS = ("epoch", "step", "time")
+
+DATA, NETWORK, TRAINING, EVALUATION, RUNTIME = "data", "network", "training", "evaluation", "runtime"
+"""The kinds of a module argument (:attr:`ForecastingModule.OPTION_KINDS`), which say whose value a run
+with ``--ckpt_path`` uses where the checkpoint's hyper-parameters and the config (or the command line)
+differ:
+
+* ``"data"``: linked from the data section (dataset, observed and future steps); the two must agree, a
+  checkpoint of another setup is an error;
+* ``"network"``: shapes the network or what its weights compute (sizes, radii, windows, Mamba orders):
+  the checkpoint's value, a differing config value is a warning;
+* ``"training"``: the loss, the optimiser and its schedule, read by ``fit`` only: the checkpoint's value
+  (a resumed ``fit`` continues the checkpoint's training; a differing config value is a warning there);
+* ``"evaluation"``: how a trained model is evaluated or submitted (the scored agents, the yaw rule, the
+  proposal fallback): the config's value, recorded in the run's ``hparams.yaml``;
+* ``"runtime"``: how the module runs, never what it computes (``compile_mamba``): the config's value.
+"""
+FROM_CONFIG = frozenset({EVALUATION, RUNTIME})
+"""The kinds whose value comes from the config even with a checkpoint."""
+
+
+class ModuleConfigError(ValueError):
+    """A module option that cannot work with the trainer's settings; the message names both and the fix."""
+
+
+class SettingWarning(UserWarning):
+    """A setting that is not used as given, or that works against another one; the message names the
+    keys, their values and the value used (``gamdtp`` prints it as one ``warning:`` line)."""
 
 
 def num_scenarios(data: HeteroData) -> int:
@@ -51,7 +83,29 @@ class ForecastingModule(LightningModule):
 
     When the data module gives validation or test several named parts (``data.parts``), every part
     is also evaluated on its own: ``val_<part>_<metric>`` next to ``val_<metric>`` over all parts.
+
+    :attr:`OPTION_KINDS` classifies every argument (see :data:`DATA` ...: whose value a run from a
+    checkpoint uses); a subclass adds its own (an argument left out counts as ``"network"``).
+    :attr:`OPTION_CHOICES` lists the accepted values of the arguments that take one of a few words.
     """
+
+    OPTION_KINDS: ClassVar[dict[str, str]] = {
+        "dataset": DATA,
+        "num_historical_steps": DATA,
+        "num_future_steps": DATA,
+        "submission_yaw": EVALUATION,
+        "eval_agents": EVALUATION,
+    }
+    OPTION_CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
+        "dataset": tuple(BENCHMARKS),
+        "submission_yaw": YAW_RULES,
+        "eval_agents": EVAL_AGENTS,
+    }
+
+    @classmethod
+    def option_kind(cls, name: str) -> str:
+        """The kind of argument ``name`` (:data:`DATA` ...); ``"network"`` for one the class does not list."""
+        return cls.OPTION_KINDS.get(name, NETWORK)
 
     def __init__(
         self,
@@ -171,13 +225,17 @@ class GAMDTPModule(ForecastingModule):
     ``True`` for INTERACTION (one winner-takes-all mode per scene). ``keep_proposal_below``: at
     inference, keep the proposal of a mode whose predicted quality score is below this value
     (``None``: always the refinement). ``warmup_epochs`` / ``max_epochs`` shape the warm-up +
-    cosine schedule; ``schedule_interval="epoch"`` steps it once per epoch (HPNet), ``"step"`` once
-    per optimiser step, with the two lengths converted to steps (fractions of an epoch allowed), which
-    suits short runs of a few long epochs. ``"time"`` spreads the schedule over the training budget, a
-    :class:`gamdtp.budget.CPUTimeBudget` callback or else the trainer's ``max_time`` (the factor is read
-    at the elapsed share of the budget at every step, the warm-up is the first
-    ``warmup_epochs / max_epochs`` of it), so that configurations of different speeds compared under
-    one budget each end their schedule exactly when their budget ends.
+    cosine schedule; ``max_epochs=None`` (the default) takes the trainer's length (``trainer.max_epochs``,
+    or ``max_steps``), so the learning rate reaches 0 when training ends; a ``max_epochs`` that differs
+    from the trainer's is a :class:`SettingWarning` at the start of ``fit`` (unless a time limit ends the
+    run: then the trainer's epochs are only a cap). ``schedule_interval="epoch"`` steps it once per epoch
+    (HPNet), ``"step"`` once per optimiser step, with the two lengths converted to steps (fractions of
+    an epoch allowed), which suits short runs of a few long epochs. ``"time"`` spreads the schedule over
+    the training budget, a :class:`gamdtp.budget.CPUTimeBudget` callback or else the trainer's
+    ``max_time`` (the factor is read at the elapsed share of the budget at every step, the warm-up is the
+    first ``warmup_epochs / max_epochs`` of it, so ``"time"`` needs ``max_epochs``), so that
+    configurations of different speeds compared under one budget each end their schedule exactly when
+    their budget ends.
 
     ``loss_agents``: the agents the losses supervise, ``"all"`` (every agent with a future, pedestrians
     and cyclists included) or ``"scored"`` (HPNet: only the agents the benchmark scores, on
@@ -192,7 +250,55 @@ class GAMDTPModule(ForecastingModule):
     maximum (always the first agent of a step), i.e. up to ``1e6`` times the error change: such
     entries then dominate the score loss and its logged value. The default clip at 1 keeps the
     paper's ratio where it is a ratio and bounds the rest; ``None`` restores the literal target.
+
+    Every argument, the network's included, is classified in :attr:`OPTION_KINDS`
+    (``tests/test_user_settings.py`` checks that none is missing).
     """
+
+    OPTION_KINDS: ClassVar[dict[str, str]] = {
+        **ForecastingModule.OPTION_KINDS,
+        "joint": TRAINING,
+        "score_weight": TRAINING,
+        "score_target_max": TRAINING,
+        "huber_beta": TRAINING,
+        "keep_proposal_below": EVALUATION,
+        "loss_agents": TRAINING,
+        "lr": TRAINING,
+        "weight_decay": TRAINING,
+        "warmup_epochs": TRAINING,
+        "max_epochs": TRAINING,
+        "schedule_interval": TRAINING,
+        "compile_mamba": RUNTIME,
+        # GAMDTPConfig's fields
+        "hidden_dim": NETWORK,
+        "num_heads": NETWORK,
+        "num_modes": NETWORK,
+        "num_rep": NETWORK,
+        "fusion": NETWORK,
+        "use_score": NETWORK,
+        "num_mamba_layers": NETWORK,
+        "dropout": TRAINING,
+        "lane_radius": NETWORK,
+        "agent_radius": NETWORK,
+        "history_window": NETWORK,
+        "prediction_window": NETWORK,
+        "lane_hops": NETWORK,
+        "max_num_neighbors": NETWORK,
+        "mamba_kwargs": NETWORK,
+        "gam_residual": NETWORK,
+        "mode_anchor_std": NETWORK,
+        "agent_order": NETWORK,
+        "mode_order": NETWORK,
+    }
+    OPTION_CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
+        **ForecastingModule.OPTION_CHOICES,
+        "loss_agents": LOSS_AGENTS,
+        "schedule_interval": SCHEDULE_INTERVALS,
+        "fusion": FUSIONS,
+        "gam_residual": get_args(Residual),
+        "agent_order": ORDERS,
+        "mode_order": ORDERS,
+    }
 
     def __init__(
         self,
@@ -209,7 +315,7 @@ class GAMDTPModule(ForecastingModule):
         lr: float = 3e-4,
         weight_decay: float = 1e-4,
         warmup_epochs: float = 4,
-        max_epochs: float = 64,
+        max_epochs: float | None = None,
         schedule_interval: str = "epoch",
         submission_yaw: str = "smoothed",
         compile_mamba: bool = False,
@@ -218,8 +324,10 @@ class GAMDTPModule(ForecastingModule):
         super().__init__(dataset, num_historical_steps, num_future_steps, submission_yaw, eval_agents)
         if loss_agents not in LOSS_AGENTS:
             raise ValueError(f"loss_agents must be one of {LOSS_AGENTS}, not {loss_agents!r}")
-        if schedule_interval not in ("epoch", "step", "time"):
-            raise ValueError(f"schedule_interval must be 'epoch', 'step' or 'time', not {schedule_interval!r}")
+        if schedule_interval not in SCHEDULE_INTERVALS:
+            raise ValueError(f"schedule_interval must be one of {SCHEDULE_INTERVALS}, not {schedule_interval!r}")
+        if max_epochs is not None and not max_epochs > 0:
+            raise ValueError(f"max_epochs must be None (the trainer's) or > 0, got {max_epochs}")
         self.save_hyperparameters()
         self.net = GAMDTP(
             GAMDTPConfig(num_historical_steps=num_historical_steps, num_future_steps=num_future_steps, **network)
@@ -268,13 +376,82 @@ class GAMDTPModule(ForecastingModule):
         optimizer = torch.optim.AdamW(groups, lr=self.hparams.lr)
         interval = self.hparams.schedule_interval
         if interval == "time":
+            if self.hparams.max_epochs is None:
+                raise ModuleConfigError(
+                    "model.schedule_interval='time' takes its warm-up as warmup_epochs / max_epochs of the budget: set "
+                    "model.max_epochs (the epochs the budget holds)"
+                )
             warmup_fraction = self.hparams.warmup_epochs / self.hparams.max_epochs
             scheduler = warmup_cosine_over_time(optimizer, self._budget_fraction(), warmup_fraction)
             return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
         per_epoch = self._steps_per_epoch() if interval == "step" else 1
-        warmup, total = (round(self.hparams[name] * per_epoch) for name in ("warmup_epochs", "max_epochs"))
-        scheduler = warmup_cosine(optimizer, warmup, max(1, total))
+        warmup = round(self.hparams.warmup_epochs * per_epoch)
+        scheduler = warmup_cosine(optimizer, warmup, self._schedule_steps(interval, per_epoch))
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": interval}}
+
+    def _schedule_steps(self, interval: str, per_epoch: int) -> int:
+        """The schedule's length in scheduler steps (epochs, or optimiser steps): ``max_epochs`` epochs, by
+        default the trainer's length."""
+        if self.hparams.max_epochs is not None:
+            return max(1, round(self.hparams.max_epochs * per_epoch))
+        length = self._trainer_steps(interval, per_epoch)
+        if math.isinf(length):
+            raise ModuleConfigError(
+                "the learning-rate schedule follows the trainer's length, and the trainer sets none: set "
+                "trainer.max_epochs (or trainer.max_steps, or model.max_epochs)"
+            )
+        return max(1, int(length))
+
+    def _trainer_steps(self, interval: str, per_epoch: int) -> float:
+        """The trainer's training length in scheduler steps (``inf`` when it sets none)."""
+        trainer = self.trainer
+        if interval == "epoch" and trainer.max_steps == -1:
+            return math.inf if trainer.max_epochs in (None, -1) else float(trainer.max_epochs)
+        steps = float(trainer.estimated_stepping_batches)  # max_steps, or max_epochs times the epoch's steps
+        if interval == "step":
+            return steps
+        return math.ceil(steps / self._steps_per_epoch())
+
+    def on_fit_start(self) -> None:
+        """Warn (:class:`SettingWarning`) where the schedule's length and the trainer's disagree."""
+        interval = self.hparams.schedule_interval
+        if interval == "time":
+            return
+        if self._time_limited():
+            if self.hparams.max_epochs is None:
+                rank_zero_warn(
+                    f"model.max_epochs is unset, so the learning-rate schedule follows the trainer's length "
+                    f"(trainer.max_epochs={self.trainer.max_epochs}, max_steps={self.trainer.max_steps}), but a time "
+                    "limit (trainer.max_time or a CPUTimeBudget) can end the run first, before the rate decays; set "
+                    "model.max_epochs to the epochs the time holds, or model.schedule_interval: time",
+                    category=SettingWarning,
+                )
+            return
+        per_epoch = self._steps_per_epoch() if interval == "step" else 1
+        trainer = self._trainer_steps(interval, per_epoch)
+        schedule = self._schedule_steps(interval, per_epoch)
+        if math.isinf(trainer) or schedule == trainer:
+            return
+        epochs, trainer_epochs = schedule / per_epoch, trainer / per_epoch
+        if schedule < trainer:
+            effect = f"the learning rate is 0 after epoch {epochs:g} of {trainer_epochs:g}"
+        else:
+            warmup = round(self.hparams.warmup_epochs * per_epoch)
+            factor = cosine_decay((trainer - warmup) / max(1, schedule - warmup))
+            effect = f"the learning rate ends at {factor:.2g} of lr instead of decaying to 0"
+        rank_zero_warn(
+            f"model.max_epochs={self.hparams.max_epochs:g} sets a learning-rate schedule of {epochs:g} epochs, but the "
+            f"trainer trains {trainer_epochs:g} (trainer.max_epochs / max_steps): {effect}; leave model.max_epochs "
+            "unset (null) to follow the trainer",
+            category=SettingWarning,
+        )
+
+    def _time_limited(self) -> bool:
+        """Whether a time limit (``trainer.max_time``, a :class:`gamdtp.budget.CPUTimeBudget`) can end the run."""
+        callbacks = self.trainer.callbacks
+        return any(isinstance(c, CPUTimeBudget) for c in callbacks) or any(
+            isinstance(c, Timer) and c.time_remaining() is not None for c in callbacks
+        )
 
     def _budget_fraction(self) -> Callable[[], float]:
         """The elapsed share of the training budget: the shortest :class:`gamdtp.budget.CPUTimeBudget`
@@ -285,7 +462,7 @@ class GAMDTPModule(ForecastingModule):
             return min(budgets, key=lambda budget: budget.duration).fraction  # the one that ends the run
         timers = [c for c in self.trainer.callbacks if isinstance(c, Timer) and c.time_remaining() is not None]
         if not timers:
-            raise ValueError(
+            raise ModuleConfigError(
                 "model.schedule_interval='time' needs a budget: set trainer.max_time or add a "
                 "gamdtp.budget.CPUTimeBudget callback"
             )
@@ -296,5 +473,12 @@ class GAMDTPModule(ForecastingModule):
     def _steps_per_epoch(self) -> int:
         """Optimiser steps per training epoch (reading it sets up the training loader)."""
         trainer = self.trainer
-        _ = trainer.estimated_stepping_batches  # sets up the training data
+        _ = trainer.estimated_stepping_batches  # sets up the training data, unless max_steps alone is the length
+        if math.isinf(trainer.num_training_batches):
+            trainer.fit_loop.setup_data()  # what estimated_stepping_batches does otherwise
+        if math.isinf(trainer.num_training_batches):
+            raise ModuleConfigError(
+                "the learning-rate schedule counts epochs, and the training data has no length: set "
+                "model.schedule_interval: time (with a budget), or a training split of known size"
+            )
         return max(1, math.ceil(trainer.num_training_batches / trainer.accumulate_grad_batches))

@@ -58,8 +58,9 @@ class _TrainerStub:
     accumulate_grad_batches = 2
 
 
-def _rates(module: GAMDTPModule, steps: int) -> tuple[str, list[float]]:
-    module.trainer = _TrainerStub()  # type: ignore[assignment]
+def scheduled_rates(module: GAMDTPModule, steps: int) -> tuple[str, list[float]]:
+    """The scheduler's interval and the learning rate, as a share of ``lr``, at each of ``steps`` scheduler steps
+    of ``module.configure_optimizers()`` (``module.trainer`` set by the caller)."""
     config = module.configure_optimizers()
     optimizer, scheduler = config["optimizer"], config["lr_scheduler"]["scheduler"]
     rates = []
@@ -68,6 +69,11 @@ def _rates(module: GAMDTPModule, steps: int) -> tuple[str, list[float]]:
         optimizer.step()
         scheduler.step()
     return config["lr_scheduler"]["interval"], rates
+
+
+def _rates(module: GAMDTPModule, steps: int) -> tuple[str, list[float]]:
+    module.trainer = _TrainerStub()  # type: ignore[assignment]
+    return scheduled_rates(module, steps)
 
 
 @pytest.mark.parametrize("interval", ["epoch", "step"])
