@@ -2,18 +2,30 @@
 
 Every run is ``gamdtp fit`` in its own process with ``OMP_NUM_THREADS=1``, ``--parallel`` at a time,
 the same budget of **CPU time** for all (:class:`gamdtp.budget.CPUTimeBudget` in place of the
-recipe's wall-clock ``max_time`` and budget callbacks, written to the run's ``budget.yaml``: one thread's CPU time is the compute a run received, so runs made
-while the machine is busy get the same compute as runs made on a quiet one, they just take longer),
-and ``model.schedule_interval: time``: each run's warm-up + cosine schedule is spread over its own
-budget (the learning rate reaches 0 when the budget ends, whatever the configuration's step rate),
-so a faster configuration makes more steps, not steps at learning rate 0. Each run logs to a CSV file; from it the runner reads, for every validation metric,
+recipe's wall-clock ``max_time`` and budget callbacks, written to the run's ``budget.yaml``: one thread's
+CPU time is the compute a run received, so runs made while the machine is busy get the same compute as
+runs made on a quiet one, they just take longer), and ``model.schedule_interval: time``: each run's
+warm-up + cosine schedule is spread over its own budget (the learning rate reaches 0 when the budget
+ends, whatever the configuration's step rate), so a faster configuration makes more steps, not steps at
+learning rate 0. Each run logs to a CSV file; from it the runner reads, for every validation metric,
 the value at the **end** of the run (the last validation, no checkpoint selection) and at the **best**
 validation of the monitored metric (the checkpoint ``ModelCheckpoint`` keeps, chosen on those same
 validation cases). ``--at-steps N ...`` adds, per variant, the monitored metric at the last validation
 at or before each step count ``N`` (read from the CSV logs): the same runs compared at equal numbers of
 optimiser steps instead of equal compute, which separates what a step learns from how fast a
-configuration makes steps. Finished runs are kept (``result.json`` per run), so the command can be re-run to
-add seeds or variants, and ``--table-only`` re-prints the table.
+configuration makes steps.
+
+Finished runs are kept (``result.json`` per run, with the run's command, the commit it started from
+(``git rev-parse HEAD`` and whether tracked files differed from it), its ``hparams.yaml`` as trained and
+the resolved ``config.yaml`` the CLI saved), so the command can be re-run to add seeds or variants.
+``--table-only`` prints the table of the finished runs and writes nothing; ``--write-table`` also writes
+``<out>/table.md`` (a run of the plan always does). Each table row names its variant, the settings the
+plan gives it on top of the recipe, and the commits of its runs.
+
+Tables in documentation are generated: ``<!-- compare: <plan> --out <folder> [options] -->`` ...
+``<!-- /compare -->`` holds what ``--table-only`` prints for those arguments (several ``;``-separated
+argument lists give one table, their columns side by side); ``--update-docs FILE ...`` rewrites them from
+the kept runs and ``--check-docs FILE ...`` fails on any difference (``tests/test_docs_results.py``).
 
 A plan is a YAML file::
 
@@ -30,6 +42,7 @@ Usage::
 
     python benchmarks/compare.py plan.yaml --root $D --cache-dir /tmp/cache --out runs/compare/ep0
     python benchmarks/compare.py plan.yaml --out runs/compare/ep0 --table-only
+    python benchmarks/compare.py --update-docs docs/results.md README.md
 """
 
 from __future__ import annotations
@@ -39,6 +52,7 @@ import csv
 import json
 import math
 import os
+import re
 import shlex
 import subprocess
 import sys
@@ -50,6 +64,8 @@ from typing import Any
 import yaml
 
 DEFAULT_COLUMNS = ("minJointADE", "minJointFDE", "minJointMR", "CCR")
+ROOT = Path(__file__).resolve().parents[1]
+MARKER = re.compile(r"^<!-- compare: (?P<spec>[^\n]+?) -->\n(?P<body>.*?)^<!-- /compare -->", flags=re.S | re.M)
 
 
 @dataclass(frozen=True)
@@ -58,6 +74,7 @@ class Run:
     seed: int
     command: list[str]
     folder: Path
+    settings: str = ""
 
     @property
     def result_file(self) -> Path:
@@ -73,6 +90,22 @@ def load_plan(path: Path) -> dict[str, Any]:
     plan.setdefault("seeds", [0, 1, 2])
     plan.setdefault("monitor", "val_minJointFDE")
     return plan
+
+
+def variant_settings(variant: dict[str, Any] | None) -> str:
+    """What a plan variant changes on top of the recipe, as a table label: its config files by name, then
+    its arguments (``--model.init_args.agent_order reverse`` reads ``agent_order reverse``)."""
+    variant = variant or {}
+    parts = [f"`{Path(config).name}`" for config in variant.get("configs", [])]
+    args = [str(arg) for arg in variant.get("args", [])]
+    while args:
+        key = args.pop(0)
+        name = key.removeprefix("--").removeprefix("model.init_args.").removeprefix("model.")
+        if args and not args[0].startswith("--"):
+            parts.append(f"{name} {args.pop(0)}")
+        else:
+            parts.append(name)
+    return ", ".join(parts) or "the recipe"
 
 
 def budget_overlay(recipe: str, cpu_time: str, folder: Path) -> dict[str, Any]:
@@ -121,7 +154,7 @@ def plan_runs(plan: dict[str, Any], out: Path, root: str | None, cache_dir: str 
             if cache_dir is not None:
                 command += ["--data.cache_dir", cache_dir]
             command += [str(arg) for arg in variant.get("args", [])]
-            runs.append(Run(name, int(seed), command, folder))
+            runs.append(Run(name, int(seed), command, folder, variant_settings(variant)))
     return runs
 
 
@@ -158,10 +191,60 @@ def metric_at_steps(folder: Path, monitor: str, steps: tuple[int, ...]) -> list[
     return [found[-1] if found else None for found in earlier]
 
 
-def execute(runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time: str) -> None:
-    """Run the unfinished runs, ``parallel`` at a time; each writes ``result.json`` when it ends."""
+def git_commit(repo: Path = ROOT) -> dict[str, Any]:
+    """The commit a run starts from: ``{"sha": HEAD, "dirty": tracked files differ from it, "at": "trained"}``
+    (``sha`` and ``dirty`` ``None`` with the reason under ``"error"`` where ``repo`` is no git checkout)."""
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=repo, capture_output=True, text=True, check=True)
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=repo,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError) as error:
+        message = getattr(error, "stderr", None) or str(error)
+        return {"sha": None, "dirty": None, "at": "trained", "error": message.strip()}
+    return {"sha": sha.stdout.strip(), "dirty": bool(status.stdout.strip()), "at": "trained"}
+
+
+def _saved_yaml(folder: Path, name: str) -> tuple[dict[str, Any] | None, str]:
+    """One YAML file of the run's newest ``csv/version_*`` folder and where it came from (``None`` and
+    ``"missing: <path>"`` when the run did not write it)."""
+    versions = sorted(folder.glob("csv/version_*"))
+    path = (versions[-1] if versions else folder / "csv" / "version_0") / name
+    if not path.is_file():
+        return None, f"missing: {path} was not written"
+    return yaml.safe_load(path.read_text()), f"as trained: {path.relative_to(folder)}"
+
+
+def run_record(run: Run, monitor: str, commit: dict[str, Any], wall_s: float) -> dict[str, Any]:
+    """``result.json`` of a finished run: its metrics (:func:`read_metrics`), command, ``commit``
+    (:func:`git_commit` at its start), the ``hparams.yaml`` Lightning wrote and the ``config.yaml`` the CLI
+    saved (the resolved config as trained), and ``provenance``, saying where each came from."""
+    hparams, hparams_source = _saved_yaml(run.folder, "hparams.yaml")
+    config, config_source = _saved_yaml(run.folder, "config.yaml")
+    return {
+        **read_metrics(run.folder, monitor),
+        "command": shlex.join(run.command),
+        "wall_s": round(wall_s, 1),
+        "commit": commit,
+        "hparams": hparams,
+        "config": config,
+        "provenance": {
+            "commit": "trained at: git rev-parse HEAD when the run started; dirty: tracked files differed from it",
+            "hparams": hparams_source,
+            "config": f"{config_source} (the resolved config the CLI saved)" if config is not None else config_source,
+        },
+    }
+
+
+def execute(runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time: str, poll_s: float = 5.0) -> None:
+    """Run the unfinished runs, ``parallel`` at a time, looking every ``poll_s`` seconds for ended ones; each
+    writes ``result.json`` (:func:`run_record`) when it ends."""
     pending = [run for run in runs if not run.result_file.is_file()]
-    active: list[tuple[Run, subprocess.Popen[bytes], float]] = []
+    active: list[tuple[Run, subprocess.Popen[bytes], float, dict[str, Any]]] = []
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     while pending or active:
         while pending and len(active) < parallel:
@@ -170,20 +253,19 @@ def execute(runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time:
             (run.folder / "budget.yaml").write_text(yaml.safe_dump(budget_overlay(recipe, cpu_time, run.folder)))
             log = (run.folder / "fit.log").open("wb")
             print(f"start {run.variant} seed {run.seed}: {shlex.join(run.command)}", flush=True)
-            active.append(
-                (run, subprocess.Popen(run.command, stdout=log, stderr=subprocess.STDOUT, env=env), time.time())
-            )
-        time.sleep(5)
+            commit = git_commit()
+            process = subprocess.Popen(run.command, stdout=log, stderr=subprocess.STDOUT, env=env)
+            active.append((run, process, time.time(), commit))
+        time.sleep(poll_s)
         for item in list(active):
-            run, process, started = item
+            run, process, started, commit = item
             if process.poll() is None:
                 continue
             active.remove(item)
             if process.returncode != 0:
                 print(f"FAILED {run.variant} seed {run.seed} (exit {process.returncode}): see {run.folder / 'fit.log'}")
                 continue
-            result = {**read_metrics(run.folder, monitor), "command": shlex.join(run.command)}
-            result["wall_s"] = round(time.time() - started, 1)
+            result = run_record(run, monitor, commit, time.time() - started)
             run.result_file.write_text(json.dumps(result, indent=1))
             print(
                 f"done {run.variant} seed {run.seed}: {result['last'].get(monitor)} ({result['steps']} steps)",
@@ -202,23 +284,44 @@ def mean_std(values: list[float], digits: int = 3) -> str:
     return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
-def table(
+def commit_cell(results: list[dict[str, Any]]) -> str:
+    """The commits of a row's runs, each once in seed order: ``abc1234`` (trained at), ``abc1234+dirty``
+    (trained on a working tree that differed from it), ``recorded at abc1234, ...`` (the commits that added
+    the runs' files to git, for runs that did not record their own), ``?`` (none recorded)."""
+    trained: list[str] = []
+    recorded: list[str] = []
+    for result in results:
+        commit = result.get("commit") or {}
+        sha = commit.get("sha")
+        if sha and commit.get("at") == "recorded":
+            labels, label = recorded, sha[:7]
+        else:
+            labels, label = trained, (sha[:7] + ("+dirty" if commit.get("dirty") else "")) if sha else "?"
+        if label not in labels:
+            labels.append(label)
+    return ", ".join(trained + ([f"recorded at {', '.join(recorded)}"] if recorded else []))
+
+
+def table_rows(
     runs: list[Run], columns: list[str], prefixes: list[str], monitor: str = "", at_steps: tuple[int, ...] = ()
-) -> str:
-    """Markdown: one row per variant, ``mean ± std`` over its finished seeds (sample standard deviation),
-    the end-of-run value first and the best-checkpoint value in brackets; then ``monitor`` at each of
-    ``at_steps`` (:func:`metric_at_steps`, over the seeds that had validated by then)."""
+) -> tuple[list[str], dict[str, tuple[str, list[str]]]]:
+    """The header after ``variant | settings`` and, per variant with a finished run, its settings and cells:
+    its seeds, ``mean ± std`` of its steps and of each metric over its finished seeds (sample standard
+    deviation; the end-of-run value first, the best-checkpoint value in brackets), ``monitor`` at each of
+    ``at_steps`` (:func:`metric_at_steps`, over the seeds that had validated by then) and its commits."""
     results: dict[str, list[dict[str, Any]]] = {}
     folders: dict[str, list[Path]] = {}
+    settings: dict[str, str] = {}
     for run in runs:
         if run.result_file.is_file():
             results.setdefault(run.variant, []).append(json.loads(run.result_file.read_text()))
             folders.setdefault(run.variant, []).append(run.folder)
-    header = ["variant", "seeds", "steps"] + [f"{p}{c}" for p in prefixes for c in columns]
-    header += [f"{monitor} at step {step}" for step in at_steps]
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            settings[run.variant] = run.settings
+    header = ["seeds", "steps"] + [f"{p}{c}" for p in prefixes for c in columns]
+    header += [f"{monitor} at step {step}" for step in at_steps] + ["commit"]
+    rows: dict[str, tuple[str, list[str]]] = {}
     for variant, items in results.items():
-        cells = [variant, str(len(items)), mean_std([float(r["steps"]) for r in items], digits=0)]
+        cells = [str(len(items)), mean_std([float(r["steps"]) for r in items], digits=0)]
         for prefix in prefixes:
             for column in columns:
                 key = f"{prefix}{column}"
@@ -228,39 +331,145 @@ def table(
         per_run = [metric_at_steps(folder, monitor, at_steps) for folder in folders[variant]] if at_steps else []
         for column in zip(*per_run):  # per_run: [seeds][steps]
             cells.append(mean_std([value for value in column if value is not None]))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        rows[variant] = (settings[variant], cells + [commit_cell(items)])
+    return header, rows
 
 
-def main(argv: list[str] | None = None) -> int:
+def _markdown(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in rows])
+
+
+def table(
+    runs: list[Run], columns: list[str], prefixes: list[str], monitor: str = "", at_steps: tuple[int, ...] = ()
+) -> str:
+    """Markdown: one row per variant with a finished run, ``variant | settings | seeds | steps | metrics |
+    monitor at each step of at_steps | commit`` (:func:`table_rows`)."""
+    header, rows = table_rows(runs, columns, prefixes, monitor, at_steps)
+    return _markdown(["variant", "settings", *header], [[name, s, *cells] for name, (s, cells) in rows.items()])
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("plan", type=Path)
-    parser.add_argument("--out", type=Path, required=True, help="folder of the runs and the table")
+    parser.add_argument("plan", type=Path, nargs="?", help="the plan (YAML); not with --update-docs / --check-docs")
+    parser.add_argument("--out", type=Path, help="folder of the runs and the table")
     parser.add_argument("--root", help="data.root for every run")
     parser.add_argument("--cache-dir", help="data.cache_dir for every run")
     parser.add_argument("--parallel", type=int, default=2)
     parser.add_argument("--cpu-time", help="override the plan's budget (screening runs), 'DD:HH:MM:SS'")
     parser.add_argument("--seeds", nargs="*", type=int, help="override the plan's seeds")
-    parser.add_argument("--only", nargs="*", help="run only these variants")
-    parser.add_argument("--table-only", action="store_true", help="print the table of the finished runs")
+    parser.add_argument("--only", nargs="*", help="run / tabulate only these variants")
+    parser.add_argument("--table-only", action="store_true", help="print the table of the finished runs, run nothing")
+    parser.add_argument("--write-table", action="store_true", help="also write <out>/table.md with --table-only")
     parser.add_argument("--columns", nargs="*", default=list(DEFAULT_COLUMNS))
     parser.add_argument("--parts", nargs="*", default=[""], help="metric prefixes after val_, e.g. '' ep0_ gl_")
     parser.add_argument("--at-steps", nargs="*", type=int, default=[], help="also the monitor at these step counts")
-    args = parser.parse_args(argv)
-    plan = load_plan(args.plan)
+    parser.add_argument("--update-docs", nargs="+", type=Path, help="regenerate the compare tables of these files")
+    parser.add_argument("--check-docs", nargs="+", type=Path, help="exit 1 if a compare table of these files is stale")
+    return parser
+
+
+def selected_runs(args: argparse.Namespace, base: Path = Path()) -> tuple[dict[str, Any], list[Run]]:
+    """The plan of ``args`` (its budget and seeds overridden as asked) and its runs under ``base / args.out``,
+    ``--only`` applied."""
+    plan = load_plan(base / args.plan)
     plan["cpu_time"] = args.cpu_time or plan["cpu_time"]
     plan["seeds"] = plan["seeds"] if args.seeds is None else args.seeds
-    runs = plan_runs(plan, args.out, args.root, args.cache_dir)
+    runs = plan_runs(plan, base / args.out, args.root, args.cache_dir)
     if args.only:
+        unknown = sorted(set(args.only) - set(plan["variants"]))
+        if unknown:
+            raise SystemExit(f"{args.plan}: --only names no variant of the plan: {unknown}")
         runs = [run for run in runs if run.variant in args.only]
+    return plan, runs
+
+
+def docs_table(spec: str, base: Path = ROOT) -> str:
+    """The table a docs marker ``<!-- compare: <spec> -->`` holds: ``spec`` is this script's arguments
+    (paths relative to ``base``) as ``--table-only`` takes them; several ``;``-separated argument lists give
+    one table, their columns side by side, each headed by its plan's name, one row per variant."""
+    segments = [shlex.split(part) for part in spec.split(";")]
+    columns: list[str] = []
+    rows: dict[str, tuple[str, list[str]]] = {}
+    parser = build_parser()
+
+    def refuse(message: str) -> None:  # argparse's error() would print the usage and exit
+        raise ValueError(f"compare marker '{spec}': {message}")
+
+    parser.error = refuse  # type: ignore[method-assign]
+    for argv in segments:
+        args = parser.parse_args(argv)
+        if args.plan is None or args.out is None:
+            raise ValueError(f"compare marker '{spec}': each argument list needs a plan and --out")
+        plan, runs = selected_runs(args, base)
+        header, found = table_rows(
+            runs, args.columns, [f"val_{p}" for p in args.parts], plan["monitor"], tuple(args.at_steps)
+        )
+        if not found:
+            raise ValueError(f"compare marker '{spec}': no finished run (result.json) under {args.out}")
+        name = args.plan.stem
+        columns += [f"{name}: {h}" for h in header] if len(segments) > 1 else header
+        for variant in rows.keys() - found.keys():
+            rows[variant][1].extend(["-"] * len(header))
+        for variant, (settings, cells) in found.items():
+            if variant in rows and rows[variant][0] != settings:
+                raise ValueError(f"compare marker '{spec}': variant {variant} has other settings in {args.plan}")
+            earlier = rows.setdefault(variant, (settings, ["-"] * (len(columns) - len(header))))
+            earlier[1].extend(cells)
+    return _markdown(["variant", "settings", *columns], [[name, s, *cells] for name, (s, cells) in rows.items()])
+
+
+def docs_differences(path: Path, base: Path = ROOT) -> tuple[str, list[str]]:
+    """``path``'s text with every compare table regenerated from the kept runs, and one line per table that
+    differed from it (empty: the file is current)."""
+    text = path.read_text()
+    problems: list[str] = []
+
+    def regenerate(match: re.Match[str]) -> str:
+        spec = match["spec"]
+        try:
+            fresh = docs_table(spec, base) + "\n"
+        except (ValueError, FileNotFoundError, SystemExit) as error:
+            raise ValueError(f"{path}: {error}") from error
+        if match["body"] != fresh:
+            line = text.count("\n", 0, match.start()) + 1
+            problems.append(f"{path}:{line}: the table of <!-- compare: {spec} --> differs from the kept runs")
+        return f"<!-- compare: {spec} -->\n{fresh}<!-- /compare -->"
+
+    return MARKER.sub(regenerate, text), problems
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.update_docs or args.check_docs:
+        stale = []
+        for path in args.update_docs or args.check_docs:
+            try:
+                text, problems = docs_differences(path)
+            except ValueError as error:
+                raise SystemExit(str(error)) from None
+            if args.update_docs and problems:
+                path.write_text(text)
+                print(f"{path}: regenerated {len(problems)} compare table(s) from the kept runs")
+            stale += problems
+        if args.update_docs:
+            return 0
+        print("\n".join(stale) if stale else "every compare table is current")
+        if stale:
+            print("regenerate them: python benchmarks/compare.py --update-docs " + " ".join(map(str, args.check_docs)))
+        return 1 if stale else 0
+    if args.plan is None or args.out is None:
+        raise SystemExit("compare.py: give a plan and --out (or --update-docs / --check-docs FILE ...)")
+    plan, runs = selected_runs(args)
     if not args.table_only:
         execute(runs, args.parallel, plan["monitor"], plan["recipe"], plan["cpu_time"])
     text = table(runs, args.columns, [f"val_{part}" for part in args.parts], plan["monitor"], tuple(args.at_steps))
     commands = [json.loads(r.result_file.read_text())["command"] for r in runs if r.result_file.is_file()]
-    args.out.mkdir(parents=True, exist_ok=True)
     report = f"{text}\n\nEnd of run (brackets: best validation checkpoint); budget {plan['cpu_time']} of CPU time per run.\n\n"
     report += "```\n" + "\n".join(f"OMP_NUM_THREADS=1 {c}" for c in commands) + "\n```\n"
-    (args.out / "table.md").write_text(report)
+    if args.write_table or not args.table_only:
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "table.md").write_text(report)
     print(report)
     return 0
 

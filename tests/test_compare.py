@@ -4,19 +4,27 @@ mean ± standard deviation it tabulates (hand-computed)."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from benchmarks.compare import (
     Run,
     budget_overlay,
+    commit_cell,
+    execute,
+    git_commit,
     load_plan,
+    main,
     mean_std,
     metric_at_steps,
     plan_runs,
     read_metrics,
     table,
+    variant_settings,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,7 +103,7 @@ def test_table_mean_and_sample_standard_deviation(tmp_path: Path) -> None:
     runs.append(Run("unfinished", 0, [], tmp_path / "none"))
     lines = table(runs, ["minJointFDE"], ["val_"]).splitlines()
     assert len(lines) == 3
-    assert lines[2] == "| gamdtp | 2 | 100 ± 1 | 1.300 ± 0.141 (1.200 ± 0.141) |"
+    assert lines[2] == "| gamdtp |  | 2 | 100 ± 1 | 1.300 ± 0.141 (1.200 ± 0.141) | ? |"
 
 
 def test_metric_at_step_reads_the_last_validation_at_or_before_it(tmp_path: Path) -> None:
@@ -109,7 +117,7 @@ def test_metric_at_step_reads_the_last_validation_at_or_before_it(tmp_path: Path
     assert metric_at_steps(runs[0].folder, "val_minJointFDE", (100, 149)) == [1.5, 1.7]
     assert metric_at_steps(runs[1].folder, "val_minJointFDE", (59,)) == [None]
     row = table(runs, [], ["val_"], "val_minJointFDE", (50, 130)).splitlines()[2]
-    assert row == "| gamdtp | 2 | 164 ± 22 | 2.000 | 2.000 ± 0.707 |"  # step 50: seed 0 alone; 130: 1.5 and 2.5
+    assert row == "| gamdtp |  | 2 | 164 ± 22 | 2.000 | 2.000 ± 0.707 | ? |"  # step 50: seed 0 alone; 130: 1.5 and 2.5
 
 
 PAPER = {"agent_order": "forward", "mode_order": "forward", "loss_agents": "all"}  # GAMDTP as the paper describes it
@@ -151,3 +159,90 @@ def test_every_plan_variant_pins_what_its_kept_runs_were_trained_with(plan_name:
         cli = build([str(ROOT / arg) if arg.startswith("configs/") else arg for arg in args])
         got = {name: cli.model.hparams[name] for name in expected[run.variant]}
         assert got == expected[run.variant], (plan_name, run.variant)
+
+
+def test_a_row_is_named_by_its_settings_and_the_commits_of_its_runs(tmp_path: Path) -> None:
+    assert variant_settings(None) == "the recipe"
+    assert variant_settings(
+        {"configs": ["configs/ablation/hpnet.yaml"], "args": ["--model.init_args.loss_agents", "all"]}
+    ) == ("`hpnet.yaml`, loss_agents all")
+    assert (
+        variant_settings({"args": ["--data.flip_p", 0, "--trainer.fast_dev_run"]})
+        == "data.flip_p 0, trainer.fast_dev_run"
+    )
+    plan = {
+        "recipe": "r.yaml",
+        "seeds": [0, 1],
+        "variants": {"reverse": {"args": ["--model.init_args.agent_order", "reverse"]}},
+    }
+    runs = plan_runs(plan, tmp_path, root=None, cache_dir=None)
+    commits = [{"sha": "a" * 40, "dirty": False, "at": "trained"}, {"sha": "b" * 40, "dirty": True, "at": "trained"}]
+    for run, commit in zip(runs, commits):
+        run.folder.mkdir(parents=True)
+        run.result_file.write_text(json.dumps({"last": {}, "best": {}, "steps": 10, "commit": commit}))
+    assert (
+        table(runs, [], ["val_"]).splitlines()[2]
+        == "| reverse | agent_order reverse | 2 | 10 ± 0 | aaaaaaa, bbbbbbb+dirty |"
+    )
+    recorded = {"sha": "c" * 40, "dirty": None, "at": "recorded"}
+    assert commit_cell([{"commit": recorded}, {"commit": recorded}, {}]) == "?, recorded at ccccccc"
+
+
+_FAKE_FIT = """
+import sys
+from pathlib import Path
+folder = Path(sys.argv[1]) / "csv" / "version_0"
+folder.mkdir(parents=True)
+(folder / "metrics.csv").write_text("epoch,step,val_minJointFDE\\n0,9,2.5\\n1,19,2.0\\n")
+(folder / "hparams.yaml").write_text("hidden_dim: 16\\nloss_agents: scored\\n")
+if sys.argv[2] == "config":
+    (folder / "config.yaml").write_text("seed_everything: 3\\nmodel: {init_args: {hidden_dim: 16}}\\n")
+"""
+
+
+def test_a_finished_run_records_its_commit_hparams_and_config(tmp_path: Path) -> None:
+    """result.json says which code and settings produced the row: the commit the run started from, the
+    hparams.yaml Lightning wrote and the config.yaml the CLI saved (``None`` and why, when one is missing)."""
+    runs = [
+        Run("gamdtp", seed, [sys.executable, "-c", _FAKE_FIT, str(tmp_path / f"s{seed}"), saved], tmp_path / f"s{seed}")
+        for seed, saved in enumerate(["config", "no config"])
+    ]
+    execute(runs, 2, "val_minJointFDE", str(ROOT / "configs" / "interaction_ep0_cpu.yaml"), "00:00:01:00", poll_s=0.01)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout
+    first, second = (json.loads(run.result_file.read_text()) for run in runs)
+    assert first["last"] == {"val_minJointFDE": 2.0} and first["steps"] == 19
+    assert first["commit"]["sha"] == head.strip() and isinstance(first["commit"]["dirty"], bool)
+    assert first["commit"]["at"] == "trained"
+    assert first["hparams"] == {"hidden_dim": 16, "loss_agents": "scored"}
+    assert first["config"] == {"seed_everything": 3, "model": {"init_args": {"hidden_dim": 16}}}
+    assert first["provenance"]["hparams"] == "as trained: csv/version_0/hparams.yaml"
+    assert second["config"] is None and second["provenance"]["config"].startswith("missing: ")
+
+
+def test_the_commit_outside_a_git_checkout_is_none_with_the_reason(tmp_path: Path) -> None:
+    commit = git_commit(tmp_path)
+    assert commit["sha"] is None and commit["dirty"] is None and "git" in commit["error"].lower()
+
+
+def _kept_plan(tmp_path: Path) -> tuple[Path, Path]:
+    plan = tmp_path / "plan.yaml"
+    plan.write_text(yaml.safe_dump({"recipe": "r.yaml", "seeds": [0], "variants": {"gamdtp": {}}}))
+    folder = tmp_path / "out" / "gamdtp" / "seed0"
+    folder.mkdir(parents=True)
+    (folder / "result.json").write_text(json.dumps({"last": {}, "best": {}, "steps": 5, "command": "gamdtp fit"}))
+    return plan, tmp_path / "out"
+
+
+def test_table_only_prints_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    plan, out = _kept_plan(tmp_path)
+    assert main([str(plan), "--out", str(out), "--table-only", "--columns"]) == 0
+    assert "| gamdtp | the recipe | 1 | 5 | ? |" in capsys.readouterr().out
+    assert not (out / "table.md").exists()
+    assert main([str(plan), "--out", str(out), "--table-only", "--write-table", "--columns"]) == 0
+    assert "| gamdtp | the recipe | 1 | 5 | ? |" in (out / "table.md").read_text()
+
+
+def test_only_refuses_a_variant_the_plan_does_not_have(tmp_path: Path) -> None:
+    plan, out = _kept_plan(tmp_path)
+    with pytest.raises(SystemExit, match=r"--only names no variant of the plan: \['gamdpt'\]"):
+        main([str(plan), "--out", str(out), "--table-only", "--only", "gamdpt"])

@@ -2,6 +2,7 @@
 # budget (8 CPU-minutes); the options that win here go on to the final three-seed rows.
 #   python benchmarks/compare.py benchmarks/plans/ep0_screen.yaml --root $D --cache-dir <cache> \
 #       --out runs/compare/ep0_screen
+# These runs were not kept; docs/results.md shows the table recorded with them.
 recipe: configs/interaction_ep0_cpu.yaml
 cpu_time: "00:00:08:00"
 seeds: [0, 1]
