@@ -175,10 +175,11 @@ class ReaderLease:
 
 
 @contextlib.contextmanager
-def rebuilding(directory: Path, why: str, grace_s: float = REBUILD_GRACE_S) -> Iterator[None]:
+def rebuilding(directory: Path, why: str, grace_s: float | None = None) -> Iterator[None]:
     """Make sure no other process reads ``directory`` while the block deletes its files.
 
-    Call it while holding :func:`building`. Waits up to ``grace_s`` seconds for readers to let go.
+    Call it while holding :func:`building`. Waits up to ``grace_s`` seconds (default :data:`REBUILD_GRACE_S`)
+    for readers to let go.
 
     Raises:
         CacheBusyError: another process still reads the folder; ``why`` says why it was to be rebuilt.
@@ -194,7 +195,7 @@ def rebuilding(directory: Path, why: str, grace_s: float = REBUILD_GRACE_S) -> I
         handle = lease.handle if lease is not None else _open_lock(directory, "readers")
         if lease is not None:  # this process's own readers do not count; the build lock keeps other builds out
             fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
-    deadline = time.monotonic() + grace_s
+    deadline = time.monotonic() + (REBUILD_GRACE_S if grace_s is None else grace_s)
     while True:
         try:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from raw_scenarios import random_raw
 from torch_geometric.data import Batch
@@ -69,6 +70,7 @@ def test_recompute_network_equals_the_plain_one() -> None:
         torch.testing.assert_close(grads_r[name], grads[name], rtol=1e-8, atol=1e-10, msg=name)
 
 
+@pytest.mark.slow
 def test_recompute_keeps_less_for_the_backward() -> None:
     """The benchmark's ``kept`` column (allocations a training forward leaves for the backward): the
     recompute network keeps less than the plain one, and no less than HPNet's configuration."""

@@ -1,6 +1,6 @@
 """One cache folder, several processes: builds never overlap, a rebuild never pulls files from under a reader.
 
-Every test runs real processes (``subprocess``) on small generated data.
+Every test runs real processes (``subprocess``, beside this one) on small generated data.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import pytest
 from fake_source import FakeSource, reads
 from synthetic_av2 import write_av2_scenario
 
-from datamodules import cache
+from datamodules import cache, cache_locks
 from datamodules.benchmarks import make_source
 from datamodules.cache import split_cache_dir
 from datamodules.cache_build import build_cache
@@ -80,14 +80,7 @@ def _finish(process: subprocess.Popen[str]) -> tuple[int, str, str]:
     return process.returncode, out, err
 
 
-def _preprocess(*args: str, prelude: str = "") -> subprocess.CompletedProcess[str]:
-    """``gamdtp preprocess`` in a new process (``prelude``: Python run first, e.g. a version bump)."""
-    script = f"import sys\n{prelude}\nfrom gamdtp.cli import main\nsys.exit(main(['preprocess', *sys.argv[1:]]))"
-    return subprocess.run(
-        [sys.executable, "-c", script, *args], capture_output=True, text=True, env=ENV, timeout=300, check=False
-    )
-
-
+@pytest.mark.slow
 def test_two_preprocessing_runs_at_once_build_one_cache(tmp_path: Path) -> None:
     """Released at the same moment, the second run waits for the first and converts nothing again."""
     count, go, log = 12, tmp_path / "go", tmp_path / "log"
@@ -127,8 +120,14 @@ def _snapshot(directory: Path) -> dict[str, tuple[int, int]]:
     return {entry.name: (entry.stat().st_size, entry.stat().st_mtime_ns) for entry in os.scandir(directory)}
 
 
-def test_no_rebuild_under_a_running_reader(tmp_path: Path) -> None:
-    """``--force`` and a new cache version are refused while a training run reads the folder; it reads on."""
+@pytest.mark.slow
+def test_no_rebuild_under_a_running_reader(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--force`` and a new cache version are refused while a training run (another process) reads the folder;
+    it reads on. The preprocessing runs are ``gamdtp preprocess`` in this process: the lock is the reader's."""
+    from gamdtp.cli import main
+
     root, cache_dir, stop = tmp_path / "av2", tmp_path / "cache", tmp_path / "stop"
     write_av2_scenario(root / "train", seed=0, num_other_agents=1)
     source = make_source("av2", root, "train")
@@ -140,23 +139,35 @@ def test_no_rebuild_under_a_running_reader(tmp_path: Path) -> None:
     _wait_ready(reader, "started")
     assert _wait_ready(reader).split() == ["ready", "1"]
 
-    args = ("--dataset", "av2", "--root", str(root), "--split", "train", "--cache-dir", str(cache_dir), "--quiet")
-    forced = _preprocess(*args, "--force", "--num-workers", "0")
-    bump = f"import datamodules.cache as c\nc.CACHE_VERSION = {cache.CACHE_VERSION + 1}"
-    upgraded = _preprocess(*args, "--num-workers", "0", prelude=bump)
-    for result, why in ((forced, "a rebuild was requested"), (upgraded, f"cache_version {cache.CACHE_VERSION} ->")):
-        lines = result.stderr.strip().splitlines()
-        assert result.returncode == 1 and len(lines) == 1, result.stderr
+    args = ["preprocess", "--dataset", "av2", "--root", str(root), "--split", "train", "--cache-dir", str(cache_dir)]
+    args += ["--quiet", "--num-workers", "0"]
+    capsys.readouterr()
+
+    def preprocess(*extra: str) -> tuple[int, str, str]:
+        code = main([*args, *extra])
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    # the reader holds its lock until told to stop: the refusals need not wait the full grace for it to let go
+    monkeypatch.setattr(cache_locks, "REBUILD_GRACE_S", 0.3)
+    forced = preprocess("--force")
+    version = cache.CACHE_VERSION
+    monkeypatch.setattr(cache, "CACHE_VERSION", version + 1)
+    upgraded = preprocess()
+    for (code, _, err), why in ((forced, "a rebuild was requested"), (upgraded, f"cache_version {version} ->")):
+        lines = err.strip().splitlines()
+        assert code == 1 and len(lines) == 1, err
         assert str(directory) in lines[0] and why in lines[0] and "another process is reading this cache" in lines[0]
     assert _snapshot(directory) == before  # not one file touched
 
     stop.touch()
     code, out, err = _finish(reader)
     assert code == 0 and out.split()[0] == "read" and int(out.split()[1]) >= 2, err
-    rebuilt = _preprocess(*args, "--num-workers", "0", prelude=bump)  # with the reader gone, it goes ahead
-    assert rebuilt.returncode == 0 and "rebuilt: cache_version" in rebuilt.stdout, rebuilt.stderr
+    code, out, err = preprocess()  # with the reader gone, it goes ahead
+    assert code == 0 and "rebuilt: cache_version" in out, err
 
 
+@pytest.mark.slow
 def test_a_reader_arriving_during_a_rebuild_waits_for_the_new_build(tmp_path: Path) -> None:
     """A run that starts while another process rebuilds the folder reads the finished new build only."""
     count, go, log = 6, tmp_path / "go", tmp_path / "log"

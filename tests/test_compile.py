@@ -98,6 +98,7 @@ def _mamba2_matches_eager_over_two_lengths(backend: str, atol: float, recompute:
         assert torch.allclose(y, out, atol=atol) and torch.allclose(x.grad, grad, atol=atol / 10)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("recompute", [False, True])
 def test_compiled_mamba2_matches_eager_over_two_lengths(recompute: bool) -> None:
     """Also with ``recompute`` (its activation checkpoint inside the compiled layer)."""

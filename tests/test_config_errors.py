@@ -96,6 +96,7 @@ def test_wrong_type_on_the_command_line(capsys: pytest.CaptureFixture[str]) -> N
     assert "trainer.max_epochs" in _single_error(err, "fit")
 
 
+@pytest.mark.slow
 def test_wrong_data_root_says_what_to_set(tmp_path: Path) -> None:
     root = tmp_path / "no_such_dataset"
     result = subprocess.run(

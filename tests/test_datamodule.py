@@ -205,6 +205,7 @@ def _raw_count(folder: Path, dataset: str) -> int:
     return sum(pd.read_csv(path)["case_id"].nunique() for path in folder.glob("*.csv"))
 
 
+@pytest.mark.slow
 @pytest.mark.sample_data
 @pytest.mark.parametrize("dataset", sorted(SAMPLE_MODULES))
 def test_real_samples_give_batches(sample_data: Path, tmp_path: Path, dataset: str) -> None:

@@ -99,6 +99,7 @@ build_cache(FakeSource({root!r}, count=16, delay=0.15, log_dir={root!r}), {cache
 """
 
 
+@pytest.mark.slow
 def test_sigkill_halfway_then_resume(tmp_path: Path) -> None:
     """Issue 9: a preprocessing run killed with SIGKILL leaves only complete files and resumes."""
     cache_root = tmp_path / "cache"
@@ -211,6 +212,7 @@ def test_a_worker_importing_an_unguarded_script_is_told_why(tmp_path: Path, monk
         build_cache(FakeSource(tmp_path, count=1), tmp_path / "cache", quiet=True)
 
 
+@pytest.mark.slow
 def test_parallel_equals_serial(tmp_path: Path) -> None:
     serial = ScenarioDataset(None, FakeSource(tmp_path, count=8), None, cache_dir=tmp_path / "a", quiet=True)
     parallel = ScenarioDataset(
@@ -249,6 +251,7 @@ class _BuggySource(FakeSource):
         return super().read(key)
 
 
+@pytest.mark.slow
 def test_a_bug_is_never_skipped(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match=r"(?s)scenario 's001'.*unexpected error.*TypeError: a bug in a reader"):
         build_cache(_BuggySource(tmp_path, count=3), tmp_path / "cache", on_error="skip", num_workers=2, quiet=True)
@@ -312,6 +315,7 @@ SAMPLE_SPLITS = [
 ]  # fmt: skip
 
 
+@pytest.mark.slow
 @pytest.mark.sample_data
 @pytest.mark.parametrize(("dataset", "split"), SAMPLE_SPLITS)
 def test_every_sample_scenario_converts(sample_data: Path, tmp_path: Path, dataset: str, split: str) -> None:
@@ -329,6 +333,7 @@ def test_every_sample_scenario_converts(sample_data: Path, tmp_path: Path, datas
             assert data.scenario_id == cached.keys[index]
 
 
+@pytest.mark.slow
 @pytest.mark.sample_data
 def test_sample_parallel_equals_serial(sample_data: Path, tmp_path: Path) -> None:
     root = sample_data / "argoverse1"

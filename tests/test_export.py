@@ -189,6 +189,8 @@ AOTI = pytest.mark.skipif(
     not SLOW, reason="an AOTInductor compile takes 4-7 minutes on this CPU; GAMDTP_SLOW_TESTS=1 runs it"
 )
 FORMATS = ["onnx", "torch.export", pytest.param("pt2", marks=AOTI)]
+# every test of the exported files in one pytest-xdist group: each format is exported once, on one worker
+EXPORTED = pytest.mark.xdist_group("export_scene")
 
 
 class _TracedProgram:
@@ -245,6 +247,7 @@ def _compare(model: ExportedGAMDTP | _TracedProgram, network: GAMDTP, data) -> i
 
 
 @pytest.mark.slow
+@EXPORTED
 @pytest.mark.parametrize("format", FORMATS)
 def test_exported_graph_equals_eager_on_scenes_of_other_sizes(exported, checkpoint: Path, format: str) -> None:
     model, network = exported(format), _eager(checkpoint)
@@ -258,6 +261,7 @@ def test_exported_graph_equals_eager_on_scenes_of_other_sizes(exported, checkpoi
 
 
 @pytest.mark.slow
+@EXPORTED
 @pytest.mark.sample_data
 @pytest.mark.parametrize("format", FORMATS)
 def test_exported_graph_equals_eager_on_the_real_samples(exported, checkpoint: Path, format: str, sample_data) -> None:
@@ -271,9 +275,8 @@ def test_exported_graph_equals_eager_on_the_real_samples(exported, checkpoint: P
             assert _compare(model, network, data) > 0, raw.dataset
 
 
-def _unsupported(monkeypatch: pytest.MonkeyPatch, network: GAMDTP, operation: str) -> None:
-    """Make the agent encoder's MLP use an operation an exporter cannot carry."""
-    mlp = network.agent_encoder.mlp
+def _unsupported(monkeypatch: pytest.MonkeyPatch, mlp: torch.nn.Module, operation: str) -> None:
+    """Make ``mlp`` use an operation an exporter cannot carry."""
     original = mlp.forward
 
     def forward(x: torch.Tensor) -> torch.Tensor:
@@ -287,7 +290,7 @@ def _unsupported(monkeypatch: pytest.MonkeyPatch, network: GAMDTP, operation: st
 @pytest.mark.slow
 def test_an_untraceable_module_is_named(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     network = GAMDTP(GAMDTPConfig(**EXPORT_NET))
-    _unsupported(monkeypatch, network, "branch")
+    _unsupported(monkeypatch, network.agent_encoder.mlp, "branch")
     with pytest.raises(
         ExportError, match=r"torch.export cannot trace module network.agent_encoder.mlp \(TwoLayerMLP\)"
     ):
@@ -297,12 +300,16 @@ def test_an_untraceable_module_is_named(monkeypatch: pytest.MonkeyPatch, tmp_pat
 
 @pytest.mark.slow
 def test_an_operator_onnx_lacks_is_named_with_its_module(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    network = GAMDTP(GAMDTPConfig(**{**EXPORT_NET, "num_rep": 1, "num_mamba_layers": 0}))
-    _unsupported(monkeypatch, network, "sort")
-    with pytest.raises(ExportError, match=r"ONNX exporter cannot convert module network.agent_encoder.mlp") as error:
-        export_network(network, "onnx", tmp_path / "model.onnx")
+    """The failing operator sits in the lane encoder, so the streaming export fails on its first and smallest
+    graph (the map program): the same conversion and naming code as a whole-network export, in seconds."""
+    network = GAMDTP(GAMDTPConfig(**EXPORT_NET))
+    _unsupported(monkeypatch, network.map_encoder.lane_encoder.mlp, "sort")
+    with pytest.raises(
+        ExportError, match=r"ONNX exporter cannot convert module network.map_encoder.lane_encoder.mlp"
+    ) as error:
+        export_network(network, "onnx", tmp_path / "model.onnx", streaming=True)
     assert "sort" in str(error.value) and "Traceback" not in str(error.value)
-    assert not (tmp_path / "model.onnx").exists()
+    assert not list(tmp_path.glob("*.onnx"))
 
 
 def test_export_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -148,6 +148,8 @@ def test_a_length_one_layout_is_padded_to_two_steps_with_the_same_outputs(readou
 
 
 FORMATS = ["onnx", "torch.export", pytest.param("pt2", marks=AOTI)]
+# every test of the exported files in one pytest-xdist group: each format is exported once, on one worker
+EXPORTED = pytest.mark.xdist_group("export_streaming")
 
 
 def _traced(network: GAMDTP) -> Callable[[object], ProgramStreamingPredictor]:
@@ -188,6 +190,7 @@ def streaming(checkpoint: Path) -> Callable[[str], Callable[[object], ProgramStr
 
 
 @pytest.mark.slow
+@EXPORTED
 @pytest.mark.parametrize("format", FORMATS)
 def test_exported_step_equals_eager_streaming_on_scenes_of_other_sizes(
     streaming, checkpoint: Path, format: str
@@ -200,6 +203,7 @@ def test_exported_step_equals_eager_streaming_on_scenes_of_other_sizes(
 
 
 @pytest.mark.slow
+@EXPORTED
 @pytest.mark.sample_data
 @pytest.mark.parametrize("format", FORMATS)
 def test_exported_step_equals_eager_streaming_on_the_real_samples(

@@ -401,6 +401,7 @@ def _check_against_raw(scenario: RawScenario, table: pd.DataFrame, map_path: Pat
         assert int(scenario.agent_visible[row].sum()) == len(rows)
 
 
+@pytest.mark.slow
 def test_every_real_train_case_converts(sample_data: Path) -> None:
     folder = _interaction(sample_data)
     files = sorted((folder / "train").glob("*_train.csv"))

@@ -219,6 +219,7 @@ def test_missing_osm_names_the_file(tmp_path: Path) -> None:
 # --- the real maps ---------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_all_real_maps_load(sample_data: Path) -> None:
     for path in _real_maps(sample_data):
         m = load_lanelet2_map(path)
@@ -304,6 +305,7 @@ def test_synthetic_map_matches_lanelet2(synthetic_map: Path) -> None:
         assert counts[name][0] == counts[name][1], (name, counts)
 
 
+@pytest.mark.slow
 def test_real_maps_match_lanelet2(sample_data: Path) -> None:
     totals = {name: [0, 0] for name in (*RELATIONS, "centerline")}
     worst_cm = 0

@@ -8,6 +8,8 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 _IMPORT_ALL_WITHOUT_GAMDTP = textwrap.dedent(
@@ -25,6 +27,7 @@ _IMPORT_ALL_WITHOUT_GAMDTP = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_datamodules_imports_nothing_from_gamdtp() -> None:
     """Every module of ``datamodules`` imports with ``gamdtp`` made unimportable."""
     result = subprocess.run(

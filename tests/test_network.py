@@ -277,6 +277,7 @@ def test_config_errors() -> None:
         GAMDTP(GAMDTPConfig(**{**TINY, "num_historical_steps": 20}))(graph(make_raw(0)))
 
 
+@pytest.mark.slow
 def test_overfitting_a_tiny_scene_drives_the_loss_down() -> None:
     torch.manual_seed(0)
     model = GAMDTP(GAMDTPConfig(**TINY)).train()

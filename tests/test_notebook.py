@@ -44,9 +44,22 @@ def _outputs_text(cell: dict) -> str:
     )
 
 
+# The renamed copy (real scenes under other scene and file names) runs the notebook's every cell on real data
+# and shows it names no sample file; the samples themselves run the same cells again (GAMDTP_SLOW_TESTS=1).
+ON_THE_SAMPLES_TOO = pytest.mark.skipif(
+    os.environ.get("GAMDTP_SLOW_TESTS") != "1",
+    reason="the renamed copy of the samples runs the same cells; GAMDTP_SLOW_TESTS=1 runs the samples as well",
+)
+
+
 @pytest.mark.slow
-def test_quickstart_notebook_runs(sample_layout: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """On the samples and on a copy with other scenes and file names: the notebook names no sample file."""
+@pytest.mark.parametrize("layout", ["renamed", pytest.param("samples", marks=ON_THE_SAMPLES_TOO)])
+def test_quickstart_notebook_runs(
+    layout: str, request: pytest.FixtureRequest, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On a copy of the samples with other scenes and file names (the notebook names no sample file), and on
+    the samples themselves."""
+    sample_layout = request.getfixturevalue("renamed_sample_data" if layout == "renamed" else "sample_data")
     notebook = nbformat.read(NOTEBOOK, as_version=4)
     code_cells = [cell for cell in notebook.cells if cell.cell_type == "code"]
     assert code_cells, f"{NOTEBOOK} has no code cell"

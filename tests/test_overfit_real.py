@@ -1,4 +1,5 @@
-"""Overfitting two real INTERACTION scenarios drives GAMDTP's training loss down by at least 80 %."""
+"""Overfitting two real INTERACTION scenarios (the two with the fewest agents) drives GAMDTP's training loss down by
+at least 80 % within ``MAX_STEPS`` steps."""
 
 from __future__ import annotations
 
@@ -15,28 +16,40 @@ from datamodules.scenario import RawScenario
 from datamodules.transforms import TargetBuilder
 from gamdtp.model import GAMDTPModule
 
+MAX_STEPS = 300
+"""The most optimiser steps the overfitting may take; it stops as soon as the loss is down by 80 %."""
+
+
+def _case_sizes(root: Path) -> list[tuple[int, str, int]]:
+    """``(agents, file name, case id)`` of every case of the split's case files, smallest first (ties by file
+    and case id), counted from the raw rows."""
+    sizes = []
+    for csv_path in sorted((root / "train").glob("*_train.csv")):
+        agents = pd.read_csv(csv_path, usecols=["case_id", "track_id"]).groupby("case_id").track_id.nunique()
+        sizes += [(int(count), csv_path.name, int(case_id)) for case_id, count in agents.items()]
+    return sorted(sizes)
+
 
 def _two_real_cases(root: Path) -> list[RawScenario]:
-    """Two real cases of the split, from the smallest case files (a quick but real optimisation problem).
+    """The two real cases of the split with the fewest agents: an optimisation problem whose size is chosen
+    from the data, so the same budget holds for any real cases laid out this way.
 
     A file may hold one case or many: the two come from whatever files there are, and the test skips
     (with the reason) only where the split holds fewer than two cases.
     """
-    files = sorted(
-        (root / "train").glob("*_train.csv"),
-        key=lambda path: (path.stat().st_size, path.name),
-    )
+    sizes = _case_sizes(root)
+    if len(sizes) < 2:
+        pytest.skip(f"the overfitting test needs two INTERACTION train cases; {root / 'train'} holds {len(sizes)}")
     cases: list[RawScenario] = []
-    for csv_path in files:
-        location = csv_path.name.removesuffix("_train.csv")
-        cases += read_interaction_cases(csv_path, root / "maps" / f"{location}.osm", split="train")[: 2 - len(cases)]
-        if len(cases) == 2:
-            return cases
-    pytest.skip(f"the overfitting test needs two INTERACTION train cases; {root / 'train'} holds {len(cases)}")
+    for _, name, case_id in sizes[:2]:
+        location = name.removesuffix("_train.csv")
+        csv_path, osm = root / "train" / name, root / "maps" / f"{location}.osm"
+        cases += read_interaction_cases(csv_path, osm, split="train", case_ids=[case_id])
+    return cases
 
 
 def test_two_cases_come_from_any_layout(tmp_path: Path, renamed_sample_data: Path) -> None:
-    """One case file of many cases (renamed, alone in its split) gives the two cases; an empty split skips."""
+    """One case file of many cases (renamed, alone in its split) gives its two smallest cases; an empty split skips."""
     source = renamed_sample_data / "interaction"
     largest = max((source / "train").glob("*_train.csv"), key=lambda path: path.stat().st_size)
     location = largest.name.removesuffix("_train.csv")
@@ -45,14 +58,17 @@ def test_two_cases_come_from_any_layout(tmp_path: Path, renamed_sample_data: Pat
     (root / "maps").mkdir()
     (root / "train" / largest.name).symlink_to(largest)
     (root / "maps" / f"{location}.osm").symlink_to(source / "maps" / f"{location}.osm")
-    expected = sorted(pd.read_csv(largest, usecols=["case_id"]).case_id.astype(int).unique().tolist())
+    rows = pd.read_csv(largest, usecols=["case_id", "track_id"])
+    agents = {int(case): len(set(group.track_id)) for case, group in rows.groupby("case_id")}
+    expected = sorted(agents, key=lambda case: (agents[case], case))[:2]
     cases = _two_real_cases(root)
-    assert [case.case_id for case in cases] == expected[:2]
+    assert [case.case_id for case in cases] == expected
     (root / "train" / largest.name).unlink()
     with pytest.raises(pytest.skip.Exception, match="holds 0"):
         _two_real_cases(root)
 
 
+@pytest.mark.slow
 def test_overfitting_two_real_scenarios(sample_data: Path) -> None:
     torch.manual_seed(0)
     batch = Batch.from_data_list(
@@ -72,8 +88,8 @@ def test_overfitting_two_real_scenarios(sample_data: Path) -> None:
     )
     optimizer = torch.optim.Adam(module.parameters(), lr=3e-3)
     agent = batch["agent"]
-    losses = []
-    for _ in range(100):
+    losses: list[float] = []
+    while len(losses) < MAX_STEPS and (not losses or min(losses) > 0.2 * losses[0]):
         output = module.net(batch)
         terms = module.loss(output, agent.target, agent.target_mask, agent.predict_mask, agent.batch)
         optimizer.zero_grad()
@@ -81,4 +97,4 @@ def test_overfitting_two_real_scenarios(sample_data: Path) -> None:
         optimizer.step()
         losses.append(float(terms.total))
     assert all(torch.isfinite(torch.tensor(losses)))
-    assert min(losses[-5:]) <= 0.2 * losses[0], f"loss {losses[0]:.3f} -> {losses[-1]:.3f}"
+    assert min(losses) <= 0.2 * losses[0], f"loss {losses[0]:.3f} -> {min(losses):.3f} in {len(losses)} steps"

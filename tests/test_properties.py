@@ -120,6 +120,7 @@ def test_every_visibility_pattern_is_finite_and_batch_independent() -> None:
     _assert_batch_equals_scenes(graphs)
 
 
+@pytest.mark.slow
 @settings(max_examples=2, **SETTINGS)
 @given(seed=st.integers(0, 2**31 - 1), centre=st.sampled_from(["city", "far"]))
 def test_500_agents(seed: int, centre: str) -> None:
@@ -160,6 +161,7 @@ def _assert_batch_equals_scenes(graphs: list) -> None:
         assert getattr(batch_loss, name).item() == pytest.approx(expected, rel=1e-4, abs=1e-5), name
 
 
+@pytest.mark.slow
 @settings(max_examples=25, **SETTINGS)
 @given(scenes=st.lists(raw_scenarios(H, F, max_agents=4), min_size=2, max_size=3))
 def test_batched_equals_per_scene(scenes) -> None:

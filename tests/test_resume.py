@@ -52,6 +52,9 @@ MAX_EPOCHS = 2
 CHECKPOINT_EVERY = 2
 KILL_STEP = 4  # in epoch 1, after its first batch (epoch 0 ends at step 3)
 TIMEOUT = 300
+# the tests of one shared run stay on one pytest-xdist worker (--dist loadgroup), so each run is made once
+PLAIN_RUNS = pytest.mark.xdist_group("resume_plain")
+AUGMENTED_RUNS = pytest.mark.xdist_group("resume_augmented")
 
 
 AUGMENTED = {"shuffle": True, "flip_p": 0.5, "agent_occlusion_ratio": 0.3, "lane_occlusion_ratio": 0.3}
@@ -267,6 +270,8 @@ def _assert_same_result(resumed: Path, full: Path) -> None:
     assert resumed_loss and resumed_loss == pytest.approx({s: full_loss[s] for s in resumed_loss}, rel=1e-6)
 
 
+@pytest.mark.slow
+@PLAIN_RUNS
 def test_killed_mid_epoch_run_resumes_to_the_uninterrupted_result(runs: Runs, full_run: Path, killed_run: Path) -> None:
     checkpoints = _version(killed_run, 0) / "checkpoints"
     killed_checkpoint = _load(checkpoints / "last.ckpt")
@@ -286,6 +291,8 @@ def test_killed_mid_epoch_run_resumes_to_the_uninterrupted_result(runs: Runs, fu
     _assert_same_result(_version(resumed, 1), _version(full_run, 0))
 
 
+@pytest.mark.slow
+@PLAIN_RUNS
 def test_resumed_epoch_trains_the_remaining_batches(runs: Runs, full_run: Path, killed_run: Path) -> None:
     resumed = runs.tmp / "resumed"
     if not (runs.batches / "resumed").exists():
@@ -295,6 +302,8 @@ def test_resumed_epoch_trains_the_remaining_batches(runs: Runs, full_run: Path, 
     assert runs.recorded("resumed") == expected
 
 
+@pytest.mark.slow
+@PLAIN_RUNS
 def test_ckpt_path_last_resumes_the_killed_run(runs: Runs, killed_run: Path) -> None:
     resumed = _copy(killed_run, "resumed_last")
     result = runs.fit(resumed, ckpt_path="last", record="resumed_last")
@@ -306,12 +315,16 @@ def _steps_after_kill(runs: Runs, name: str) -> list[tuple[int, str, str]]:
     return [entry for entry in runs.recorded(name) if entry[0] > KILL_STEP]
 
 
+@pytest.mark.slow
+@AUGMENTED_RUNS
 def test_augmented_run_draws_different_augmentations(runs: Runs, augmented_run: Path) -> None:
     """The scenes are copies of one scene: different digests are different flips and occlusions."""
     digests = [digest for _, _, digest in runs.recorded("augmented")]
     assert len(digests) == NUM_TRAIN * MAX_EPOCHS and len(set(digests)) > NUM_TRAIN
 
 
+@pytest.mark.slow
+@AUGMENTED_RUNS
 @pytest.mark.parametrize("num_workers", [0, 2])
 def test_killed_augmented_run_resumes_to_the_uninterrupted_weights(
     runs: Runs, augmented_run: Path, num_workers: int
@@ -330,6 +343,8 @@ def test_killed_augmented_run_resumes_to_the_uninterrupted_weights(
     _assert_same_result(_version(run_dir, 1), _version(augmented_run, 0))
 
 
+@pytest.mark.slow
+@AUGMENTED_RUNS
 def test_sigterm_writes_a_checkpoint_exits_143_and_resumes(runs: Runs, augmented_run: Path) -> None:
     """SIGTERM to the whole process group (two loader workers): the running batch finishes, ``last.ckpt``
     holds it, the exit status is 143, and ``--ckpt_path last`` ends with the uninterrupted weights."""
@@ -349,6 +364,8 @@ def test_sigterm_writes_a_checkpoint_exits_143_and_resumes(runs: Runs, augmented
     _assert_same_result(_version(run_dir, 1), _version(augmented_run, 0))
 
 
+@pytest.mark.slow
+@AUGMENTED_RUNS
 def test_slurm_requeue_saves_requeues_and_resumes(runs: Runs, augmented_run: Path) -> None:
     """``configs/slurm_requeue.yaml``: SIGUSR1 then SIGTERM (what SLURM sends with ``--signal=SIGUSR1@90`` and a
     requeue); Lightning saves ``hpc_ckpt_1.ckpt`` and runs ``scontrol requeue <job id>``; the job exits with 143;
@@ -463,6 +480,7 @@ def _scenario_files(folder: Path) -> dict[str, tuple[int, int]]:
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("num_workers", [0, 2])
 def test_killed_preprocessing_leaves_no_partial_file_and_resumes(num_workers: int, tmp_path: Path) -> None:
     """The whole process group is killed (as a cluster scheduler does), workers included."""

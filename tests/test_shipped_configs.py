@@ -53,6 +53,7 @@ def test_slurm_requeue_overlay_builds(tmp_path: Path) -> None:
     assert environment.auto_requeue and environment.requeue_signal == signal.SIGUSR1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("base", ["interaction.yaml", "interaction_ep0_cpu.yaml"])
 @pytest.mark.parametrize("ablation", ABLATIONS, ids=lambda p: p.name)
 def test_ablation_overlay_builds(base: str, ablation: Path, tmp_path: Path) -> None:
@@ -69,6 +70,7 @@ def _mamba_layers(model: torch.nn.Module) -> list[str]:
     return [name for name, module in model.named_modules() if isinstance(module, Mamba2)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("base", ["interaction.yaml", "interaction_ep0_cpu.yaml", "argoverse1.yaml"])
 def test_hpnet_baseline_holds_no_mamba(base: str, tmp_path: Path) -> None:
     """The HPNet config is attention everywhere: no Mamba2 module anywhere in the network (GAM branches,

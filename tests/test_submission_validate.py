@@ -408,6 +408,7 @@ print(json.dumps(report))
 """
 
 
+@pytest.mark.slow
 def test_hostile_files_are_refused_quickly_in_bounded_memory(av1_file: Path, av2_file: Path, tmp_path: Path) -> None:
     """One process checks good files of each format (every import done), then a 3 GiB zip bomb, an h5 dataset
     declaring 512 GiB and a parquet file declaring 20 million rows: each is refused in under 2 s, and the
