@@ -74,3 +74,9 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def sample_layout(request: pytest.FixtureRequest) -> Path:
     """The samples, then their renamed copy: for tests that must find their files from the layout."""
     return request.getfixturevalue("sample_data" if request.param == "samples" else "renamed_sample_data")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """The tests marked ``slow`` first, each group in its collection order: under pytest-xdist the long tests start
+    early and the short ones fill the workers at the end, instead of one long test keeping a worker busy alone."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

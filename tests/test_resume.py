@@ -30,7 +30,9 @@ modification time) and leaves no temporary file.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import os
 import re
 import shutil
@@ -161,10 +163,28 @@ class Runs:
         ]  # fmt: skip
         if ckpt_path is not None:
             command += ["--ckpt_path", ckpt_path]
+        if not signals and not slurm:  # nothing to kill: the run need not pay a new interpreter's start-up
+            return self._fit_here(command[3:])
         env = _env(**self.slurm_variables()) if slurm else _env()
         return subprocess.run(
             command, capture_output=True, text=True, env=env, timeout=TIMEOUT, cwd=self.tmp, start_new_session=True
         )
+
+    def _fit_here(self, argv: list[str]) -> subprocess.CompletedProcess[str]:
+        """``gamdtp <argv>`` in this process (the runs that no signal stops: uninterrupted runs and resumes), in the
+        folder and environment a subprocess gets; what Lightning leaves in ``os.environ`` is taken back after."""
+        from gamdtp.cli import main
+
+        with pytest.MonkeyPatch.context() as patch:
+            patch.chdir(self.tmp)
+            patch.setenv("GAMDTP_DEBUG", "")
+            for name in ("PL_GLOBAL_SEED", "PL_SEED_WORKERS"):  # set by seed_everything: restored to absent after
+                patch.setenv(name, "")
+                patch.delenv(name)
+            err = io.StringIO()
+            with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+                code = main(argv)
+        return subprocess.CompletedProcess(argv, code, "", err.getvalue())
 
     def slurm_variables(self) -> dict[str, str]:
         """What ``srun`` sets for a one-task job (Lightning detects SLURM from them), ``scontrol`` on the path."""
