@@ -132,6 +132,7 @@ def test_the_cpu_recipes_default_to_the_measured_best(recipe: str, tmp_path: Pat
     assert {name: cli.model.hparams[name] for name in BEST} == BEST
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plan_name", ["ep0", "two_sites", "ep0_screen"])
 def test_every_plan_variant_pins_what_its_kept_runs_were_trained_with(plan_name: str, tmp_path: Path) -> None:
     """The recipes' defaults changed after the runs: each variant states its orders and supervised agents."""

@@ -344,6 +344,7 @@ def test_sample_parallel_equals_serial(sample_data: Path, tmp_path: Path) -> Non
         _assert_equal_dicts(graph_to_dict(parallel[index]), graph_to_dict(serial[index]), serial.keys[index])
 
 
+@pytest.mark.slow
 @pytest.mark.sample_data
 def test_sample_recording_windows(sample_data: Path, tmp_path: Path) -> None:
     """Windows of the raw recording: their number follows from its frame range and the stride."""

@@ -166,6 +166,7 @@ def _zip_contents(path: Path) -> dict[str, bytes]:
         return {name: archive.read(name) for name in archive.namelist()}
 
 
+@pytest.mark.slow
 def test_an_ensemble_of_one_checkpoint_equals_the_checkpoint(root: Path, tmp_path: Path) -> None:
     """The trained model and the ensemble of its checkpoint alone (loaded into a model of other weights):
     the same validation metrics and the same leaderboard file; two members differ from either."""
@@ -192,6 +193,7 @@ def test_an_ensemble_of_one_checkpoint_equals_the_checkpoint(root: Path, tmp_pat
     assert metrics[2] != metrics[0] and files[2] != files[0]
 
 
+@pytest.mark.slow
 def test_checkpoints_are_checked(tmp_path: Path) -> None:
     template = _model(0)
     with pytest.raises(EnsembleError, match=r"ensemble checkpoint .*missing.ckpt does not exist"):
@@ -214,6 +216,7 @@ def test_checkpoints_are_checked(tmp_path: Path) -> None:
         load_ensemble(template, [tmp_path / "unsafe.ckpt"])
 
 
+@pytest.mark.slow
 def test_predict_with_an_ensemble_writes_a_valid_file(root: Path, tmp_path: Path, capsys) -> None:  # noqa: ANN001
     """``gamdtp predict --ensemble`` on the INTERACTION config; with ``--ckpt_path`` as well, one error line."""
     from gamdtp.lightning_cli import build

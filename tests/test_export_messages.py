@@ -77,6 +77,7 @@ def test_export_prints_its_phases_and_the_full_paths(
     assert output.is_file() and Path(f"{output}.json").is_file()
 
 
+@pytest.mark.slow
 def test_streaming_export_names_all_three_files(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], fake_onnx: list[str]
 ) -> None:

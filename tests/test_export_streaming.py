@@ -68,6 +68,7 @@ def _stream_both(network: GAMDTP, data, predictor: ProgramStreamingPredictor, at
     return compared
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "overrides",
     [

@@ -359,6 +359,7 @@ class _TwoLayerGAM(nn.Module):
         return self.head(x).squeeze(-1)  # [N]
 
 
+@pytest.mark.slow
 def test_two_layer_model_trains_on_a_toy_target() -> None:
     batch = torch.arange(3).repeat_interleave(20)  # three random graphs of 20 nodes
     pos = torch.rand(60, 2)

@@ -256,6 +256,7 @@ def _fit(root: Path, folder: Path, ckpt_path: str | None = None) -> GAMDTPModule
     return model
 
 
+@pytest.mark.slow
 def test_fit_resumed_mid_epoch_ends_with_the_uninterrupted_weights(root: Path, tmp_path: Path) -> None:
     """Weighted parts, dropout, flips and occlusion: resumed from the step-4 checkpoint (epoch 1, batch 1
     of 3), training ends with the weights of the run that was never stopped; the counts are logged."""

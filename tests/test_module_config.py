@@ -68,6 +68,7 @@ def test_every_field_has_a_non_default_value_here() -> None:
         assert value != getattr(defaults, name) and value != BASE.get(name, getattr(defaults, name)), name
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", NETWORK_FIELDS)
 def test_every_config_field_reaches_the_network(name: str) -> None:
     fields = {**BASE, name: NON_DEFAULT[name]}

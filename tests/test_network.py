@@ -178,6 +178,7 @@ def test_batched_equals_per_scene(order: str) -> None:
         start += g["agent"].num_nodes
 
 
+@pytest.mark.slow
 def test_predictions_at_a_step_ignore_later_steps() -> None:
     """Causality along time (what streaming inference needs): changing every state after step t0
     leaves all predictions made at steps <= t0 unchanged."""
@@ -344,6 +345,7 @@ def real_samples(root) -> list:
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.sample_data
 def test_real_samples_forward_and_backward(sample_data) -> None:
     for raw in real_samples(sample_data):

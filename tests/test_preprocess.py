@@ -68,6 +68,7 @@ def test_resumes_after_an_interruption(av2_root: Path, tmp_path: Path, capsys: p
     assert victim.is_file() and not list(folder.glob(f".*{cache.TMP_SUFFIX}"))
 
 
+@pytest.mark.slow
 def test_an_unreadable_scenario_is_named_or_counted(
     av2_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

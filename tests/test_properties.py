@@ -92,6 +92,7 @@ def _assert_finite_step(model: GAMDTP, data: Batch, joint: bool = False) -> Loss
     return loss
 
 
+@pytest.mark.slow
 @settings(max_examples=50, **SETTINGS)
 @given(
     raw=raw_scenarios(H, F),
@@ -105,6 +106,7 @@ def test_training_step_is_finite(raw, flip: bool, agent_occlusion: float, lane_o
     _assert_finite_step(MODEL.train(), data, joint)
 
 
+@pytest.mark.slow
 def test_every_visibility_pattern_is_finite_and_batch_independent() -> None:
     """All 2**T visibility patterns at once, also far from the world origin and standing still."""
     scenes = [

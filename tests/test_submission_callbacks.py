@@ -76,6 +76,7 @@ def _trainer(writer, **kwargs) -> Trainer:
     return Trainer(**options, **quiet, enable_model_summary=False, callbacks=[writer])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("interval", ["batch", "epoch"])
 @pytest.mark.parametrize("dataset", ["argoverse1", "av2", "interaction"])
 def test_writer_callback_in_trainer_predict(tmp_path: Path, dataset: str, interval: str) -> None:

@@ -67,6 +67,7 @@ def _moving_tracks(raw: RawScenario, types: tuple[str, ...] = ("vehicle",)) -> l
 # --- the files -----------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_layout_schema_and_av2_loading(root: Path, scenarios: list[RawScenario]) -> None:
     folders = sorted((root / "train").iterdir())
     assert len(folders) == NUM_SCENES

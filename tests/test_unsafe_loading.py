@@ -116,6 +116,7 @@ def trained_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[s
     return args, next((tmp / "run").glob("lightning_logs/version_*/checkpoints/last.ckpt"))
 
 
+@pytest.mark.slow
 def test_every_checkpoint_load_is_weights_only(
     trained_checkpoint: tuple[list[str], Path], monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -125,6 +125,7 @@ def _validate(args: list[str]) -> dict[str, float]:
     return {key: float(value) for key, value in cli.trainer.callback_metrics.items()}
 
 
+@pytest.mark.slow
 def test_validate_uses_the_configured_eval_agents_not_the_checkpoints(
     interaction_root: Path, cache_dir: Path, checkpoint: Path, tmp_path: Path
 ) -> None:
@@ -274,6 +275,7 @@ def test_a_missing_val_folder_is_found_before_anything_is_converted(
     assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").iterdir())
 
 
+@pytest.mark.slow
 def test_validating_on_held_out_cases_of_the_training_split(
     interaction_root: Path, cache_dir: Path, tmp_path: Path
 ) -> None:
@@ -315,6 +317,7 @@ def test_the_schedule_follows_the_trainers_epochs(tmp_path: Path) -> None:
     assert rates == pytest.approx([1.0, 1.0, 0.75, 0.25])  # a 1-epoch warm-up, then the cosine over 4 epochs
 
 
+@pytest.mark.slow
 def test_a_run_bounded_by_max_steps_alone_ends_its_schedule_there(
     interaction_root: Path, cache_dir: Path, tmp_path: Path
 ) -> None:
@@ -357,6 +360,7 @@ def test_a_time_schedule_needs_its_epochs(tmp_path: Path) -> None:
 # --- item 10: noise ---------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_short_fit_prints_no_tip_deprecation_or_monitor_warning(
     interaction_root: Path, cache_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
     caplog: pytest.LogCaptureFixture,

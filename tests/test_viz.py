@@ -381,6 +381,7 @@ def _assert_pngs(paths: list[str], output: Path) -> None:
 BASELINE = ("--model", "gamdtp.baselines.ConstantVelocity")
 
 
+@pytest.mark.slow
 def test_cli_constant_velocity_on_generated_av2(tmp_path: Path, capsys):
     root = tmp_path / "av2"
     ids = [write_av2_scenario(root / "val", seed=seed, split="val").name for seed in (1, 2)]
@@ -437,6 +438,7 @@ def test_cli_reports_a_skipped_scenario_and_draws_the_rest(tmp_path: Path, capsy
     assert f"skipped {ids[0]}" in err and "nothing to predict" in err
 
 
+@pytest.mark.slow
 def test_cli_gamdtp_checkpoint(tmp_path: Path, capsys):
     """A GAMDTPModule checkpoint (Lightning layout, loaded with weights_only=True) draws its K modes."""
     import lightning
