@@ -44,19 +44,9 @@ from torch_geometric.data import HeteroData
 from datamodules.graph import node_scenes
 from gamdtp.benchmarks import benchmark
 from gamdtp.cli import UserError
-from gamdtp.model import ForecastingModule
+from gamdtp.model import DATA, NETWORK, ForecastingModule
 
 ITERATIONS = 20
-TRAINING_ONLY = frozenset(
-    {
-        "lr", "weight_decay", "warmup_epochs", "max_epochs", "schedule_interval", "score_weight",
-        "score_target_max", "huber_beta", "loss_agents", "joint", "compile_mamba",
-    }
-)  # fmt: skip
-"""Hyper-parameters that only shape training: checkpoints may differ from the config in them."""
-INFERENCE_OPTIONS = frozenset({"keep_proposal_below", "submission_yaw", "eval_agents"})
-"""Hyper-parameters read at inference that the config (or the command line) sets for every member, as
-``--ckpt_path`` uses the config's values."""
 _UNSET = object()
 
 
@@ -218,10 +208,10 @@ def _default(module: ForecastingModule, key: str) -> Any:
 
 
 def _check_same_config(template: ForecastingModule, trained: dict[str, Any], path: str) -> None:
-    """Refuse a checkpoint trained with another model than the configured one (in a data or network option;
-    not in :data:`TRAINING_ONLY`, :data:`INFERENCE_OPTIONS` or what the module's ``option_kind`` calls a
-    training, evaluation or runtime option): its weights could load into the configured network and
-    predict wrongly.
+    """Refuse a checkpoint trained with another model than the configured one in an option that
+    :meth:`~gamdtp.model.ForecastingModule.option_kind` calls a data or network option (training, evaluation and
+    runtime options may differ; the config's evaluation options apply to every member): its weights could load
+    into the configured network and predict wrongly.
     A key the checkpoint lacks took its default; a checkpoint without hyper-parameters is left to the strict
     weight loading."""
     if not trained:
@@ -233,11 +223,8 @@ def _check_same_config(template: ForecastingModule, trained: dict[str, Any], pat
             f"ensemble checkpoint {path} is a {trained['_class_path']}, the config's model a {class_path}; "
             "pass the config the checkpoints were trained with"
         )
-    option_kind = getattr(type(template), "option_kind", None)  # the module's own classification, if it has one
     for key in sorted(set(configured) | set(trained)):
-        if key.startswith("_") or key in TRAINING_ONLY | INFERENCE_OPTIONS:
-            continue
-        if callable(option_kind) and option_kind(key) not in ("data", "network"):
+        if key.startswith("_") or type(template).option_kind(key) not in (DATA, NETWORK):
             continue
         mine = configured.get(key, _default(template, key))
         theirs = trained.get(key, _default(template, key))
