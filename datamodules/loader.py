@@ -114,11 +114,15 @@ class ResumableDataLoader(DataLoader):
 
     def __init__(self, dataset: Any, batch_size: int, shuffle: bool, **kwargs: Any) -> None:
         seed = int(torch.randint(0, 2**62, ()))  # from the global seed (seed_everything)
-        self.resumable_sampler = _ResumableBatchSampler(len(dataset), batch_size, shuffle, seed)
+        self.resumable_sampler = self._batch_sampler(dataset, batch_size, shuffle, seed)
         kwargs.setdefault("generator", torch.Generator().manual_seed(seed))
         kwargs.setdefault("worker_init_fn", _ignore_sigterm)
         super().__init__(SeededSamples(dataset), batch_sampler=self.resumable_sampler, **kwargs)
         self._delivered, self._exhausted = 0, False
+
+    def _batch_sampler(self, dataset: Any, batch_size: int, shuffle: bool, seed: int) -> _ResumableBatchSampler:
+        """The passes' batches: one permutation of ``dataset`` per pass (a subclass draws its own passes)."""
+        return _ResumableBatchSampler(len(dataset), batch_size, shuffle, seed)
 
     def __iter__(self) -> Iterator[Any]:
         self._delivered, self._exhausted = self.resumable_sampler.skip, False

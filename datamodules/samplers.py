@@ -38,9 +38,8 @@ from typing import Any
 import torch
 from torch import Tensor
 from torch.utils.data import DistributedSampler
-from torch_geometric.loader import DataLoader
 
-from datamodules.loader import ResumableDataLoader, SeededSamples, _ignore_sigterm, _ResumableBatchSampler, sample_seed
+from datamodules.loader import ResumableDataLoader, _ResumableBatchSampler, sample_seed
 
 BALANCED = "balanced"
 
@@ -207,12 +206,11 @@ class MixtureDataLoader(ResumableDataLoader):
     def __init__(self, dataset: Any, mixture: Mixture, batch_size: int, shuffle: bool, **kwargs: Any) -> None:
         if len(dataset) != sum(mixture.sizes):
             raise ValueError(f"the dataset has {len(dataset)} samples, the mixture's parts {sum(mixture.sizes)}")
-        seed = int(torch.randint(0, 2**62, ()))  # from the global seed, as ResumableDataLoader
-        self.resumable_sampler = _MixtureBatchSampler(mixture, batch_size, shuffle, seed)
-        kwargs.setdefault("generator", torch.Generator().manual_seed(seed))
-        kwargs.setdefault("worker_init_fn", _ignore_sigterm)
-        DataLoader.__init__(self, SeededSamples(dataset), batch_sampler=self.resumable_sampler, **kwargs)
-        self._delivered, self._exhausted = 0, False
+        self.mixture = mixture
+        super().__init__(dataset, batch_size, shuffle, **kwargs)
+
+    def _batch_sampler(self, dataset: Any, batch_size: int, shuffle: bool, seed: int) -> _MixtureBatchSampler:
+        return _MixtureBatchSampler(self.mixture, batch_size, shuffle, seed)
 
 
 class DistributedMixtureSampler(DistributedSampler):
