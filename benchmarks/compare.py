@@ -33,6 +33,7 @@ A plan is a YAML file::
     cpu_time: "00:00:30:00"
     seeds: [0, 1, 2]
     monitor: val_minJointFDE
+    keep_last: 0          # > 0: also keep the checkpoints of the last N validations (for averaging)
     variants:
       hpnet: {configs: [configs/ablation/hpnet.yaml]}
       gamdtp: {}
@@ -89,6 +90,7 @@ def load_plan(path: Path) -> dict[str, Any]:
     plan.setdefault("cpu_time", "00:00:30:00")
     plan.setdefault("seeds", [0, 1, 2])
     plan.setdefault("monitor", "val_minJointFDE")
+    plan.setdefault("keep_last", 0)
     return plan
 
 
@@ -108,10 +110,12 @@ def variant_settings(variant: dict[str, Any] | None) -> str:
     return ", ".join(parts) or "the recipe"
 
 
-def budget_overlay(recipe: str, cpu_time: str, folder: Path) -> dict[str, Any]:
+def budget_overlay(recipe: str, cpu_time: str, folder: Path, keep_last: int = 0) -> dict[str, Any]:
     """The per-run config layered last: the recipe's callbacks with its budget callbacks replaced by one
     :class:`gamdtp.budget.CPUTimeBudget` of ``cpu_time``, no wall-clock ``max_time``, a CSV logger in
-    ``folder`` (a list in a later config replaces the earlier list, so the callbacks are written out)."""
+    ``folder`` (a list in a later config replaces the earlier list, so the callbacks are written out).
+    ``keep_last`` > 0 adds a ``ModelCheckpoint`` that keeps the checkpoints of the last ``keep_last``
+    validations (``checkpoints/latest/step=N.ckpt``; ranked by step), the input of checkpoint averaging."""
     trainer = (yaml.safe_load(Path(recipe).read_text()) or {}).get("trainer", {})
     budget = {"class_path": "gamdtp.budget.CPUTimeBudget", "init_args": {"duration": cpu_time}}
     callbacks: list[dict[str, Any]] = []
@@ -122,6 +126,9 @@ def budget_overlay(recipe: str, cpu_time: str, folder: Path) -> dict[str, Any]:
             callbacks.append(budget)
     if budget not in callbacks:
         callbacks.append(budget)
+    if keep_last > 0:
+        latest = {"monitor": "step", "mode": "max", "save_top_k": keep_last, "filename": "latest/{step}"}
+        callbacks.append({"class_path": "lightning.pytorch.callbacks.ModelCheckpoint", "init_args": latest})
     return {
         "trainer": {
             "max_time": None,
@@ -240,7 +247,9 @@ def run_record(run: Run, monitor: str, commit: dict[str, Any], wall_s: float) ->
     }
 
 
-def execute(runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time: str, poll_s: float = 5.0) -> None:
+def execute(
+    runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time: str, poll_s: float = 5.0, keep_last: int = 0
+) -> None:
     """Run the unfinished runs, ``parallel`` at a time, looking every ``poll_s`` seconds for ended ones; each
     writes ``result.json`` (:func:`run_record`) when it ends."""
     pending = [run for run in runs if not run.result_file.is_file()]
@@ -250,7 +259,9 @@ def execute(runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time:
         while pending and len(active) < parallel:
             run = pending.pop(0)
             run.folder.mkdir(parents=True, exist_ok=True)
-            (run.folder / "budget.yaml").write_text(yaml.safe_dump(budget_overlay(recipe, cpu_time, run.folder)))
+            (run.folder / "budget.yaml").write_text(
+                yaml.safe_dump(budget_overlay(recipe, cpu_time, run.folder, keep_last))
+            )
             log = (run.folder / "fit.log").open("wb")
             print(f"start {run.variant} seed {run.seed}: {shlex.join(run.command)}", flush=True)
             commit = git_commit()
@@ -462,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit("compare.py: give a plan and --out (or --update-docs / --check-docs FILE ...)")
     plan, runs = selected_runs(args)
     if not args.table_only:
-        execute(runs, args.parallel, plan["monitor"], plan["recipe"], plan["cpu_time"])
+        execute(runs, args.parallel, plan["monitor"], plan["recipe"], plan["cpu_time"], keep_last=plan["keep_last"])
     text = table(runs, args.columns, [f"val_{part}" for part in args.parts], plan["monitor"], tuple(args.at_steps))
     commands = [json.loads(r.result_file.read_text())["command"] for r in runs if r.result_file.is_file()]
     report = f"{text}\n\nEnd of run (brackets: best validation checkpoint); budget {plan['cpu_time']} of CPU time per run.\n\n"

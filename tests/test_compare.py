@@ -75,6 +75,27 @@ def test_budget_overlay_replaces_the_recipes_budget_and_builds(recipe: str, tmp_
     assert overlay["trainer"]["max_time"] is None
 
 
+def test_budget_overlay_keeps_the_last_validations_checkpoints(tmp_path: Path) -> None:
+    """``keep_last: N`` adds one ModelCheckpoint ranked by step (the latest N kept) beside the recipe's."""
+    import yaml
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    from gamdtp.lightning_cli import build
+
+    path = ROOT / "configs" / "interaction_two_sites_cpu.yaml"
+    overlay = budget_overlay(str(path), "00:00:05:00", tmp_path, keep_last=3)
+    (tmp_path / "budget.yaml").write_text(yaml.safe_dump(overlay))
+    cli = build(["--config", str(path), "--config", str(tmp_path / "budget.yaml"), "--data.root", str(tmp_path)])
+    checkpoints = [c for c in cli.trainer.callbacks if isinstance(c, ModelCheckpoint)]
+    latest = [c for c in checkpoints if c.monitor == "step"]
+    assert len(checkpoints) == 3 and len(latest) == 1
+    assert (latest[0].save_top_k, latest[0].mode, latest[0].filename) == (3, "max", "latest/{step}")
+    assert (
+        budget_overlay(str(path), "00:00:05:00", tmp_path)["trainer"]["callbacks"]
+        == overlay["trainer"]["callbacks"][:-1]
+    )
+
+
 def test_read_metrics_takes_the_last_and_the_best_validation(tmp_path: Path) -> None:
     _write_log(tmp_path, [
         {"epoch": 0, "step": 9, "train_loss": 3.0},

@@ -8,6 +8,9 @@ recipe: configs/interaction_two_sites_cpu.yaml
 cpu_time: "00:00:30:00"
 seeds: [0, 1, 2]
 monitor: val_minJointFDE
+# the checkpoints of the last 5 validations of each run are kept for averaging (added after seed 0 of balanced and
+# gl_half ran: those two runs have none; the callback only saves files, it does not change the training)
+keep_last: 5
 variants:
   # GL at the same share as EP0 (each GL case 12-13 times an epoch)
   balanced: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored, --data.part_weights, balanced]}
