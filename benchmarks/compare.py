@@ -22,6 +22,13 @@ the resolved ``config.yaml`` the CLI saved), so the command can be re-run to add
 ``<out>/table.md`` (a run of the plan always does). Each table row names its variant, the settings the
 plan gives it on top of the recipe, and the commits of its runs.
 
+``--derived`` adds, per variant, rows made from its runs' checkpoints after training (computed for the
+finished runs unless ``--table-only``; each kept as a ``result.json`` like a run's): ``<variant> ensemble``,
+its seeds as one :mod:`gamdtp.ensemble` (``validate --ensemble`` of the seeds' ``last.ckpt``; in brackets
+of their best checkpoints), and ``<variant> averaged``, per seed the :mod:`gamdtp.averaging` mean of the
+checkpoints of the run's last ``keep_last`` validations (``gamdtp average``; no best-checkpoint value).
+Both are validated by ``gamdtp validate`` with the run's saved ``config.yaml``.
+
 Tables in documentation are generated: ``<!-- compare: <plan> --out <folder> [options] -->`` ...
 ``<!-- /compare -->`` holds what ``--table-only`` prints for those arguments (several ``;``-separated
 argument lists give one table, their columns side by side); ``--update-docs FILE ...`` rewrites them from
@@ -247,6 +254,105 @@ def run_record(run: Run, monitor: str, commit: dict[str, Any], wall_s: float) ->
     }
 
 
+def derived_runs(runs: list[Run]) -> list[Run]:
+    """The ``--derived`` rows' runs of ``runs``: per variant ``<variant> ensemble`` (one, in
+    ``<variant>/ensemble``) and ``<variant> averaged`` (one per seed, in ``<seed folder>/averaged``)."""
+    by_variant: dict[str, list[Run]] = {}
+    for run in runs:
+        by_variant.setdefault(run.variant, []).append(run)
+    derived = []
+    for variant, members in by_variant.items():
+        settings = members[0].settings
+        derived.append(Run(f"{variant} ensemble", -1, [], members[0].folder.parent / "ensemble", settings))
+        derived += [Run(f"{variant} averaged", m.seed, [], m.folder / "averaged", settings) for m in members]
+    return derived
+
+
+def _checkpoints(run: Run) -> tuple[Path, Path | None, list[Path]]:
+    """A finished run's saved ``config.yaml``, its best-by-monitor checkpoint (``None``: not kept) and the
+    checkpoints of its last validations (``keep_last``), oldest first."""
+    versions = sorted(run.folder.glob("csv/version_*"))
+    if not versions:
+        raise FileNotFoundError(f"{run.folder}: no csv/version_* (did the run start?)")
+    folder = versions[-1] / "checkpoints"
+    best = sorted(folder.glob("epoch=*.ckpt"))
+    latest = sorted(folder.glob("latest/step=*.ckpt"), key=lambda path: int(path.stem.partition("=")[2]))
+    return versions[-1] / "config.yaml", best[-1] if best else None, latest
+
+
+def _validate(
+    config: Path, checkpoint: list[str], folder: Path, monitor: str, root: str | None, cache_dir: str | None
+) -> tuple[dict[str, float], str]:
+    """``gamdtp validate`` of ``checkpoint`` (``--ckpt_path X`` or ``--ensemble [...]``) with a run's saved
+    ``config``, logging to ``folder``: its validation metrics and the command."""
+    command = ["gamdtp", "validate", "--config", str(config), *checkpoint]
+    command += ["--trainer.logger.init_args.save_dir", str(folder), "--trainer.enable_progress_bar", "false"]
+    command += ["--data.root", root] if root is not None else []
+    command += ["--data.cache_dir", cache_dir] if cache_dir is not None else []
+    folder.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with (folder / "validate.log").open("ab") as log:
+        subprocess.run(command, stdout=log, stderr=subprocess.STDOUT, env=env, check=True)
+    return read_metrics(folder, monitor)["last"], shlex.join(command)
+
+
+def derive(runs: list[Run], monitor: str, root: str | None = None, cache_dir: str | None = None) -> None:
+    """Compute the missing ``--derived`` results of the finished runs of ``runs`` (:func:`derived_runs`):
+    an ensemble once every seed of its variant has finished, an average per run that kept checkpoints."""
+    from gamdtp.averaging import average_checkpoints
+
+    by_variant: dict[str, list[Run]] = {}
+    for run in runs:
+        by_variant.setdefault(run.variant, []).append(run)
+    evaluated = git_commit()
+    for variant, members in by_variant.items():
+        if not all(member.result_file.is_file() for member in members):
+            continue
+        results = [json.loads(member.result_file.read_text()) for member in members]
+        found = [_checkpoints(member) for member in members]
+        for member, result, (config, _, latest) in zip(members, results, found):
+            target = member.folder / "averaged"
+            if not latest or (target / "result.json").is_file():
+                continue
+            averaged = target / "averaged.ckpt"
+            torch_save(average_checkpoints(latest), averaged)
+            metrics, command = _validate(
+                config, ["--ckpt_path", str(averaged)], target / "last", monitor, root, cache_dir
+            )
+            record = {
+                "last": metrics, "best": {}, "steps": result["steps"], "commit": result["commit"],
+                "averaged_from": [str(path) for path in latest], "command": command, "evaluated_at": evaluated,
+            }  # fmt: skip
+            (target / "result.json").write_text(json.dumps(record, indent=1))
+            print(f"done {variant} seed {member.seed} averaged over {len(latest)}: {metrics.get(monitor)}", flush=True)
+        target = members[0].folder.parent / "ensemble"
+        if (target / "result.json").is_file() or any(best is None for _, best, _ in found):
+            continue
+        record: dict[str, Any] = {"steps": sum(r["steps"] for r in results) / len(results), "command": []}
+        for key, files in (
+            ("last", [c.parent / "checkpoints" / "last.ckpt" for c, _, _ in found]),
+            ("best", [b for _, b, _ in found]),
+        ):
+            listed = ["--ensemble", "[" + ", ".join(map(str, files)) + "]"]
+            record[key], command = _validate(found[0][0], listed, target / key, monitor, root, cache_dir)
+            record["command"].append(command)
+        record |= {"ensemble_of": [str(m.folder) for m in members], "commits": [r["commit"] for r in results]}
+        record |= {"commit": results[0]["commit"], "evaluated_at": evaluated}
+        target.mkdir(parents=True, exist_ok=True)
+        (target / "result.json").write_text(json.dumps(record, indent=1))
+        print(f"done {variant} ensemble of {len(members)}: {record['last'].get(monitor)}", flush=True)
+
+
+def torch_save(checkpoint: dict[str, Any], path: Path) -> None:
+    """Write ``checkpoint`` to ``path`` atomically (:func:`datamodules.atomic.atomic_path`)."""
+    import torch
+
+    from datamodules.atomic import atomic_path
+
+    with atomic_path(path, "averaged checkpoint", suffix=".ckpt") as temporary:
+        torch.save(checkpoint, temporary)
+
+
 def execute(
     runs: list[Run], parallel: int, monitor: str, recipe: str, cpu_time: str, poll_s: float = 5.0, keep_last: int = 0
 ) -> None:
@@ -301,8 +407,8 @@ def commit_cell(results: list[dict[str, Any]]) -> str:
     the runs' files to git, for runs that did not record their own), ``?`` (none recorded)."""
     trained: list[str] = []
     recorded: list[str] = []
-    for result in results:
-        commit = result.get("commit") or {}
+    for commit in (c for result in results for c in result.get("commits", [result.get("commit")])):
+        commit = commit or {}
         sha = commit.get("sha")
         if sha and commit.get("at") == "recorded":
             labels, label = recorded, sha[:7]
@@ -332,13 +438,14 @@ def table_rows(
     header += [f"{monitor} at step {step}" for step in at_steps] + ["commit"]
     rows: dict[str, tuple[str, list[str]]] = {}
     for variant, items in results.items():
-        cells = [str(len(items)), mean_std([float(r["steps"]) for r in items], digits=0)]
+        seeds = f"{len(items[0]['ensemble_of'])} as one" if "ensemble_of" in items[0] else str(len(items))
+        cells = [seeds, mean_std([float(r["steps"]) for r in items], digits=0)]
         for prefix in prefixes:
             for column in columns:
                 key = f"{prefix}{column}"
                 last = mean_std([r["last"][key] for r in items if key in r["last"]])
                 best = mean_std([r["best"][key] for r in items if key in r["best"]])
-                cells.append(f"{last} ({best})")
+                cells.append(f"{last} ({best})" if best != "-" or last == "-" else last)
         per_run = [metric_at_steps(folder, monitor, at_steps) for folder in folders[variant]] if at_steps else []
         for column in zip(*per_run):  # per_run: [seeds][steps]
             cells.append(mean_std([value for value in column if value is not None]))
@@ -370,6 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--cpu-time", help="override the plan's budget (screening runs), 'DD:HH:MM:SS'")
     parser.add_argument("--seeds", nargs="*", type=int, help="override the plan's seeds")
     parser.add_argument("--only", nargs="*", help="run / tabulate only these variants")
+    parser.add_argument("--derived", action="store_true", help="also the variants' ensemble and averaged rows")
     parser.add_argument("--table-only", action="store_true", help="print the table of the finished runs, run nothing")
     parser.add_argument("--write-table", action="store_true", help="also write <out>/table.md with --table-only")
     parser.add_argument("--columns", nargs="*", default=list(DEFAULT_COLUMNS))
@@ -395,6 +503,11 @@ def selected_runs(args: argparse.Namespace, base: Path = Path()) -> tuple[dict[s
     return plan, runs
 
 
+def table_runs(args: argparse.Namespace, runs: list[Run]) -> list[Run]:
+    """The runs a table shows: ``runs``, and with ``--derived`` their derived rows after them."""
+    return runs + derived_runs(runs) if args.derived else runs
+
+
 def docs_table(spec: str, base: Path = ROOT) -> str:
     """The table a docs marker ``<!-- compare: <spec> -->`` holds: ``spec`` is this script's arguments
     (paths relative to ``base``) as ``--table-only`` takes them; several ``;``-separated argument lists give
@@ -414,7 +527,11 @@ def docs_table(spec: str, base: Path = ROOT) -> str:
             raise ValueError(f"compare marker '{spec}': each argument list needs a plan and --out")
         plan, runs = selected_runs(args, base)
         header, found = table_rows(
-            runs, args.columns, [f"val_{p}" for p in args.parts], plan["monitor"], tuple(args.at_steps)
+            table_runs(args, runs),
+            args.columns,
+            [f"val_{p}" for p in args.parts],
+            plan["monitor"],
+            tuple(args.at_steps),
         )
         if not found:
             raise ValueError(f"compare marker '{spec}': no finished run (result.json) under {args.out}")
@@ -474,8 +591,20 @@ def main(argv: list[str] | None = None) -> int:
     plan, runs = selected_runs(args)
     if not args.table_only:
         execute(runs, args.parallel, plan["monitor"], plan["recipe"], plan["cpu_time"], keep_last=plan["keep_last"])
-    text = table(runs, args.columns, [f"val_{part}" for part in args.parts], plan["monitor"], tuple(args.at_steps))
-    commands = [json.loads(r.result_file.read_text())["command"] for r in runs if r.result_file.is_file()]
+        if args.derived:
+            derive(runs, plan["monitor"], args.root, args.cache_dir)
+    text = table(
+        table_runs(args, runs),
+        args.columns,
+        [f"val_{part}" for part in args.parts],
+        plan["monitor"],
+        tuple(args.at_steps),
+    )
+    commands = []
+    for run in table_runs(args, runs):
+        if run.result_file.is_file():
+            command = json.loads(run.result_file.read_text())["command"]
+            commands += [command] if isinstance(command, str) else command
     report = f"{text}\n\nEnd of run (brackets: best validation checkpoint); budget {plan['cpu_time']} of CPU time per run.\n\n"
     report += "```\n" + "\n".join(f"OMP_NUM_THREADS=1 {c}" for c in commands) + "\n```\n"
     if args.write_table or not args.table_only:

@@ -38,6 +38,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "preprocess": ("datamodules.preprocess:main", "convert raw dataset files into the graph cache"),
     "validate-submission": ("gamdtp.submission.validate:main", "check a leaderboard file before upload"),
     "demo": ("gamdtp.demo:main", "run the end-to-end demo"),
+    "average": ("gamdtp.averaging:main", "average the weights of several checkpoints of one config"),
     "plot": ("gamdtp.viz.cli:main", "draw scenes and predictions into PNG files"),
     "export": ("gamdtp.export.cli:main", "export a checkpoint as ONNX or a PT2 (AOTInductor) package"),
 }

@@ -43,6 +43,7 @@ from torch_geometric.data import HeteroData
 
 from datamodules.graph import node_scenes
 from gamdtp.benchmarks import benchmark
+from gamdtp.checkpoint_format import migrate_checkpoint
 from gamdtp.cli import UserError
 from gamdtp.model import DATA, NETWORK, ForecastingModule
 
@@ -235,6 +236,27 @@ def _check_same_config(template: ForecastingModule, trained: dict[str, Any], pat
             )
 
 
+def read_checkpoint(path: str, what: str, error: type[UserError]) -> dict[str, Any]:
+    """The Lightning checkpoint at ``path`` read with ``torch.load(weights_only=True)``; ``error`` (a
+    :class:`~gamdtp.cli.UserError`) naming ``what`` and ``path`` where it is missing, refused by the safe
+    loader or not a Lightning checkpoint. An older checkpoint format is migrated to the current one, a newer or
+    unknown one is a :class:`~gamdtp.checkpoint_format.CheckpointFormatError` (:mod:`gamdtp.checkpoint_format`)."""
+    file = Path(path).expanduser()
+    if not file.is_file():
+        raise error(f"{what} {path} does not exist; pass the paths of .ckpt files")
+    try:
+        checkpoint = torch.load(file, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as refused:
+        raise error(
+            f"{what} {path} was refused by the safe loader (torch.load(weights_only=True)); it holds arbitrary "
+            f"Python objects and may be a crafted file, nothing in it was run: {' '.join(str(refused).split())[:300]}"
+        ) from refused
+    if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("state_dict"), dict):
+        raise error(f"{what} {path} is not a Lightning checkpoint (no state_dict)")
+    migrate_checkpoint(checkpoint, path)
+    return checkpoint
+
+
 def load_ensemble(template: ForecastingModule, checkpoints: Sequence[str | Path]) -> Ensemble:
     """An :class:`Ensemble` of ``checkpoints`` (Lightning ``.ckpt`` files, read with
     ``torch.load(weights_only=True)``), each one's weights loaded strictly into a copy of ``template``
@@ -243,19 +265,7 @@ def load_ensemble(template: ForecastingModule, checkpoints: Sequence[str | Path]
         checkpoints = [checkpoints]
     members = []
     for path in map(str, checkpoints):
-        file = Path(path).expanduser()
-        if not file.is_file():
-            raise EnsembleError(f"ensemble checkpoint {path} does not exist; pass the paths of .ckpt files")
-        try:
-            checkpoint = torch.load(file, map_location="cpu", weights_only=True)
-        except pickle.UnpicklingError as error:
-            raise EnsembleError(
-                f"ensemble checkpoint {path} was refused by the safe loader (torch.load(weights_only=True)); it "
-                f"holds arbitrary Python objects and may be a crafted file, nothing in it was run: "
-                f"{' '.join(str(error).split())[:300]}"
-            ) from error
-        if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("state_dict"), dict):
-            raise EnsembleError(f"ensemble checkpoint {path} is not a Lightning checkpoint (no state_dict)")
+        checkpoint = read_checkpoint(path, "ensemble checkpoint", EnsembleError)
         _check_same_config(template, checkpoint.get("hyper_parameters") or {}, path)
         member = copy.deepcopy(template)
         try:

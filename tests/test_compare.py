@@ -268,3 +268,51 @@ def test_only_refuses_a_variant_the_plan_does_not_have(tmp_path: Path) -> None:
     plan, out = _kept_plan(tmp_path)
     with pytest.raises(SystemExit, match=r"--only names no variant of the plan: \['gamdpt'\]"):
         main([str(plan), "--out", str(out), "--table-only", "--only", "gamdpt"])
+
+
+def test_derived_rows_ensemble_the_seeds_and_average_each_runs_last_checkpoints(tmp_path: Path, monkeypatch) -> None:  # noqa: ANN001
+    """``--derived``: per variant one ensemble of its seeds (their last.ckpt; their best checkpoints in
+    brackets) and per seed the mean of its last validations' checkpoints (the average is the one
+    ``gamdtp average`` writes); every result is kept once, then tabulated without being recomputed."""
+    import torch
+
+    import benchmarks.compare as compare
+    from tests.test_ensemble import _checkpoint, _model
+
+    plan = {"recipe": "r.yaml", "seeds": [0, 1], "variants": {"mix": {"args": ["--data.part_weights", "balanced"]}}}
+    runs = plan_runs(plan, tmp_path, root=None, cache_dir=None)
+    commit = {"sha": "a" * 40, "dirty": False, "at": "trained"}
+    models = {seed: _model(seed) for seed in (0, 1, 90, 100)}
+    for run in runs:
+        folder = run.folder / "csv" / "version_0" / "checkpoints"
+        (folder / "latest").mkdir(parents=True)
+        (folder.parent / "config.yaml").write_text("seed_everything: 0\n")
+        _checkpoint(models[run.seed], folder / "last.ckpt")
+        _checkpoint(models[run.seed], folder / "epoch=3-step=40.ckpt")
+        for step in (100, 90) if run.seed == 0 else ():  # seed 1 kept none (ran before keep_last)
+            _checkpoint(models[step], folder / "latest" / f"step={step}.ckpt")
+        run.result_file.write_text(json.dumps({"last": {}, "best": {}, "steps": 100 + run.seed * 20, "commit": commit}))
+    calls: list[list[str]] = []
+
+    def fake_validate(config, checkpoint, folder, monitor, root, cache_dir):  # noqa: ANN001, ANN202
+        calls.append(checkpoint)
+        if checkpoint[0] == "--ckpt_path":  # the averaged file: the mean of steps 90 and 100
+            mean = torch.load(checkpoint[1], weights_only=True)["state_dict"]
+            name = next(iter(mean))
+            torch.testing.assert_close(mean[name], (models[90].state_dict()[name] + models[100].state_dict()[name]) / 2)
+            return {"val_minJointFDE": 1.5}, "validate averaged"
+        return {"val_minJointFDE": 1.0 if "last.ckpt" in checkpoint[1] else 1.25}, "validate ensemble"
+
+    monkeypatch.setattr(compare, "_validate", fake_validate)
+    compare.derive(runs, "val_minJointFDE")
+    compare.derive(runs, "val_minJointFDE")  # kept: nothing is recomputed
+    assert [c[0] for c in calls] == ["--ckpt_path", "--ensemble", "--ensemble"]
+    assert "last.ckpt" in calls[1][1] and "epoch=3-step=40.ckpt" in calls[2][1] and calls[1][1].count(".ckpt") == 2
+    ensemble = json.loads((tmp_path / "mix" / "ensemble" / "result.json").read_text())
+    assert ensemble["ensemble_of"] == [str(run.folder) for run in runs] and ensemble["steps"] == 110
+    averaged = json.loads((runs[0].folder / "averaged" / "result.json").read_text())
+    assert averaged["averaged_from"][-1].endswith("step=100.ckpt") and averaged["best"] == {}
+    assert not (runs[1].folder / "averaged").exists()
+    rows = table(runs + compare.derived_runs(runs), ["minJointFDE"], ["val_"]).splitlines()[2:]
+    assert rows[1] == "| mix ensemble | data.part_weights balanced | 2 as one | 110 | 1.000 (1.250) | aaaaaaa |"
+    assert rows[2] == "| mix averaged | data.part_weights balanced | 1 | 100 | 1.500 | aaaaaaa |"
