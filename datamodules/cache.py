@@ -17,11 +17,14 @@ so a split's length is known without looking at the raw files again.
 
 A scenario file is ``torch.save`` of a plain dictionary (strings, ints and tensors only)::
 
-    {"format": "gamdtp-scenario", "version": CACHE_VERSION, "fingerprint": <hex>,
-     "key": <key>, "data": graph_to_dict(ScenarioData)}
+    {"format": "gamdtp-scenario", "version": CACHE_VERSION, "graph_layout": LAYOUT_VERSION,
+     "fingerprint": <hex>, "key": <key>, "data": graph_to_dict(ScenarioData)}
 
 and is loaded with ``torch.load(weights_only=True)``: nothing in a cache is unpickled, so a
-crafted file is refused (:class:`CacheFileError`) instead of running code.
+crafted file is refused (:class:`CacheFileError`) instead of running code. A file of another cache
+version or graph layout is refused too (one line naming both and "rebuild the cache"), even read
+without its build's fingerprint; files written before ``graph_layout`` was recorded are checked by
+the fingerprint alone.
 
 The *fingerprint* hashes :data:`CACHE_VERSION`, the graph layout version (when
 :mod:`datamodules.graph` defines ``LAYOUT_VERSION``), the dataset, the split and the source's
@@ -140,6 +143,7 @@ def save_scenario(path: Path, key: str, fingerprint_: str, data: Mapping[str, An
     payload = {
         "format": FILE_FORMAT,
         "version": CACHE_VERSION,
+        "graph_layout": graph_layout_version(),
         "fingerprint": fingerprint_,
         "key": key,
         "data": dict(data),
@@ -153,7 +157,8 @@ def load_scenario(path: str | os.PathLike[str], expected_fingerprint: str | None
     Raises:
         CacheFileError: naming the file, when the safe loader refuses it (a pickle of arbitrary
             objects, for example a crafted file), when it is truncated or corrupt, when it is not a
-            gamdtp scenario file, or when it belongs to another cache build.
+            gamdtp scenario file, when it is of another cache version or graph layout, or when it
+            belongs to another cache build.
     """
     path = Path(path)
     try:
@@ -178,6 +183,11 @@ def load_scenario(path: str | os.PathLike[str], expected_fingerprint: str | None
     if payload.get("version") != CACHE_VERSION:
         raise CacheFileError(
             path, f"cache version {payload.get('version')!r}, this gamdtp reads {CACHE_VERSION}; rebuild the cache"
+        )
+    if "graph_layout" in payload and payload["graph_layout"] != graph_layout_version():
+        raise CacheFileError(
+            path,
+            f"graph layout {payload['graph_layout']!r}, this gamdtp reads {graph_layout_version()!r}; rebuild the cache",
         )
     if expected_fingerprint is not None and payload.get("fingerprint") != expected_fingerprint:
         raise CacheFileError(path, "file belongs to another cache build (fingerprint differs); rebuild the cache")

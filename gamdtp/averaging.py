@@ -30,6 +30,7 @@ from typing import Any
 import torch
 
 from datamodules.atomic import atomic_path
+from gamdtp.checkpoint_format import stamp_checkpoint
 from gamdtp.cli import UserError
 from gamdtp.ensemble import read_checkpoint
 from gamdtp.model import DATA, NETWORK, ForecastingModule, GAMDTPModule
@@ -90,7 +91,8 @@ def _check_weights(first: dict[str, torch.Tensor], other: dict[str, torch.Tensor
 
 def average_checkpoints(paths: Sequence[str | Path]) -> dict[str, Any]:
     """The averaged checkpoint of ``paths`` (module docstring): the last member's contents without its
-    training state, its ``state_dict`` the members' mean, ``averaged_from`` the members' paths."""
+    training state, its ``state_dict`` the members' mean, ``averaged_from`` the members' paths, stamped
+    with this gamdtp's checkpoint format and version."""
     names = [str(path) for path in paths]
     if not names:
         raise AveragingError("no checkpoint to average; pass the paths of .ckpt files")
@@ -110,6 +112,7 @@ def average_checkpoints(paths: Sequence[str | Path]) -> dict[str, Any]:
     checkpoint = {key: value for key, value in members[-1].items() if key not in TRAINING_STATE}
     checkpoint["state_dict"] = averaged
     checkpoint["averaged_from"] = names
+    stamp_checkpoint(checkpoint)  # the members were migrated to the current format on reading
     return checkpoint
 
 

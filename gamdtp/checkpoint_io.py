@@ -10,10 +10,13 @@ way), and the error is a traceback.
 (:func:`datamodules.atomic.atomic_path`: ``fsync``, ``os.replace``): the earlier checkpoint stays intact
 until the new one is complete, and a folder that cannot be written raises
 :class:`~datamodules.atomic.UnwritableFolderError` naming it. ``gamdtp fit`` installs it unless the config
-gives a checkpoint plugin of its own; remote paths (``s3://`` ...) keep Lightning's writer.
+gives a checkpoint plugin of its own; remote paths (``s3://`` ...) keep Lightning's writer. A checkpoint whose
+weights are not all finite (a training that diverged) is never written: :class:`NonFiniteWeightsError`, the file
+already there left as it was.
 
 Reading, for ``--ckpt_path``: :class:`CheckpointContents` (a checkpoint's model class, hyper-parameters and
-tensor shapes, read safely), :func:`reconcile_model_options` (whose value each model option takes when the
+tensor shapes, read safely; weights that are NaN or inf are refused by the file's name),
+:func:`reconcile_model_options` (whose value each model option takes when the
 checkpoint and the config differ) and :func:`check_state_dict` (a checkpoint that does not fit the
 configured model is one line saying what differs, before anything else runs).
 """
@@ -21,6 +24,7 @@ configured model is one line saying what differs, before anything else runs).
 from __future__ import annotations
 
 import io
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,16 +34,50 @@ from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.fabric.utilities.types import _PATH
 
 from datamodules.atomic import atomic_path
+from gamdtp.checkpoint_format import load_checkpoint, migrate_checkpoint
 from gamdtp.cli import UserError
 
 WHAT = "the checkpoint"
 
 
+class NonFiniteWeightsError(UserError):
+    """A checkpoint whose weights are not all finite: not written (exit status 1), or refused as input (2)."""
+
+
+def nonfinite_weights(state_dict: Mapping[str, Any]) -> tuple[int, list[str]]:
+    """How many values of the floating-point tensors of ``state_dict`` are NaN or inf, and the names of the tensors
+    that hold them (``(0, [])`` for finite weights)."""
+    tensors = {
+        name: value
+        for name, value in state_dict.items()
+        if isinstance(value, torch.Tensor) and (value.is_floating_point() or value.is_complex())
+    }
+    if not tensors:
+        return 0, []
+    finite = torch.stack([torch.isfinite(value).all() for value in tensors.values()]).cpu()  # one sync
+    names = [name for name, ok in zip(tensors, finite.tolist()) if not ok]
+    return sum(int(tensors[name].numel() - torch.isfinite(tensors[name]).sum()) for name in names), names
+
+
+def _nonfinite(checkpoint: Mapping[str, Any]) -> str | None:
+    """``"<count> of its weights are NaN or inf (in <n> tensors, e.g. <name>)"``, or ``None`` for finite weights."""
+    count, names = nonfinite_weights(checkpoint.get("state_dict") or {})
+    return f"{count} of its weights are NaN or inf (in {len(names)} tensors, e.g. {names[0]})" if names else None
+
+
 class AtomicCheckpointIO(TorchCheckpointIO):
-    """``TorchCheckpointIO`` whose local saves are atomic in the checkpoint's own folder."""
+    """``TorchCheckpointIO`` whose local saves are atomic in the checkpoint's own folder, and which never writes
+    weights that are not finite (:class:`NonFiniteWeightsError`; the file already at ``path`` is kept)."""
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: _PATH, storage_options: Any | None = None) -> None:
         text = str(path)
+        found = _nonfinite(checkpoint)
+        if found is not None:
+            kept = "the file already there is kept as it was" if Path(text).is_file() else "no file was written"
+            raise NonFiniteWeightsError(
+                f"checkpoint {text} not written: {found}, the training diverged; {kept}; lower model.init_args.lr",
+                status=1,
+            )
         if "://" in text and not text.startswith("file://"):
             super().save_checkpoint(checkpoint, path, storage_options)
             return
@@ -68,11 +106,22 @@ class CheckpointContents:
 
     @classmethod
     def read(cls, path: str | Path) -> CheckpointContents:
-        """Read ``path`` with the safe loader (``weights_only=True``, memory-mapped where it can be)."""
-        try:
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-        except RuntimeError:  # the legacy (non-zip) format cannot be memory-mapped
-            checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+        """Read ``path`` with the safe loader (``weights_only=True``, memory-mapped where it can be).
+
+        An older checkpoint format is migrated to the current one (:mod:`gamdtp.checkpoint_format`).
+
+        Raises:
+            CheckpointFormatError: a checkpoint of a newer or unknown format.
+            NonFiniteWeightsError: weights that are NaN or inf (their predictions would be NaN).
+        """
+        checkpoint = load_checkpoint(path)
+        migrate_checkpoint(checkpoint, path)
+        found = _nonfinite(checkpoint)
+        if found is not None:
+            raise NonFiniteWeightsError(
+                f"checkpoint {path} is refused: {found}, the training that wrote it diverged and every prediction "
+                "would be NaN; pass one written before it diverged (gamdtp fit names the last good one when it stops)"
+            )
         hparams = dict(checkpoint.get("hyper_parameters") or {})
         hparams.pop("_instantiator", None)
         class_path = hparams.pop("_class_path", None)

@@ -10,19 +10,24 @@ test metrics through :class:`gamdtp.evaluation.Evaluator`, ``predict_step`` retu
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
-from typing import Any, ClassVar, get_args
+from pathlib import Path
+from typing import IO, Any, ClassVar, get_args
 
 import torch
 from lightning.pytorch import LightningModule
-from lightning.pytorch.callbacks import Timer
+from lightning.pytorch.callbacks import ModelCheckpoint, Timer
 from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor, nn
 from torch_geometric.data import HeteroData
+from typing_extensions import Self
 
 from datamodules.graph import node_scenes
 from gamdtp.benchmarks import BENCHMARKS, benchmark
 from gamdtp.budget import CPUTimeBudget
+from gamdtp.checkpoint_format import current_format_source, migrate_checkpoint, stamp_checkpoint
+from gamdtp.cli import UserError
 from gamdtp.compile import compile_mamba_layers
 from gamdtp.evaluation import EVAL_AGENTS, Evaluator
 from gamdtp.layers.gam import FUSIONS, Residual
@@ -64,8 +69,29 @@ class SettingWarning(UserWarning):
     keys, their values and the value used (``gamdtp`` prints it as one ``warning:`` line)."""
 
 
+class NonFiniteStepWarning(SettingWarning):
+    """A training step skipped because its loss or a gradient is NaN or inf; the message names the step, what was
+    not finite and the scenarios of the batch (a :class:`SettingWarning`, so ``gamdtp`` prints it as one line)."""
+
+
+class TrainingDivergedError(UserError):
+    """``max_nonfinite_steps`` optimiser steps in a row were skipped: the run stops (exit status 1) with one line
+    naming the steps and the last checkpoint written before."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message, status=1)
+
+
 def num_scenarios(data: HeteroData) -> int:
     return int(getattr(data, "num_graphs", 1) or 1)
+
+
+def scenario_ids(data: HeteroData) -> list[str]:
+    """The ``scenario_id`` of every scene of a batch (``[B]``; empty where the batch has none)."""
+    ids = getattr(data, "scenario_id", None)
+    if ids is None:
+        return []
+    return [str(value) for value in (ids if isinstance(ids, (list, tuple)) else [ids])]
 
 
 class ForecastingModule(LightningModule):
@@ -106,6 +132,41 @@ class ForecastingModule(LightningModule):
     def option_kind(cls, name: str) -> str:
         """The kind of argument ``name`` (:data:`DATA` ...); ``"network"`` for one the class does not list."""
         return cls.OPTION_KINDS.get(name, NETWORK)
+
+    # --- checkpoints (their format: gamdtp.checkpoint_format) ----------------------------------
+    @classmethod
+    def load_from_checkpoint(  # type: ignore[override]
+        cls,
+        checkpoint_path: str | os.PathLike[str] | IO[bytes],
+        map_location: Any = None,
+        hparams_file: str | os.PathLike[str] | None = None,
+        strict: bool | None = None,
+        weights_only: bool | None = None,
+        **kwargs: Any,
+    ) -> Self:
+        """Lightning's ``load_from_checkpoint``, the checkpoint migrated to the current format first
+        (:mod:`gamdtp.checkpoint_format`; its options before the module is built from them). A checkpoint of a
+        newer or unknown format is one :class:`~gamdtp.checkpoint_format.CheckpointFormatError` line."""
+        source = current_format_source(checkpoint_path, weights_only is not False)
+        return super().load_from_checkpoint(
+            source,
+            map_location=map_location,
+            hparams_file=hparams_file,
+            strict=strict,
+            weights_only=weights_only,
+            **kwargs,
+        )
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Record the checkpoint's format (``gamdtp_format``) and the gamdtp version that writes it; a subclass
+        that overrides this calls it."""
+        stamp_checkpoint(checkpoint)
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Migrate ``checkpoint`` to the current format before its weights are loaded (the trainer's restore,
+        ``load_from_checkpoint``), or refuse one of a newer or unknown format; a subclass that overrides this
+        calls it."""
+        migrate_checkpoint(checkpoint, getattr(self._trainer, "ckpt_path", None) or "being loaded")
 
     def __init__(
         self,
@@ -251,6 +312,11 @@ class GAMDTPModule(ForecastingModule):
     entries then dominate the score loss and its logged value. The default clip at 1 keeps the
     paper's ratio where it is a ratio and bounds the rest; ``None`` restores the literal target.
 
+    ``max_nonfinite_steps``: an optimiser step whose loss or gradients are NaN or inf (too large a learning rate,
+    a scene that produces inf) is skipped, the weights unchanged, with one :class:`NonFiniteStepWarning` line naming
+    the step and the batch's scenarios (``train_skipped_steps`` counts them); after this many in a row the run
+    stops with :class:`TrainingDivergedError`, naming the last checkpoint written (``None``: never stop).
+
     Every argument, the network's included, is classified in :attr:`OPTION_KINDS`
     (``tests/test_user_settings.py`` checks that none is missing).
     """
@@ -268,6 +334,7 @@ class GAMDTPModule(ForecastingModule):
         "warmup_epochs": TRAINING,
         "max_epochs": TRAINING,
         "schedule_interval": TRAINING,
+        "max_nonfinite_steps": TRAINING,
         "compile_mamba": RUNTIME,
         # GAMDTPConfig's fields
         "hidden_dim": NETWORK,
@@ -319,6 +386,7 @@ class GAMDTPModule(ForecastingModule):
         schedule_interval: str = "epoch",
         submission_yaw: str = "smoothed",
         compile_mamba: bool = False,
+        max_nonfinite_steps: int | None = 5,
         **network: Any,
     ) -> None:
         super().__init__(dataset, num_historical_steps, num_future_steps, submission_yaw, eval_agents)
@@ -328,6 +396,8 @@ class GAMDTPModule(ForecastingModule):
             raise ValueError(f"schedule_interval must be one of {SCHEDULE_INTERVALS}, not {schedule_interval!r}")
         if max_epochs is not None and not max_epochs > 0:
             raise ValueError(f"max_epochs must be None (the trainer's) or > 0, got {max_epochs}")
+        if max_nonfinite_steps is not None and not (isinstance(max_nonfinite_steps, int) and max_nonfinite_steps >= 1):
+            raise ValueError(f"max_nonfinite_steps must be None (never stop) or >= 1, got {max_nonfinite_steps!r}")
         self.save_hyperparameters()
         self.net = GAMDTP(
             GAMDTPConfig(num_historical_steps=num_historical_steps, num_future_steps=num_future_steps, **network)
@@ -338,6 +408,10 @@ class GAMDTPModule(ForecastingModule):
             beta=huber_beta,
             score_target_max=score_target_max,
         )
+        self._window_losses: list[float] = []  # the non-finite losses since the last optimiser step
+        self._window_scenarios: list[str] = []  # the scenarios of the batches since the last optimiser step
+        self._skipped_in_a_row: list[int] = []  # the steps of the current run of skipped steps
+        self._skipped_steps = 0  # skipped optimiser steps of this process
 
     def configure_model(self) -> None:
         """With ``compile_mamba``, ``torch.compile`` every Mamba2 layer once (:mod:`gamdtp.compile`)."""
@@ -361,15 +435,83 @@ class GAMDTPModule(ForecastingModule):
         if self.hparams.loss_agents == "scored":
             supervised = supervised & agent.scored_mask.unsqueeze(-1)
         terms = self.loss(output, agent.target, agent.target_mask, supervised, node_scenes(agent))
-        self.log_dict(
-            {f"train_{name}": value for name, value in terms.as_dict().items() if name != "loss"},
-            on_step=True,
-            on_epoch=True,
-            prog_bar=False,
-            batch_size=num_scenarios(data),
-        )
+        self._window_scenarios += scenario_ids(data)
+        if not torch.isfinite(terms.total):  # skipped in on_before_optimizer_step; kept out of the epoch means
+            self._window_losses.append(float(terms.total.detach()))
+        else:
+            self.log_dict(
+                {f"train_{name}": value for name, value in terms.as_dict().items() if name != "loss"},
+                on_step=True,
+                on_epoch=True,
+                prog_bar=False,
+                batch_size=num_scenarios(data),
+            )
         self.log("train_loss", terms.total, prog_bar=True, on_step=True, on_epoch=False, batch_size=num_scenarios(data))
         return terms.total
+
+    def on_before_optimizer_step(self, optimizer: torch.optim.Optimizer) -> None:
+        """Skip an optimiser step whose loss (of any batch it accumulates) or gradients are not finite.
+
+        Every parameter's ``.grad`` is set to ``None``, so AdamW leaves the weights, their moments and the weight
+        decay untouched (the step still counts towards ``max_steps`` and the schedule). The step is logged (a
+        :class:`NonFiniteStepWarning` naming it and the batch's scenarios; ``train_skipped_steps`` counts them), and
+        after ``max_nonfinite_steps`` skipped steps in a row :class:`TrainingDivergedError` stops the run. Under a
+        fp16 ``GradScaler`` only the loss is checked: the scaler skips steps with non-finite gradients itself.
+        """
+        losses, scenarios = self._window_losses, self._window_scenarios
+        self._window_losses, self._window_scenarios = [], []
+        parameters = [p for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+        check_gradients = bool(parameters) and getattr(self.trainer.precision_plugin, "scaler", None) is None
+        gradients_finite = not check_gradients or bool(
+            torch.isfinite(torch.nn.utils.get_total_norm([p.grad for p in parameters], norm_type=math.inf))
+        )
+        finite = gradients_finite and not losses
+        if self.trainer.world_size > 1:  # the loss may differ between ranks: skip on every rank or on none
+            finite = self.trainer.strategy.reduce_boolean_decision(finite, all=True)
+        if finite:
+            self._skipped_in_a_row = []
+        else:
+            self._skip(parameters, losses, scenarios)
+        self.log("train_skipped_steps", float(self._skipped_steps), on_step=True, on_epoch=False, batch_size=1)
+
+    def _skip(self, parameters: list[nn.Parameter], losses: list[float], scenarios: list[str]) -> None:
+        """Drop the gradients of a non-finite step, warn, and stop after ``max_nonfinite_steps`` in a row."""
+        step = self.trainer.global_step
+        bad = sum(int(p.grad.numel() - torch.isfinite(p.grad).sum()) for p in parameters)
+        for parameter in parameters:
+            parameter.grad = None
+        self._skipped_steps += 1
+        self._skipped_in_a_row.append(step)
+        found = [f"the loss is {', '.join(f'{value:g}' for value in losses)}"] if losses else []
+        if bad:
+            found.append(f"{bad} of the gradients' {sum(p.numel() for p in parameters)} values are NaN or inf")
+        if not found:
+            found.append("the loss or the gradients are not finite on another process")
+        rank_zero_warn(
+            f"training step {step} skipped, the weights are unchanged: {' and '.join(found)} (scenarios "
+            f"{', '.join(scenarios) or 'unnamed'}; {len(self._skipped_in_a_row)} skipped in a row, "
+            f"{self._skipped_steps} in this run)",
+            category=NonFiniteStepWarning,
+        )
+        limit = self.hparams.max_nonfinite_steps
+        if limit is not None and len(self._skipped_in_a_row) >= limit:
+            first, last = self._skipped_in_a_row[0], self._skipped_in_a_row[-1]
+            steps = f"step {first}" if first == last else f"{limit} steps in a row ({first}-{last})"
+            raise TrainingDivergedError(
+                f"training diverged: the loss or the gradients were not finite at {steps}, "
+                f"model.init_args.max_nonfinite_steps={limit}; the skipped steps left the weights unchanged; "
+                f"{self._last_checkpoint()}; lower model.init_args.lr (now {self.hparams.lr:g}), or look at the "
+                "scenarios the warnings name"
+            )
+
+    def _last_checkpoint(self) -> str:
+        """Which checkpoint to continue from: the newest file the run's ``ModelCheckpoint`` callbacks wrote (their
+        writes of weights that are not finite are refused, see :class:`gamdtp.checkpoint_io.AtomicCheckpointIO`)."""
+        callbacks = [c for c in self.trainer.checkpoint_callbacks if isinstance(c, ModelCheckpoint)]
+        names = {name for c in callbacks for name in (c.last_model_path, c.best_model_path, *c.best_k_models) if name}
+        files = [Path(name) for name in names if Path(name).is_file()]
+        newest = max(files, key=lambda path: path.stat().st_mtime_ns, default=None)
+        return f"the last good checkpoint is {newest}" if newest is not None else "no checkpoint was written yet"
 
     def configure_optimizers(self) -> dict[str, Any]:
         groups = parameter_groups(self, self.hparams.weight_decay)

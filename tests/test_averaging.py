@@ -12,6 +12,7 @@ from lightning.pytorch import Trainer
 
 from datamodules.datamodule import GAMDTPDataModule
 from gamdtp.averaging import AveragingError, average_checkpoints
+from gamdtp.checkpoint_format import CHECKPOINT_FORMAT
 from gamdtp.cli import main
 from gamdtp.model import GAMDTPModule
 from tests.test_ensemble import _checkpoint, _model, root  # noqa: F401 - root is a fixture
@@ -39,6 +40,7 @@ def test_the_average_is_the_mean_of_each_weight(tmp_path: Path) -> None:
     states = [torch.load(path, weights_only=True)["state_dict"] for path in paths]
     averaged = average_checkpoints(paths)
     assert averaged["averaged_from"] == [str(path) for path in paths]
+    assert averaged["gamdtp_format"] == CHECKPOINT_FORMAT
     assert set(averaged["state_dict"]) == set(states[0]) and "optimizer_states" not in averaged
     for name, value in averaged["state_dict"].items():
         if value.is_floating_point():
