@@ -13,7 +13,8 @@ computed within each round (the sum over the batches) and reported as the median
 the rounds, which a slow or fast minute of a shared machine moves far less than a ratio of separate
 minima. The peak memory is the resident high-water mark above the resident size before the call
 (:func:`benchmarks.common.peak_memory_mib`); ``kept`` is what a training forward and its loss leave
-allocated for the backward (:func:`held_mib`, the profiler's allocation records: exact).
+allocated for the backward (:func:`held_mib`, the profiler's allocation records: exact; the measurement
+``gamdtp profile`` reports, :func:`gamdtp.profiling.kept_bytes`).
 ``--profile`` prints the top operators of one GAMDTP training step (``torch.autograd.profiler``)
 and the modules that call ``aten::mul``.
 
@@ -64,6 +65,7 @@ from gamdtp.compile import compile_mamba_layers  # noqa: E402
 from gamdtp.layers.mamba2 import Mamba2  # noqa: E402
 from gamdtp.losses import GAMDTPLoss  # noqa: E402
 from gamdtp.network import GAMDTP, GAMDTPConfig  # noqa: E402
+from gamdtp.profiling import kept_bytes  # noqa: E402
 
 FULL = {"hidden_dim": 128, "num_heads": 8, "num_modes": 6, "num_rep": 2}
 QUICK = {
@@ -152,18 +154,16 @@ def train_step(net: GAMDTP, optimizer: torch.optim.Optimizer, loss_fn: GAMDTPLos
 
 def held_mib(net: GAMDTP, loss_fn: GAMDTPLoss, batch) -> float:
     """MiB that a training forward and its loss leave allocated for the backward (the activations kept),
-    from the profiler's allocation records: exact and free of the allocator's and the kernel's noise."""
-    from torch.profiler import ProfilerActivity
-    from torch.profiler import profile as memory_profile
-
+    from the profiler's allocation records (:func:`gamdtp.profiling.kept_bytes`, which ``gamdtp profile``
+    reports too): exact and free of the allocator's and the kernel's noise."""
     net.train()
     agent = batch["agent"]
-    with memory_profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
+
+    def forward_and_loss() -> tuple[object, Tensor]:
         out = net(batch)
-        loss = loss_fn(out, agent.target, agent.target_mask, agent.predict_mask, agent.batch).total
-    held = sum(event.self_cpu_memory_usage for event in prof.key_averages())  # allocated minus freed
-    del out, loss
-    return held / 2**20
+        return out, loss_fn(out, agent.target, agent.target_mask, agent.predict_mask, agent.batch).total
+
+    return kept_bytes(forward_and_loss) / 2**20
 
 
 def inference(net: GAMDTP, batch) -> None:

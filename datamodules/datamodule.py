@@ -34,6 +34,11 @@ caches of the dataset's :mod:`~datamodules.sources`, and the loaders batch
   number of batches on every DDP rank). The per-epoch count of each part is printed and logged
   (``train_samples_<part>``). Without ``part_weights`` and ``epoch_samples`` training draws one
   permutation of all the parts' samples per epoch, as with one part.
+* ``max_batch_memory`` (and / or ``max_batch_agents``, ``max_batch_lanes``) makes the training batches
+  memory-bounded instead of ``train_batch_size`` scenes each: every batch's predicted training-step memory
+  stays within the budget, the same number of batches every epoch and on every DDP rank, every scene once
+  per epoch, resumable (:mod:`datamodules.memory_batches`; the memory model: ``memory_model``, or fit at the
+  start of the run, :mod:`datamodules.memory_plan`).
 
 Example config (LightningCLI ``data:`` section)::
 
@@ -68,6 +73,8 @@ from datamodules.cache import default_cache_dir, read_manifest
 from datamodules.cache_build import ensure_cache
 from datamodules.dataset import ScenarioDataset
 from datamodules.loader import ResumableDataLoader
+from datamodules.memory_batches import BatchPlan, Limits, check_memory_options, parse_memory
+from datamodules.memory_plan import memory_loader
 from datamodules.samplers import (
     DistributedMixtureSampler,
     Mixture,
@@ -141,6 +148,15 @@ class GAMDTPDataModule(LightningDataModule):
             part of ``parts.train``, or ``"balanced"`` (equal shares); ``None``: no mixing.
         epoch_samples: samples per training epoch under ``part_weights`` (default: the total size of the
             training parts); set alone, the parts are drawn in proportion to their sizes.
+        max_batch_memory: the most bytes a training batch's step may keep for its backward, as the memory
+            model predicts them (bytes, or a size such as ``"20GiB"``); training batches then hold as many
+            scenes as fit, and ``train_batch_size`` is not used. ``None``: batches of ``train_batch_size``.
+        max_batch_agents, max_batch_lanes: the most agents / lanes a training batch may hold (alone or with
+            ``max_batch_memory``).
+        over_budget: a training scene over a batch limit on its own stops the run before training
+            (``"error"``) or is left out, counted and logged (``"skip"``).
+        memory_model: a memory model file (JSON, from ``benchmarks/fit_memory_model.py``); ``None``: fit one
+            at the start of the run from measured training steps of the trainer's module, kept in the cache.
     """
 
     def __init__(
@@ -173,6 +189,11 @@ class GAMDTPDataModule(LightningDataModule):
         parts: dict[str, list[dict[str, Any]]] | None = None,
         part_weights: dict[str, float] | Literal["balanced"] | None = None,
         epoch_samples: int | None = None,
+        max_batch_memory: int | str | None = None,
+        max_batch_agents: int | None = None,
+        max_batch_lanes: int | None = None,
+        over_budget: Literal["error", "skip"] = "error",
+        memory_model: str | None = None,
     ) -> None:
         super().__init__()
         if dataset not in BENCHMARKS:
@@ -220,6 +241,10 @@ class GAMDTPDataModule(LightningDataModule):
         self.part_weights, self.epoch_samples = part_weights, epoch_samples
         check_part_weights([name or "train" for name in self.part_names("train")], part_weights, epoch_samples)
         self.mixture: Mixture | None = None  # set by train_mixture()
+        self.limits = Limits(parse_memory(max_batch_memory), max_batch_agents, max_batch_lanes)
+        self.over_budget, self.memory_model = over_budget, memory_model
+        check_memory_options(self.limits, over_budget, memory_model, part_weights, epoch_samples)
+        self.batch_plans: dict[int, BatchPlan] = {}  # per world size, set by the training loader
         for role in self.role_parts:
             self.splits[role] = self.role_parts[role][0].split
         if "predict" not in self.role_parts and "test" in self.role_parts and predict_split is None:
@@ -404,21 +429,23 @@ class GAMDTPDataModule(LightningDataModule):
             self.setup({"train": "fit", "val": "validate", "test": "test", "predict": "predict"}[role])
         if role not in self.datasets:
             raise ValueError(f"no {role} split is configured (set data.{role}_split)")
+        if role == "train" and self.limits.active:
+            return self._memory_loader()
         mixture = self.train_mixture() if role == "train" else None
         if mixture is not None:
             return self._mixture_loader(mixture)
-        if role == "train" and (self.trainer is None or self.trainer.world_size == 1):
-            # resumable mid-epoch; under DDP Lightning injects its own distributed sampler instead
+        if role == "train":  # resumable mid-epoch, under DDP the rank's share
+            distributed = self.trainer is not None and self.trainer.world_size > 1
             return ResumableDataLoader(
                 self.datasets[role],
                 batch_size=self.batch_sizes[role],
                 shuffle=self.shuffle,
+                num_replicas=self.trainer.world_size if distributed else 1,
+                rank=self.trainer.global_rank if distributed else 0,
                 num_workers=self.num_workers,
                 pin_memory=self.pin_memory,
                 persistent_workers=self.persistent_workers and self.num_workers > 0,
             )
-        if role == "train":
-            return self._plain_loader(self.datasets[role], role)
         loaders = [self._plain_loader(dataset, role) for dataset in self.part_datasets[role]]
         return loaders[0] if role not in self.role_parts else loaders  # one loader per named part
 
@@ -456,9 +483,14 @@ class GAMDTPDataModule(LightningDataModule):
             self.trainer.logger.log_metrics(counts, step=self.trainer.global_step)
         return loader
 
+    def _memory_loader(self) -> DataLoader:
+        """The memory-bounded training loader (:func:`datamodules.memory_plan.memory_loader`)."""
+        return memory_loader(self, self._cache_dir(self.part_source(self.parts("train")[0])))
+
     def _plain_loader(self, dataset: Any, role: Role) -> DataLoader:
+        """An evaluation loader (``role``: val, test or predict), in order."""
         sampler = None
-        if role != "train" and self.trainer is not None and self.trainer.world_size > 1:
+        if self.trainer is not None and self.trainer.world_size > 1:
             # evaluation under DDP: every scene on exactly one rank (Lightning's sampler pads with
             # repeated scenes, which the metric sums would count twice)
             sampler = UnrepeatedDistributedSampler(
@@ -467,7 +499,6 @@ class GAMDTPDataModule(LightningDataModule):
         return DataLoader(
             dataset,
             batch_size=self.batch_sizes[role],
-            shuffle=self.shuffle and role == "train" and sampler is None,
             sampler=sampler,
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
@@ -478,7 +509,12 @@ class GAMDTPDataModule(LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         return self._loader("train")
 
-    def val_dataloader(self) -> DataLoader:
+    def val_dataloader(self) -> DataLoader | list:
+        """The validation loader. Without a validation split (``data.val_split: null`` and no val parts)
+        ``fit`` trains without validating (``[]``); ``validate`` is refused, naming the key to set."""
+        fitting = getattr(getattr(getattr(self, "trainer", None), "state", None), "fn", None) == "fit"
+        if fitting and not self.parts("val"):
+            return []
         return self._loader("val")
 
     def test_dataloader(self) -> DataLoader:

@@ -41,8 +41,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "average": ("gamdtp.averaging:main", "average the weights of several checkpoints of one config"),
     "plot": ("gamdtp.viz.cli:main", "draw scenes and predictions into PNG files"),
     "export": ("gamdtp.export.cli:main", "export a checkpoint as ONNX or a PT2 (AOTInductor) package"),
+    "profile": ("gamdtp.profiling:main", "parameters, FLOPs, memory and latency of a config on your scenes"),
 }
 LIGHTNING_COMMANDS = frozenset({"fit", "validate", "test", "predict"})
+CONFIG_COMMANDS = LIGHTNING_COMMANDS | {"profile"}  # read --config like fit (checked first, parse errors one line)
 DEBUG_VARIABLE = "GAMDTP_DEBUG"
 _CKPT_KEYWORDS = frozenset({"last", "best", "hpc", "registry"})  # Lightning's named checkpoints
 _DISK_ERRNOS = frozenset({errno.ENOSPC, errno.EROFS, errno.EDQUOT})
@@ -319,6 +321,12 @@ def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
         return UserError(one_line(f"{error}{'; ' + notes if notes else ''}"), status=1)
     if isinstance(error, (FileNotFoundError, NotADirectoryError)):
         return UserError(one_line(error))
+    if "datamodules.memory_batches" in sys.modules:  # memory-bounded batches: a scene over the budget, a bad model
+        from datamodules.memory_batches import OverBudgetError
+        from datamodules.memory_sizes import MemoryModelError
+
+        if isinstance(error, (OverBudgetError, MemoryModelError)):
+            return UserError(one_line(error))
     lightning = sys.modules.get("lightning.fabric.utilities.exceptions")
     if lightning is not None and isinstance(error, lightning.MisconfigurationException):
         return UserError(f"{one_line(error)}; fix the trainer options in the config")
@@ -326,7 +334,7 @@ def _user_error(error: BaseException, argv: Sequence[str]) -> UserError | None:
 
 
 def _run(command: str, rest: list[str]) -> int:
-    lightning = command in LIGHTNING_COMMANDS
+    lightning = command in CONFIG_COMMANDS
     if lightning and not {"-h", "--help"} & set(rest):
         check_lightning_arguments(rest)
     target, _ = COMMANDS[command]

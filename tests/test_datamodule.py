@@ -111,6 +111,27 @@ def test_lightning_trainer_runs_on_the_module(av2_root: Path, tmp_path: Path) ->
     assert metrics and all(torch.isfinite(torch.tensor(value)) for value in metrics.values())
 
 
+def test_fit_without_a_validation_split_trains_and_skips_validation(av2_root: Path, tmp_path: Path) -> None:
+    """``data.val_split: null`` (the advice for data without a val folder): fit runs its steps, nothing
+    is validated."""
+    from lightning.pytorch import Trainer
+
+    from gamdtp.model import GAMDTPModule
+    from tests.test_ensemble import NET
+
+    module = GAMDTPDataModule(
+        str(av2_root), "av2", cache_dir=str(tmp_path), val_split=None, test_split=None, train_batch_size=2,
+        preprocess_workers=0,
+    )  # fmt: skip
+    model = GAMDTPModule(dataset="av2", **NET, mamba_kwargs={"d_state": 4, "head_dim": 8})
+    trainer = Trainer(max_steps=1, logger=False, enable_progress_bar=False, enable_model_summary=False,
+                      enable_checkpointing=False, default_root_dir=tmp_path)  # fmt: skip
+    trainer.fit(model, datamodule=module)
+    assert trainer.global_step == 1 and not any(key.startswith("val_") for key in trainer.callback_metrics)
+    with pytest.raises(ValueError, match=r"no val split is configured \(set data.val_split\)"):
+        trainer.validate(model, datamodule=module)
+
+
 def test_a_wrong_root_says_what_to_fix(tmp_path: Path) -> None:
     module = GAMDTPDataModule(str(tmp_path / "nowhere"), "av2", cache_dir=str(tmp_path / "cache"))
     with pytest.raises(FileNotFoundError, match=r"data.root .*nowhere does not exist.*set data.root to the av2 folder"):
