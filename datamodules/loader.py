@@ -16,6 +16,13 @@ uninterrupted one:
 
 The loader also passes its own generator to the ``DataLoader``, so starting a pass (which draws the
 workers' base seed) does not advance the global torch generator either.
+
+Under DDP (``num_replicas > 1``) every rank draws the same pass from the same generator (the ranks are
+seeded alike, as by ``seed_everything``) and takes its share: the order padded by wrapping to a multiple
+of ``num_replicas`` and dealt out ``rank, rank + R, ...``, so every rank trains the same number of batches.
+A sample's seed comes from its position in the whole pass, and the state (the same on every rank) resumes
+each rank's share mid-epoch. The loader then hands its samples to the ``DataLoader`` through a
+``DistributedSampler`` (:class:`_DistributedSamples`), which Lightning keeps instead of putting its own.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, Sampler
+from torch.utils.data import Dataset, DistributedSampler, Sampler
 from torch_geometric.loader import DataLoader
 
 _MASK64 = 2**64 - 1
@@ -76,25 +83,56 @@ class SeededSamples(Dataset):
 
 class _ResumableBatchSampler(Sampler[list[tuple[int, int]]]):
     """Batches of ``(index, seed)`` of a (shuffled) order drawn from its own generator; a pass can start
-    after ``skip`` batches."""
+    after ``skip`` batches. With ``num_replicas > 1``, rank ``rank``'s share of every pass (see the module
+    docstring): ``ceil(size / num_replicas)`` samples, in ``len(self)`` batches on every rank."""
 
-    def __init__(self, size: int, batch_size: int, shuffle: bool, seed: int) -> None:
+    def __init__(
+        self, size: int, batch_size: int, shuffle: bool, seed: int, num_replicas: int = 1, rank: int = 0
+    ) -> None:
+        if not 0 <= rank < num_replicas:
+            raise ValueError(f"rank {rank} is not one of the {num_replicas} ranks")
         self.size, self.batch_size, self.shuffle = size, batch_size, shuffle
+        self.num_replicas, self.rank = num_replicas, rank
         self.generator = torch.Generator().manual_seed(seed)
         self.pass_state = self.generator.get_state()
         self.skip = 0
 
+    @property
+    def share(self) -> int:
+        """Samples of this rank per pass."""
+        return -(-self.size // self.num_replicas)
+
     def __len__(self) -> int:
-        return -(-self.size // self.batch_size)
+        return -(-self.share // self.batch_size)
 
     def __iter__(self) -> Iterator[list[tuple[int, int]]]:
         self.pass_state = self.generator.get_state()
         order = torch.randperm(self.size, generator=self.generator) if self.shuffle else torch.arange(self.size)
         pass_seed = int(torch.randint(0, 2**62, (), generator=self.generator))
         skip, self.skip = self.skip, 0
-        for number, batch in enumerate(order.split(self.batch_size)[skip:], start=skip):
-            start = number * self.batch_size
-            yield [(index, sample_seed(pass_seed, start + j)) for j, index in enumerate(batch.tolist())]
+        total = self.share * self.num_replicas  # the pass padded by wrapping
+        positions = torch.arange(self.rank, total, self.num_replicas)  # this rank's positions in the pass
+        indices = order.repeat(-(-total // max(order.numel(), 1)))[positions]
+        for start in range(skip * self.batch_size, self.share, self.batch_size):
+            end = start + self.batch_size
+            batch = zip(indices[start:end].tolist(), positions[start:end].tolist())
+            yield [(index, sample_seed(pass_seed, position)) for index, position in batch]
+
+
+class _DistributedSamples(DistributedSampler):
+    """The samples of a rank's :class:`_ResumableBatchSampler` batches one by one: under DDP the loader regroups
+    them with its ``batch_size`` into the same batches, and Lightning, seeing a ``DistributedSampler``, keeps it."""
+
+    def __init__(self, batches: _ResumableBatchSampler, dataset: Any) -> None:
+        super().__init__(dataset, num_replicas=batches.num_replicas, rank=batches.rank, shuffle=False)
+        self.batches = batches
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        for batch in self.batches:
+            yield from batch
+
+    def __len__(self) -> int:
+        return self.batches.share
 
 
 def _ignore_sigterm(worker_id: int) -> None:
@@ -104,7 +142,8 @@ def _ignore_sigterm(worker_id: int) -> None:
 
 
 class ResumableDataLoader(DataLoader):
-    """The training loader, resumable mid-epoch (Lightning's ``state_dict`` / ``load_state_dict``).
+    """The training loader, resumable mid-epoch (Lightning's ``state_dict`` / ``load_state_dict``); under DDP
+    (``num_replicas`` ranks) the share of rank ``rank``.
 
     The state is the shuffling generator at the start of the current pass and the number of batches
     delivered in it (Lightning fetches a batch of a sized loader only when the loop runs it, so these
@@ -112,17 +151,27 @@ class ResumableDataLoader(DataLoader):
     seeds (see the module docstring).
     """
 
-    def __init__(self, dataset: Any, batch_size: int, shuffle: bool, **kwargs: Any) -> None:
-        seed = int(torch.randint(0, 2**62, ()))  # from the global seed (seed_everything)
+    def __init__(
+        self, dataset: Any, batch_size: int, shuffle: bool, num_replicas: int = 1, rank: int = 0, **kwargs: Any
+    ) -> None:
+        seed = int(torch.randint(0, 2**62, ()))  # from the global seed (seed_everything), alike on every rank
+        self.num_replicas, self.rank = num_replicas, rank
         self.resumable_sampler = self._batch_sampler(dataset, batch_size, shuffle, seed)
+        if self.resumable_sampler.num_replicas != num_replicas:
+            raise ValueError(f"{type(self).__name__} does not split its passes between {num_replicas} ranks")
         kwargs.setdefault("generator", torch.Generator().manual_seed(seed))
         kwargs.setdefault("worker_init_fn", _ignore_sigterm)
-        super().__init__(SeededSamples(dataset), batch_sampler=self.resumable_sampler, **kwargs)
+        if num_replicas == 1:
+            super().__init__(SeededSamples(dataset), batch_sampler=self.resumable_sampler, **kwargs)
+        else:
+            samples = _DistributedSamples(self.resumable_sampler, dataset)
+            super().__init__(SeededSamples(dataset), batch_size=batch_size, sampler=samples, **kwargs)
         self._delivered, self._exhausted = 0, False
 
     def _batch_sampler(self, dataset: Any, batch_size: int, shuffle: bool, seed: int) -> _ResumableBatchSampler:
-        """The passes' batches: one permutation of ``dataset`` per pass (a subclass draws its own passes)."""
-        return _ResumableBatchSampler(len(dataset), batch_size, shuffle, seed)
+        """The passes' batches: one permutation of ``dataset`` per pass, this rank's share of it (a subclass draws
+        its own passes)."""
+        return _ResumableBatchSampler(len(dataset), batch_size, shuffle, seed, self.num_replicas, self.rank)
 
     def __iter__(self) -> Iterator[Any]:
         self._delivered, self._exhausted = self.resumable_sampler.skip, False

@@ -9,7 +9,9 @@
   ``trainer.logger`` to a TensorBoardLogger to use TensorBoard) and a rich progress bar; the per-dataset configs in ``configs/``
   add checkpointing on the benchmark's ranking metric. Checkpoints are written atomically in their
   own folder (:class:`gamdtp.checkpoint_io.AtomicCheckpointIO`, unless the config gives a
-  ``CheckpointIO`` plugin).
+  ``CheckpointIO`` plugin), never with weights that are NaN or inf. A training step whose loss or gradients are not
+  finite is skipped and named in a ``warning:`` line; ``model.init_args.max_nonfinite_steps`` of them in a row stop
+  the run with one ``error:`` line naming the last good checkpoint (exit status 1).
 * ``predict`` writes the dataset's leaderboard file: unless the config already has a
   :class:`~gamdtp.submission.SubmissionWriter` callback, the dataset's writer is added, writing to
   ``<trainer.default_root_dir>/submission/<file>`` (Argoverse 1 ``.h5``, Argoverse 2 ``.parquet``,
@@ -20,6 +22,7 @@
   writes ``last.ckpt`` and exits with status 143 (:data:`~gamdtp.preemption.PREEMPTED_STATUS`).
   ``--ckpt_path last`` resumes the newest ``last*.ckpt`` or SLURM ``hpc_ckpt_*.ckpt`` of
   ``trainer.default_root_dir``.
+* ``--ckpt_path <file>`` (or ``last``) with weights that are NaN or inf is one ``error:`` line naming it.
 * ``--ckpt_path <file>``: the model's evaluation options (``eval_agents``, ``keep_proposal_below``,
   ``submission_yaw``, and ``compile_mamba``) are the config's; what shapes the network comes from the
   checkpoint, a differing config value being a ``warning:`` line; a checkpoint of another setup is one
@@ -38,14 +41,18 @@ import contextlib
 import importlib
 import logging
 import shutil
+import signal
 import sys
 import warnings
 from collections.abc import Iterator, Sequence
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 from jsonargparse import set_parsing_settings
+from jsonargparse.typing import PositiveFloat
 from lightning.fabric.plugins import CheckpointIO
+from lightning.fabric.plugins.collectives.torch_collective import default_pg_timeout
 from lightning.pytorch import Trainer
 from lightning.pytorch.callbacks import ProgressBar, RichProgressBar
 from lightning.pytorch.cli import ArgsType, LightningArgumentParser, LightningCLI
@@ -59,7 +66,13 @@ from gamdtp.benchmarks import benchmark, load
 from gamdtp.checkpoint_io import AtomicCheckpointIO, CheckpointContents, check_state_dict, reconcile_model_options
 from gamdtp.cli import ParseError, UserError, choice_error, one_line, parse_error_message
 from gamdtp.model import ForecastingModule, SettingWarning
-from gamdtp.preemption import PREEMPTED_STATUS, PreemptionCheckpoint
+from gamdtp.preemption import (
+    DDP_TIMEOUT_S,
+    LOST_PROCESS_STATUS,
+    PREEMPTED_STATUS,
+    PreemptionCheckpoint,
+    lost_process_reason,
+)
 from gamdtp.random_state import RandomStateCheckpoint
 
 LINKED = ("dataset", "num_historical_steps", "num_future_steps")
@@ -166,9 +179,28 @@ class GAMDTPCLI(LightningCLI):
             check_state_dict(self.checkpoint, self.model)
         try:
             super()._run_subcommand(subcommand)
-        except BaseException:
+        except BaseException as error:
             self._remove_empty_log_dir()
+            self._stop_if_lost_process(error)
             raise
+
+    def _stop_if_lost_process(self, error: BaseException) -> None:
+        """A run stopped by the loss of another rank or of a loader worker (see :mod:`gamdtp.preemption`): the ranks
+        Lightning started from this process are killed (a hanging one would outlive the job), then one
+        :class:`~gamdtp.cli.UserError` line says what happened and where to continue."""
+        trainer = self.trainer
+        timeout = getattr(trainer.strategy, "_timeout", None)
+        where = f"rank {trainer.global_rank} of {trainer.world_size}"
+        reason = lost_process_reason(error, where, timeout.total_seconds() if timeout else None)
+        if reason is None:
+            return
+        launcher = trainer.strategy.launcher
+        for process in getattr(launcher, "procs", []):  # Lightning's subprocess launcher: the other local ranks
+            if process.poll() is None:
+                process.send_signal(signal.SIGKILL)
+        found = latest_last_checkpoint(trainer.default_root_dir)
+        resume = f"continue from {found} with --ckpt_path last" if found else "no checkpoint was written; run it again"
+        raise UserError(f"{reason}; the run stops: {resume}", status=LOST_PROCESS_STATUS) from error
 
     def _remove_empty_log_dir(self) -> None:
         """Remove the logger's run folder (and its then empty parent, ``lightning_logs``) if it holds no file
@@ -194,6 +226,14 @@ class GAMDTPCLI(LightningCLI):
             default=None,
             help="validate / test / predict: checkpoints of this config evaluated as one model, their modes "
             "pooled and reduced (gamdtp.ensemble), '[a.ckpt, b.ckpt]'; replaces --ckpt_path",
+        )
+        parser.add_argument(
+            "--ddp_timeout",
+            type=PositiveFloat,
+            default=DDP_TIMEOUT_S,
+            help="multi-device runs: seconds a rank waits for the others in a collective before the job stops with one "
+            "line (torch's default is 1800; a rank that dies stops the others at once); a strategy given with its own "
+            "timeout keeps it",
         )
 
     def _use_ensemble(self) -> None:
@@ -235,18 +275,26 @@ class GAMDTPCLI(LightningCLI):
         checkpointing = config.get("enable_checkpointing") is not False
         if checkpointing and not any(isinstance(c, PreemptionCheckpoint) for c in given):
             callbacks = [*callbacks, PreemptionCheckpoint()]
-        return super()._instantiate_trainer(config, callbacks)
+        trainer = super()._instantiate_trainer(config, callbacks)
+        if getattr(trainer.strategy, "_timeout", None) == default_pg_timeout:  # DDP, FSDP: not set in the config
+            trainer.strategy._timeout = timedelta(seconds=self._get(self.config_init, "ddp_timeout"))
+        return trainer
 
     def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
         """Checkpoints load with ``weights_only=True`` only; ``ckpt_path: last`` finds the newest
         ``last.ckpt`` of every earlier run under ``trainer.default_root_dir`` (each run logs into a new
-        ``version_N`` folder, the only one Lightning would search)."""
+        ``version_N`` folder, the only one Lightning would search). ``predict`` holds no predictions in memory
+        (``return_predictions`` defaults to false: the submission writer streams them to disk, and holding them
+        would grow with the split)."""
         kwargs = super()._prepare_subcommand_kwargs(subcommand)
         if "weights_only" in kwargs:
             kwargs["weights_only"] = True
+        if subcommand == "predict" and kwargs.get("return_predictions") is None:
+            kwargs["return_predictions"] = False
         if kwargs.get("ckpt_path") == "last":
             found = latest_last_checkpoint(self.trainer.default_root_dir)
             if found is not None:
+                CheckpointContents.read(found)  # refuses weights that are NaN or inf, naming the file
                 kwargs["ckpt_path"] = str(found)
         return kwargs
 
