@@ -302,20 +302,20 @@ def stream_part(frames: int, data: Any = None, period_s: float = 60.0) -> dict[s
     data = batches(synthetic_scenarios(1), 1)[0] if data is None else data
     net, _ = build({}, STREAM_NET, int(data.num_historical_steps), int(data.num_future_steps), seed=0)
     predictor = StreamingPredictor(net.eval(), data)
-    samples, cached, latency, cpu = [], [], [], []
-    for t, frame in enumerate(circling_frames(data, frames, period_s)):
+    samples, cached = [], []
+    latency, cpu = torch.zeros(frames, dtype=torch.float64), torch.zeros(frames, dtype=torch.float64)  # [frames]
+    for t, frame in enumerate(circling_frames(data, frames, period_s)):  # nothing of this loop grows but samples
         start, start_cpu = time.perf_counter(), time.thread_time()
         predictor.step(frame)
-        latency.append(1e3 * (time.perf_counter() - start))
-        cpu.append(1e3 * (time.thread_time() - start_cpu))
+        latency[t], cpu[t] = 1e3 * (time.perf_counter() - start), 1e3 * (time.thread_time() - start_cpu)
         if t % 100 == 0 or t == frames - 1:
             samples.append(sample(t))
             cached.append((t, cached_bytes(predictor)))
     return {
         "samples": samples,
         "cached_bytes": cached,
-        "latency_ms": latency,
-        "cpu_ms": cpu,
+        "latency_ms": latency.tolist(),
+        "cpu_ms": cpu.tolist(),
         "agents": int(data["agent"].num_nodes),
     }
 

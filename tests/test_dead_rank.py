@@ -22,6 +22,7 @@ from __future__ import annotations
 import multiprocessing
 import multiprocessing.connection
 import os
+import re
 import signal
 import socket
 import sys
@@ -280,7 +281,8 @@ def test_killed_rank_stops_the_job_with_one_line_and_resumes(job: Job, full_run:
     assert ended - float(stamp.read_text().split()[0]) < DEAD_RANK_EXIT_S
     assert "Traceback" not in output, output[-4000:]
     (line,) = _error_lines(output)
-    assert "rank 0 of 2 lost another rank of the job, which died" in line and "Connection closed by peer" in line
+    # then the backend's message: gloo's "Connection closed by peer [127.0.0.1]:<port>" (or, by timing, another)
+    assert re.search(r"^gamdtp fit: error: rank 0 of 2 lost another rank of the job, which died: .+\) \(.+\); ", line)
     checkpoint = _version(run_dir, 0) / "checkpoints" / "last.ckpt"
     assert f"continue from {checkpoint} with --ckpt_path last" in line
     assert _load(checkpoint)["global_step"] == KILL_STEP
