@@ -299,7 +299,7 @@ def _validate(
 def derive(runs: list[Run], monitor: str, root: str | None = None, cache_dir: str | None = None) -> None:
     """Compute the missing ``--derived`` results of the finished runs of ``runs`` (:func:`derived_runs`):
     an ensemble once every seed of its variant has finished, an average per run that kept checkpoints."""
-    from gamdtp.averaging import average_checkpoints
+    from gamdtp.averaging import average_checkpoints, write_checkpoint
 
     by_variant: dict[str, list[Run]] = {}
     for run in runs:
@@ -315,7 +315,7 @@ def derive(runs: list[Run], monitor: str, root: str | None = None, cache_dir: st
             if not latest or (target / "result.json").is_file():
                 continue
             averaged = target / "averaged.ckpt"
-            torch_save(average_checkpoints(latest), averaged)
+            write_checkpoint(average_checkpoints(latest), averaged)
             metrics, command = _validate(
                 config, ["--ckpt_path", str(averaged)], target / "last", monitor, root, cache_dir
             )
@@ -341,16 +341,6 @@ def derive(runs: list[Run], monitor: str, root: str | None = None, cache_dir: st
         target.mkdir(parents=True, exist_ok=True)
         (target / "result.json").write_text(json.dumps(record, indent=1))
         print(f"done {variant} ensemble of {len(members)}: {record['last'].get(monitor)}", flush=True)
-
-
-def torch_save(checkpoint: dict[str, Any], path: Path) -> None:
-    """Write ``checkpoint`` to ``path`` atomically (:func:`datamodules.atomic.atomic_path`)."""
-    import torch
-
-    from datamodules.atomic import atomic_path
-
-    with atomic_path(path, "averaged checkpoint", suffix=".ckpt") as temporary:
-        torch.save(checkpoint, temporary)
 
 
 def execute(

@@ -87,6 +87,18 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def _times_ms(call: Callable[[], object], repeats: int, device: torch.device) -> list[float]:
+    """Milliseconds of ``repeats`` calls of ``call``, each between device synchronisations."""
+    times = []
+    for _ in range(repeats):
+        _sync(device)
+        start = time.perf_counter()
+        call()
+        _sync(device)
+        times.append(1e3 * (time.perf_counter() - start))
+    return times
+
+
 # --- the checks ---------------------------------------------------------------------------------------------
 
 
@@ -237,13 +249,7 @@ def check_memory(
             row["predicted_bytes"], row["prediction"] = float(estimate), "sum of kept bytes at batch 1"
         try:
             step(batch)  # warm-up at this size
-            times = []
-            for _ in range(repeats):
-                _sync(device)
-                start = time.perf_counter()
-                step(batch)
-                _sync(device)
-                times.append(1e3 * (time.perf_counter() - start))
+            times = _times_ms(lambda: step(batch), repeats, device)
             memory = step_memory(step, batch)
         except torch.OutOfMemoryError:
             row["out_of_memory"] = True
@@ -303,14 +309,7 @@ def check_compile(
     out_eager = train_call(eager)
     timings = {}
     for name, layer in (("eager", eager), ("compiled", compiled)):
-        times = []
-        for _ in range(repeats):
-            _sync(device)
-            start = time.perf_counter()
-            train_call(layer)
-            _sync(device)
-            times.append(1e3 * (time.perf_counter() - start))
-        timings[name] = statistics.median(times)
+        timings[name] = statistics.median(_times_ms(lambda: train_call(layer), repeats, device))
     error = relative_error(out_compiled, out_eager)
     return {
         "ok": error <= TOLERANCE["mamba2"],

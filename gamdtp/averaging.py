@@ -116,6 +116,12 @@ def average_checkpoints(paths: Sequence[str | Path]) -> dict[str, Any]:
     return checkpoint
 
 
+def write_checkpoint(checkpoint: dict[str, Any], path: str | Path) -> None:
+    """Write ``checkpoint`` to ``path`` atomically (:func:`datamodules.atomic.atomic_path`: nothing half-written)."""
+    with atomic_path(path, "averaged checkpoint", suffix=".ckpt") as temporary:
+        torch.save(checkpoint, temporary)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gamdtp average",
@@ -128,8 +134,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    checkpoint = average_checkpoints(args.checkpoints)
-    with atomic_path(args.out, "averaged checkpoint", suffix=".ckpt") as temporary:
-        torch.save(checkpoint, temporary)
+    write_checkpoint(average_checkpoints(args.checkpoints), args.out)
     print(f"wrote {args.out}: the mean of {len(args.checkpoints)} checkpoints")
     return 0

@@ -43,7 +43,7 @@ from torch_geometric.data import HeteroData
 
 from datamodules.graph import node_scenes
 from gamdtp.benchmarks import benchmark
-from gamdtp.checkpoint_format import migrate_checkpoint
+from gamdtp.checkpoint_format import load_checkpoint, migrate_checkpoint
 from gamdtp.cli import UserError
 from gamdtp.model import DATA, NETWORK, ForecastingModule
 
@@ -245,7 +245,7 @@ def read_checkpoint(path: str, what: str, error: type[UserError]) -> dict[str, A
     if not file.is_file():
         raise error(f"{what} {path} does not exist; pass the paths of .ckpt files")
     try:
-        checkpoint = torch.load(file, map_location="cpu", weights_only=True)
+        checkpoint = load_checkpoint(file)
     except pickle.UnpicklingError as refused:
         raise error(
             f"{what} {path} was refused by the safe loader (torch.load(weights_only=True)); it holds arbitrary "
