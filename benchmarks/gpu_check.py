@@ -17,10 +17,13 @@ limit keeps what it measured) and one line of the printed summary; the exit stat
   (``precision: bf16-mixed``): losses and gradients finite, the bf16 loss within 5 % of the fp32 one and the
   gradient vectors' cosine above 0.95, the parameters finite after the AdamW update;
 * ``memory``: fp32 training step time (median of ``--repeats`` 3 after a warm-up) and peak memory at batch 2, 8 and 32
-  (``--batch-sizes``) against the memory model's prediction: ``gamdtp.memory_model.predict(network, batch)``
-  (peak bytes) where that module exists, else the estimate ``sum of the batch's scenes' kept bytes at batch
-  1`` (each scene measured alone on the device; the record names the estimate used); the check fails where a
-  measured peak is more than 25 % off the prediction; a batch that does not fit is recorded as out of memory;
+  (``--batch-sizes``) against the memory model's prediction (:func:`gamdtp.memory_model.predicted_peak`:
+  ``PEAK_FACTOR`` times the kept bytes the model predicts from the batch's sizes, plus the gradients). The model
+  is the stored one of the paper configuration (``benchmarks/results/memory_models/av2.json``, fit on a CPU:
+  the check is what says whether it holds on the GPU) or, for another configuration (``--tiny``), one fit now on
+  the check's scenes on the device, as a run fits its own at its start; ``--estimate`` compares with the sum of
+  the batch's scenes' kept bytes at batch 1 instead. The record names the prediction used; the check fails where
+  a measured peak is more than 25 % off it; a batch that does not fit is recorded as out of memory;
 * ``compile``: ``torch.compile`` (inductor) of a Mamba2 layer on CUDA: the warm-up (first forward and backward)
   seconds, the steady-state ms against eager, and the outputs against eager (CUDA only: skipped on a CPU).
 
@@ -33,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import importlib
 import json
 import math
 import statistics
@@ -195,18 +197,19 @@ def check_train_step(module: nn.Module, batch: Batch, device: torch.device) -> d
     return {"ok": ok, **records, "loss_relative_difference": loss_difference, "grad_cosine": cosine}
 
 
-def memory_predictor() -> tuple[Predictor | None, str]:
-    """``gamdtp.memory_model.predict(network, batch)`` (peak bytes) where that function exists, else ``None`` and
-    what the check compares with instead."""
-    estimate = "estimate = the sum of the batch's scenes' kept bytes at batch 1"
-    try:
-        module = importlib.import_module("gamdtp.memory_model")
-    except Exception as error:  # noqa: BLE001 - an optional module: missing or broken, the estimate is used
-        return None, f"no gamdtp.memory_model ({type(error).__name__}): {estimate}"
-    predict = getattr(module, "predict", None)
-    if not callable(predict):
-        return None, f"gamdtp.memory_model has no predict(network, batch): {estimate}"
-    return predict, "gamdtp.memory_model.predict(network, batch)"
+def memory_predictor(module: nn.Module, graphs: Sequence[Any]) -> tuple[Predictor, str]:
+    """The memory model of ``module`` (on its device) and its name: the stored model of its paper configuration,
+    else one fit now on ``graphs`` (see the module docstring)."""
+    from gamdtp import memory_model
+
+    found = memory_model.stored_model(module)
+    if found is not None:
+        model, where = found
+        name = f"the stored model {Path(where).relative_to(ROOT)} (fit on {model.identity.get('device', '?')})"
+    else:
+        model = memory_model.fit_now(module, graphs)
+        name = f"a model fit now on the check's {len(graphs)} scenes on {module.device.type}"
+    return (lambda module, batch: memory_model.predicted_peak(model, module, batch)), name
 
 
 def check_memory(
@@ -215,13 +218,14 @@ def check_memory(
     batch_sizes: Sequence[int],
     repeats: int,
     device: torch.device,
-    prediction: tuple[Predictor | None, str],
+    prediction: tuple[Predictor | None, str] | None,
     deadline: float,
 ) -> dict[str, Any]:
     """Step time (median of ``repeats``) and peak memory (fp32) per batch size against the prediction (see the
-    module docstring); ``prediction``: the memory model and its name."""
-    predictor, predictor_name = prediction
+    module docstring); ``prediction``: a memory model and its name (``None``: :func:`memory_predictor`; a
+    ``None`` model: the estimate)."""
     model = copy.deepcopy(module).to(device)
+    predictor, predictor_name = memory_predictor(model, graphs) if prediction is None else prediction
     step = TrainingStep(model)
     singles = [Batch.from_data_list([graph]).to(device) for graph in graphs]
     step(singles[0])  # warm-up and the optimiser's state
@@ -241,7 +245,7 @@ def check_memory(
         estimate = sum(kept_alone[i % len(graphs)] for i in range(size))
         if predictor is not None:
             try:
-                row["predicted_bytes"] = float(predictor(model.net, batch))
+                row["predicted_bytes"] = float(predictor(model, batch))
                 row["prediction"] = predictor_name
             except Exception as error:  # noqa: BLE001 - the memory model's own failure is reported, not fatal
                 row["prediction_error"] = " ".join(str(error).split())[:200]
@@ -420,7 +424,7 @@ def main(argv: Sequence[str] | None = None, predictor: Predictor | None = None) 
     parser.add_argument("--budget-s", type=float, default=450.0, help="no check starts after this (default 450 s)")
     parser.add_argument("--only", default=None, help=f"comma-separated subset of {','.join(CHECKS)}")
     parser.add_argument(
-        "--estimate", action="store_true", help="compare with the kept-bytes estimate, not gamdtp.memory_model"
+        "--estimate", action="store_true", help="compare with the kept bytes at batch 1, not the memory model"
     )
     args = parser.parse_args(argv)
     start = time.perf_counter()
@@ -433,12 +437,11 @@ def main(argv: Sequence[str] | None = None, predictor: Predictor | None = None) 
     unknown = sorted(set(only) - set(CHECKS))
     if unknown:
         parser.error(f"--only: unknown check(s) {unknown}; choose from {', '.join(CHECKS)}")
+    prediction: tuple[Predictor | None, str] | None = None  # the memory model of the module on the device
     if args.estimate:
-        predictor, predictor_name = None, "--estimate: the sum of the batch's scenes' kept bytes at batch 1"
-    elif predictor is None:
-        predictor, predictor_name = memory_predictor()
-    else:
-        predictor_name = getattr(predictor, "__qualname__", "the given predictor")
+        prediction = None, "--estimate: the sum of the batch's scenes' kept bytes at batch 1"
+    elif predictor is not None:
+        prediction = predictor, getattr(predictor, "__qualname__", "the given predictor")
     report: dict[str, Any] = {
         "schema": SCHEMA,
         "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu",
@@ -462,7 +465,7 @@ def main(argv: Sequence[str] | None = None, predictor: Predictor | None = None) 
         "ssd_scan": lambda: check_ssd_scan(device, args.tiny),
         "mamba2": lambda: check_mamba2(device, mamba_kwargs, mamba.d_model, args.tiny),
         "train_step": lambda: check_train_step(module, Batch.from_data_list(graphs[:2]), device),
-        "memory": lambda: check_memory(module, graphs, sizes, repeats, device, (predictor, predictor_name), deadline),
+        "memory": lambda: check_memory(module, graphs, sizes, repeats, device, prediction, deadline),
         "compile": lambda: (
             check_compile(device, mamba_kwargs, mamba.d_model)
             if device.type == "cuda"

@@ -18,6 +18,7 @@ with the paper's model, rounded up for the allocator's fragmentation).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -115,3 +116,64 @@ def describe_sizes(sizes: np.ndarray) -> dict[str, float]:
 def write_model(model: MemoryModel, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save(path)
+
+
+# --- predicting a training step's peak ----------------------------------------------------------------------
+
+SOURCE = Path(__file__).resolve().parents[1]
+STORED_MODELS = SOURCE / "benchmarks" / "results" / "memory_models"
+"""The offline models of :data:`PAPER_CONFIGS` (``benchmarks/fit_memory_model.py``; a source checkout's)."""
+MEMORY_NEUTRAL = frozenset({"dropout"})
+"""Network settings a model fit on one value holds for on another (dropout's masks are bytes per attention
+coefficient, a small share of what a step keeps: a model fit with dropout over-predicts a run without it)."""
+GRADIENT_BYTES = 4
+"""float32 bytes of each parameter's gradient, allocated during the backward."""
+
+
+def _memory_settings(module: Any) -> dict[str, Any]:  # noqa: ANN401
+    """What a step's memory depends on: the network's config (defaults filled in) and the dataset."""
+    config = {key: value for key, value in asdict(module.net.config).items() if key not in MEMORY_NEUTRAL}
+    return {**config, "dataset": module.hparams.get("dataset")}
+
+
+def stored_model(module: Any, folder: Path = STORED_MODELS) -> tuple[MemoryModel, str] | None:  # noqa: ANN401
+    """The offline model of the paper configuration whose network has ``module``'s settings (those of
+    :data:`MEMORY_NEUTRAL` aside) and size spec, with its file's name; ``None`` where none matches."""
+    wanted, spec = _memory_settings(module), size_spec(module)
+    for name, configs in PAPER_CONFIGS.items():
+        path = folder / f"{name}.json"
+        if not path.is_file():
+            continue
+        model = MemoryModel.load(path)
+        if (
+            model.spec == spec
+            and _memory_settings(module_from_configs([str(SOURCE / c) for c in configs])[0]) == wanted
+        ):
+            return model, str(path)
+    return None
+
+
+def fit_now(module: Any, graphs: Sequence[Any]) -> MemoryModel:  # noqa: ANN401
+    """A model of ``module`` fit on ``graphs`` (scenes with targets) as a run fits its own at its start
+    (:func:`~datamodules.memory_sizes.fit_from_measurements`), the steps measured on the module's device."""
+    from datamodules.memory_sizes import scene_sizes
+
+    spec = size_spec(module)
+    sizes = np.stack([scene_sizes(graph, spec) for graph in graphs])
+    measure = Measurements(module, graphs)
+    return fit_from_measurements(sizes, lambda batch: measure(batch), spec)
+
+
+def batch_sizes(model: MemoryModel, batch: Batch) -> np.ndarray:
+    """The :data:`SIZES` of ``batch`` (the sum of its scenes') under ``model``'s spec, ``[len(SIZES)]``."""
+    from datamodules.memory_sizes import scene_sizes
+
+    scenes = batch.cpu().to_data_list()
+    return np.sum([scene_sizes(scene, model.spec) for scene in scenes], axis=0)
+
+
+def predicted_peak(model: MemoryModel, module: Any, batch: Batch) -> float:  # noqa: ANN401
+    """The peak bytes of a training step of ``module`` on ``batch`` above what is allocated before it (the
+    parameters and the optimiser's state): :data:`PEAK_FACTOR` times the kept bytes ``model`` predicts, plus
+    the gradients."""
+    return PEAK_FACTOR * float(model.predict(batch_sizes(model, batch))) + GRADIENT_BYTES * parameters(module)
