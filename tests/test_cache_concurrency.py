@@ -1,17 +1,18 @@
 """One cache folder, several processes: builds never overlap, a rebuild never pulls files from under a reader.
 
-Every test runs real processes (``subprocess``, beside this one) on small generated data.
+Every test runs real processes beside this one (forked copies of it, :class:`forked.Script`) on small generated
+data.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
+import forked
 import pytest
 from fake_source import FakeSource, reads
 from synthetic_av2 import write_av2_scenario
@@ -23,9 +24,6 @@ from datamodules.cache_build import build_cache
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the cache locks are POSIX flock locks")
 
-TESTS = Path(__file__).resolve().parent
-ROOT = TESTS.parent
-ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS)]), "OMP_NUM_THREADS": "1"}
 
 _BUILDER = """
 import time
@@ -61,13 +59,13 @@ print("read", done, flush=True)
 """
 
 
-def _start(script: str) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV
-    )
+def _start(script: str, folder: Path) -> forked.Script:
+    """``script`` in a new process; its stderr in ``<folder>/helpers``."""
+    (folder / "helpers").mkdir(exist_ok=True)
+    return forked.Script(script, folder / "helpers" / f"{len(list((folder / 'helpers').iterdir()))}.err")
 
 
-def _wait_ready(process: subprocess.Popen[str], word: str = "ready") -> str:
+def _wait_ready(process: forked.Script, word: str = "ready") -> str:
     line = process.stdout.readline() if process.stdout is not None else ""
     if not line.startswith(word):
         _, err = process.communicate(timeout=60)
@@ -75,7 +73,7 @@ def _wait_ready(process: subprocess.Popen[str], word: str = "ready") -> str:
     return line
 
 
-def _finish(process: subprocess.Popen[str]) -> tuple[int, str, str]:
+def _finish(process: forked.Script) -> tuple[int, str, str]:
     out, err = process.communicate(timeout=180)
     return process.returncode, out, err
 
@@ -88,7 +86,7 @@ def test_two_preprocessing_runs_at_once_build_one_cache(tmp_path: Path) -> None:
     script = _BUILDER.format(
         root=str(tmp_path), count=count, delay=0.2, log=str(log), variant=0, go=str(go), cache=str(tmp_path / "cache")
     )
-    runs = [_start(script) for _ in range(2)]
+    runs = [_start(script, tmp_path) for _ in range(2)]
     for run in runs:
         _wait_ready(run)
     go.touch()
@@ -135,7 +133,7 @@ def test_no_rebuild_under_a_running_reader(
     directory = split_cache_dir(cache_dir, source)
     before = _snapshot(directory)
     make_dataset = f"dataset = ScenarioDataset({str(root)!r}, 'av2', 'train', cache_dir={str(cache_dir)!r}, quiet=True)"
-    reader = _start(_READER.format(make_dataset=make_dataset, stop=str(stop), begin=str(root)))
+    reader = _start(_READER.format(make_dataset=make_dataset, stop=str(stop), begin=str(root)), tmp_path)
     _wait_ready(reader, "started")
     assert _wait_ready(reader).split() == ["ready", "1"]
 
@@ -181,7 +179,7 @@ def test_a_reader_arriving_during_a_rebuild_waits_for_the_new_build(tmp_path: Pa
         f"dataset = ScenarioDataset(None, FakeSource({str(tmp_path)!r}, count={count}, variant=1, log_dir={str(log)!r}), "
         f"None, cache_dir={str(tmp_path / 'cache')!r}, quiet=True)"
     )
-    reader = _start(_READER.format(make_dataset=make_dataset, stop=str(go), begin=str(begin)))
+    reader = _start(_READER.format(make_dataset=make_dataset, stop=str(go), begin=str(begin)), tmp_path)
     rebuild = _start(
         _BUILDER.format(
             root=str(tmp_path),
@@ -191,7 +189,8 @@ def test_a_reader_arriving_during_a_rebuild_waits_for_the_new_build(tmp_path: Pa
             variant=1,
             go=str(go),
             cache=str(tmp_path / "cache"),
-        )
+        ),
+        tmp_path,
     )
     _wait_ready(rebuild)
     _wait_ready(reader, "started")

@@ -7,10 +7,9 @@ line naming the problem and what to fix, that no traceback is printed and that t
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
+import forked
 import pytest
 
 from gamdtp.cli import main
@@ -42,9 +41,7 @@ def _run_main(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int,
 
 def test_yaml_syntax_error_names_the_file_and_the_line(tmp_path: Path) -> None:
     config = _write(tmp_path / "broken.yaml", "trainer:\n  max_epochs: 3\n  callbacks: [a, b\nmodel: {}\n")
-    result = subprocess.run(
-        [sys.executable, "-m", "gamdtp", "fit", *CONFIGS, "--config", str(config)], capture_output=True, text=True
-    )
+    result = forked.run(["fit", *CONFIGS, "--config", str(config)], tmp_path / "fit.log", cwd=tmp_path)
     assert result.returncode == 2
     line = _single_error(result.stderr, "fit")
     assert str(config) in line and "invalid YAML" in line and "line 3" in line and "fix the syntax" in line
@@ -99,13 +96,13 @@ def test_wrong_type_on_the_command_line(capsys: pytest.CaptureFixture[str]) -> N
 @pytest.mark.slow
 def test_wrong_data_root_says_what_to_set(tmp_path: Path) -> None:
     root = tmp_path / "no_such_dataset"
-    result = subprocess.run(
+    result = forked.run(
         [
-            sys.executable, "-m", "gamdtp", "fit", *CONFIGS,
+            "fit", *CONFIGS,
             "--data.root", str(root), "--data.cache_dir", str(tmp_path / "cache"),
             "--trainer.default_root_dir", str(tmp_path / "run"),
         ],
-        capture_output=True, text=True,
+        tmp_path / "fit.log", cwd=tmp_path,
     )  # fmt: skip
     assert result.returncode == 2
     line = _single_error(result.stderr, "fit")

@@ -7,12 +7,11 @@ import multiprocessing
 import os
 import pickle
 import signal
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
+import forked
 import pandas as pd
 import pytest
 import torch
@@ -104,7 +103,7 @@ def test_sigkill_halfway_then_resume(tmp_path: Path) -> None:
     """Issue 9: a preprocessing run killed with SIGKILL leaves only complete files and resumes."""
     cache_root = tmp_path / "cache"
     script = _KILLED_RUN.format(tests=str(TESTS), root=str(tmp_path), cache=str(cache_root))
-    process = subprocess.Popen([sys.executable, "-c", script], start_new_session=True)
+    process = forked.Script(script, tmp_path / "killed_run.err")
     directory = split_cache_dir(cache_root, FakeSource(tmp_path))
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and process.poll() is None:
@@ -113,7 +112,7 @@ def test_sigkill_halfway_then_resume(tmp_path: Path) -> None:
         time.sleep(0.05)
     assert process.poll() is None, "the run ended before it could be killed"
     os.killpg(process.pid, signal.SIGKILL)  # the run and its workers
-    process.wait()
+    process.communicate(timeout=60)
     done = _scenario_files(directory)
     assert 4 <= len(done) < 16 and not (directory / cache.MANIFEST_NAME).exists()
     for name in done:

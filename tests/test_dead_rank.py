@@ -25,12 +25,11 @@ import os
 import re
 import signal
 import socket
-import sys
 import time
-import traceback
 from pathlib import Path
 from typing import Any
 
+import forked
 import pytest
 import torch
 import yaml
@@ -81,29 +80,6 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _rank(argv: list[str], env: dict[str, str], log: str, cwd: str) -> None:
-    """One process of the job (forked): ``gamdtp <argv>`` with ``env`` set, its output in ``log``; exits with the
-    command's status."""
-    stream = open(log, "w", buffering=1)  # noqa: SIM115 - open until os._exit
-    os.dup2(stream.fileno(), 1)
-    os.dup2(stream.fileno(), 2)
-    sys.stdout = sys.stderr = stream
-    os.chdir(cwd)
-    for name in ("PL_GLOBAL_SEED", "PL_SEED_WORKERS"):  # as a new process starts: no seed of this one
-        os.environ.pop(name, None)
-    os.environ.update(env)
-    code = 1
-    try:
-        from gamdtp.cli import main
-
-        code = main(argv)
-    except BaseException:  # noqa: BLE001 - printed, as an uncaught exception would be
-        traceback.print_exc()
-    finally:
-        stream.flush()
-        os._exit(code)
-
-
 class Job:
     """Generated scenes (cache built once), and ``gamdtp fit`` on ``world_size`` forked ranks."""
 
@@ -122,7 +98,7 @@ class Job:
         self.batches.mkdir()
         for split in ("train", "val"):  # built here: rank 0 building it would keep rank 1 waiting at a barrier
             self.command(["preprocess", "--dataset", "av2", "--root", str(self.root), "--split", split, "--quiet"])
-        import gamdtp.lightning_cli  # noqa: F401 - imported once here, not in every forked rank
+        forked.preload()  # imported once here, not in every forked rank
 
     def command(self, argv: list[str]) -> None:
         from gamdtp.cli import main
@@ -205,7 +181,6 @@ class Job:
             *extra,
         ]  # fmt: skip
         port = str(_free_port())
-        context = multiprocessing.get_context("fork")
         processes, logs = [], []
         start = time.monotonic()
         for rank in range(world_size):
@@ -214,9 +189,7 @@ class Job:
                 env |= {"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": port, "WORLD_SIZE": str(world_size)}
                 env |= {"NODE_RANK": "0", "LOCAL_RANK": str(rank)}
             logs.append(self.tmp / f"{name}.rank{rank}.log")
-            process = context.Process(target=_rank, args=(argv, env, str(logs[-1]), str(self.tmp)))
-            process.start()
-            processes.append(process)
+            processes.append(forked.start(argv, logs[-1], self.tmp, env))
         ended = self._wait(processes, start + JOIN_S, grace_s)
         for process in processes:  # a rank that still runs (hangs, or was stopped) goes now
             if process.exitcode is None:

@@ -1,6 +1,7 @@
 """Crash, preemption and resume: training runs are SIGKILLed, SIGTERMed or requeued halfway, then resumed.
 
-Training: ``gamdtp fit`` runs in a subprocess on a few generated Argoverse 2 scenes with a tiny
+Training: ``gamdtp fit`` runs in a forked process (:mod:`forked`: a new process without a new interpreter's
+start-up) on a few generated Argoverse 2 scenes with a tiny
 GAMDTP (fixed seed, CPU). A test-only callback (:class:`resume_helpers.SignalAtStep`) signals the
 process at the start of the batch after global step ``KILL_STEP``, in the middle of an epoch, right
 after ``ModelCheckpoint(every_n_train_steps)`` wrote that step's checkpoint. ``gamdtp fit --ckpt_path
@@ -38,17 +39,16 @@ import re
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
+import forked
 import pytest
 import torch
 import yaml
 from synthetic_av2 import write_av2_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-TESTS = Path(__file__).resolve().parent
 NUM_TRAIN = 3  # batches per epoch (batch size 1)
 MAX_EPOCHS = 2
 CHECKPOINT_EVERY = 2
@@ -62,11 +62,6 @@ AUGMENTED_RUNS = pytest.mark.xdist_group("resume_augmented")
 AUGMENTED = {"shuffle": True, "flip_p": 0.5, "agent_occlusion_ratio": 0.3, "lane_occlusion_ratio": 0.3}
 PLAIN = {"shuffle": False, "flip_p": 0.0, "agent_occlusion_ratio": 0.0, "lane_occlusion_ratio": 0.0}
 SLURM_JOB_ID = "4242"
-
-
-def _env(**extra: str) -> dict[str, str]:
-    path = os.pathsep.join([str(TESTS), str(ROOT), os.environ.get("PYTHONPATH", "")])
-    return {**os.environ, "PYTHONPATH": path, "OMP_NUM_THREADS": "1", "GAMDTP_DEBUG": "", **extra}
 
 
 def _config(tmp: Path, name: str, callbacks: list[dict], augmented: bool, num_workers: int) -> Path:
@@ -109,7 +104,7 @@ def _config(tmp: Path, name: str, callbacks: list[dict], augmented: bool, num_wo
 
 
 class Runs:
-    """The data, the configs and a helper that runs ``gamdtp fit`` in a subprocess."""
+    """The data, the configs and a helper that runs ``gamdtp fit`` (forked where a signal stops it)."""
 
     def __init__(self, tmp: Path) -> None:
         self.tmp = tmp
@@ -150,8 +145,8 @@ class Runs:
                 "init_args": {"step": KILL_STEP, "signals": list(signals), "process_group": process_group},
             })  # fmt: skip
         name = record or run_dir.name
-        command = [
-            sys.executable, "-m", "gamdtp", "fit",
+        argv = [
+            "fit",
             "--config", str(ROOT / "configs" / "av2.yaml"),
             "--config", str(ROOT / "configs" / "cpu_tiny.yaml"),
             *(["--config", str(ROOT / "configs" / "slurm_requeue.yaml")] if slurm else []),
@@ -162,17 +157,16 @@ class Runs:
             "--trainer.default_root_dir", str(run_dir),
         ]  # fmt: skip
         if ckpt_path is not None:
-            command += ["--ckpt_path", ckpt_path]
-        if not signals and not slurm:  # nothing to kill: the run need not pay a new interpreter's start-up
-            return self._fit_here(command[3:])
-        env = _env(**self.slurm_variables()) if slurm else _env()
-        return subprocess.run(
-            command, capture_output=True, text=True, env=env, timeout=TIMEOUT, cwd=self.tmp, start_new_session=True
-        )
+            argv += ["--ckpt_path", ckpt_path]
+        if not signals and not slurm:  # nothing to signal: the run is this process's
+            return self._fit_here(argv)
+        env = {"GAMDTP_DEBUG": "", **(self.slurm_variables() if slurm else {})}
+        log = self.tmp / f"{name}.{len(list(self.tmp.glob(f'{name}.*.log')))}.log"
+        return forked.run(argv, log, cwd=self.tmp, env=env, timeout=TIMEOUT)
 
     def _fit_here(self, argv: list[str]) -> subprocess.CompletedProcess[str]:
         """``gamdtp <argv>`` in this process (the runs that no signal stops: uninterrupted runs and resumes), in the
-        folder and environment a subprocess gets; what Lightning leaves in ``os.environ`` is taken back after."""
+        folder and environment a forked run gets; what Lightning leaves in ``os.environ`` is taken back after."""
         from gamdtp.cli import main
 
         with pytest.MonkeyPatch.context() as patch:
@@ -485,7 +479,7 @@ NUM_SCENES = 24
 
 def _preprocess_command(root: Path, cache: Path, num_workers: int) -> list[str]:
     return [
-        sys.executable, "-m", "gamdtp", "preprocess", "--dataset", "av2", "--root", str(root), "--split", "train",
+        "preprocess", "--dataset", "av2", "--root", str(root), "--split", "train",
         "--cache-dir", str(cache), "--num-workers", str(num_workers), "--quiet",
         "--num-historical-steps", "8", "--num-future-steps", "8",
     ]  # fmt: skip
@@ -518,19 +512,16 @@ def test_killed_preprocessing_leaves_no_partial_file_and_resumes(num_workers: in
             num_segments_along=1,
         )
     folder = cache / "av2_train"
-    process = subprocess.Popen(
-        _preprocess_command(root, cache, num_workers),
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(), start_new_session=True,
-    )  # fmt: skip
+    process = forked.start(_preprocess_command(root, cache, num_workers), tmp_path / "killed.log", cwd=tmp_path)
     deadline = time.monotonic() + TIMEOUT
-    while time.monotonic() < deadline and process.poll() is None:
+    while time.monotonic() < deadline and process.exitcode is None:
         if folder.is_dir() and len(_scenario_files(folder)) >= 3:
             os.killpg(process.pid, signal.SIGKILL)
             break
         time.sleep(0.002)
-    stdout, stderr = process.communicate(timeout=TIMEOUT)
-    assert process.returncode == -signal.SIGKILL, (
-        f"preprocessing finished before it could be killed:\n{stdout.decode()}{stderr.decode()}"
+    code = forked.wait(process, TIMEOUT)
+    assert code == -signal.SIGKILL, (
+        f"preprocessing finished before it could be killed:\n{(tmp_path / 'killed.log').read_text()}"
     )
 
     finished = _scenario_files(folder)
@@ -543,12 +534,10 @@ def test_killed_preprocessing_leaves_no_partial_file_and_resumes(num_workers: in
 
     time.sleep(0.5)  # nothing of the killed run may still be writing
     assert _scenario_files(folder) == finished
-    result = subprocess.run(
-        _preprocess_command(root, cache, num_workers), capture_output=True, text=True, env=_env(), timeout=TIMEOUT
-    )
+    result = forked.run(_preprocess_command(root, cache, num_workers), tmp_path / "rerun.log", cwd=tmp_path)
     assert result.returncode == 0, result.stderr
-    counts = re.search(r"(\d+) scenarios, (\d+) written, (\d+) already cached, (\d+) skipped", result.stdout)
-    assert counts, result.stdout
+    counts = re.search(r"(\d+) scenarios, (\d+) written, (\d+) already cached, (\d+) skipped", result.stderr)
+    assert counts, result.stderr
     assert [int(value) for value in counts.groups()] == [NUM_SCENES, NUM_SCENES - len(finished), len(finished), 0]
     after = _scenario_files(folder)
     assert len(after) == NUM_SCENES
