@@ -54,6 +54,7 @@ def test_a_memory_model_far_from_the_measured_peak_fails_the_check(tmp_path: Pat
     assert row["peak_over_predicted"] == row["peak_bytes"] / 2**20 > 1.25
 
 
+@pytest.mark.slow
 def test_the_paper_configuration_is_predicted_by_its_stored_model() -> None:
     """The check's AV2 module (dropout 0) is predicted by ``benchmarks/results/memory_models/av2.json`` (fit with
     dropout 0.1), not by the HPNet configuration's model; the tiny one has none stored."""
