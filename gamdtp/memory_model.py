@@ -25,7 +25,14 @@ from typing import Any
 import numpy as np
 from torch_geometric.data import Batch
 
-from datamodules.memory_sizes import SIZES, MemoryModel, SizeSpec, fit_from_measurements, module_step_bytes
+from datamodules.memory_sizes import (
+    SIZES,
+    MemoryModel,
+    SizeSpec,
+    fit_from_measurements,
+    module_step_bytes,
+    scene_sizes,
+)
 
 GIB = 2**30
 RESERVED_BYTES = int(1.5 * GIB)
@@ -156,18 +163,14 @@ def stored_model(module: Any, folder: Path = STORED_MODELS) -> tuple[MemoryModel
 def fit_now(module: Any, graphs: Sequence[Any]) -> MemoryModel:  # noqa: ANN401
     """A model of ``module`` fit on ``graphs`` (scenes with targets) as a run fits its own at its start
     (:func:`~datamodules.memory_sizes.fit_from_measurements`), the steps measured on the module's device."""
-    from datamodules.memory_sizes import scene_sizes
-
     spec = size_spec(module)
     sizes = np.stack([scene_sizes(graph, spec) for graph in graphs])
     measure = Measurements(module, graphs)
-    return fit_from_measurements(sizes, lambda batch: measure(batch), spec)
+    return fit_from_measurements(sizes, measure, spec)
 
 
 def batch_sizes(model: MemoryModel, batch: Batch) -> np.ndarray:
     """The :data:`SIZES` of ``batch`` (the sum of its scenes') under ``model``'s spec, ``[len(SIZES)]``."""
-    from datamodules.memory_sizes import scene_sizes
-
     scenes = batch.cpu().to_data_list()
     return np.sum([scene_sizes(scene, model.spec) for scene in scenes], axis=0)
 
