@@ -1,7 +1,8 @@
 """Checkpoints outlive refactors (``gamdtp.checkpoint_format``).
 
 The checkpoint of format 1 committed in ``tests/data/checkpoint_format1/`` (written before checkpoints recorded
-their format) loads through every reader and reproduces the predictions it gave when it was written, to 1e-6;
+their format) loads through every reader and reproduces the predictions it gave when it was written, to 1e-6 plus
+four float32 rounding steps of the largest coordinate (another CPU's kernels may sum in another order);
 an older format is migrated (a parameter and an option renamed, through a registered migration), a newer or
 unknown one is one line naming both formats.
 """
@@ -37,6 +38,9 @@ from gamdtp.model import GAMDTPModule
 
 ROOT = Path(__file__).resolve().parents[1]
 ATOL = 1e-6
+ULPS = 4
+"""The trajectories are computed in float32: coordinates up to ~30 m are resolved to 2-4e-6 (one rounding step), so
+agreement beyond a few steps cannot hold on every CPU (1.9e-6 apart on an AMD EPYC, 0 on the machine that wrote it)."""
 WORLD = ("world_trajectories", "world_probabilities")
 
 
@@ -57,8 +61,11 @@ def stored() -> dict[str, Any]:
 
 
 def _assert_reproduces(found: dict[str, Tensor], expected: dict[str, Tensor]) -> None:
+    local = torch.load(EXPECTED, map_location="cpu", weights_only=True)["trajectories"]  # (callers pass subsets)
+    resolution = torch.finfo(torch.float32).eps * float(local.abs().max())  # [m]
     for name in found:
-        torch.testing.assert_close(found[name], expected[name], rtol=0, atol=ATOL, msg=lambda text: f"{name}: {text}")
+        atol = ATOL + ULPS * resolution if "trajectories" in name else ATOL  # world ones: float32 local + origin
+        torch.testing.assert_close(found[name], expected[name], rtol=0, atol=atol, msg=lambda text: f"{name}: {text}")
 
 
 def _edited(tmp_path: Path, edit: Callable[[dict[str, Any]], None], name: str = "edited.ckpt") -> Path:
