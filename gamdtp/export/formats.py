@@ -3,7 +3,9 @@
 ``export_network(network, "onnx" | "pt2", path)`` traces :class:`~gamdtp.export.program.GAMDTPProgram`
 once with ``torch.export`` (every size dynamic, from :func:`~gamdtp.export.example.example_scene`) and then
 
-* ``onnx``: converts the traced program with the dynamo-based ``torch.onnx.export`` (for onnxruntime);
+* ``onnx``: converts the traced program with the dynamo-based ``torch.onnx.export`` (for onnxruntime) and
+  the exporter's optimizer, less one costly rule that finds nothing here
+  (:mod:`gamdtp.export.onnx_optimizer`);
 * ``pt2``: compiles it with AOTInductor into a package (``torch._inductor.aoti_compile_and_package``)
   that ``torch._inductor.aoti_load_package`` runs with no Python model code.
 
@@ -35,6 +37,7 @@ from torch import Tensor, nn
 from torch_geometric.data import Batch, HeteroData
 
 from datamodules._optional import require
+from gamdtp.export import onnx_optimizer
 from gamdtp.export.example import example_scene
 from gamdtp.export.inputs import prepare
 from gamdtp.export.program import GAMDTPProgram
@@ -137,6 +140,7 @@ def _write_graph(
         _exporter_errors("the ONNX exporter", lambda: trace(program, inputs)),
         _ModuleStack(program) as stack,
         _size_oblivious(),
+        onnx_optimizer.without_slices_split(),
     ):
         try:
             onnx_program = torch.onnx.export(
