@@ -9,6 +9,7 @@ unknown one is one line naming both formats.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -60,11 +61,16 @@ def stored() -> dict[str, Any]:
     return torch.load(CHECKPOINT, map_location="cpu", weights_only=True)
 
 
-def _assert_reproduces(found: dict[str, Tensor], expected: dict[str, Tensor]) -> None:
+@functools.cache
+def _trajectory_atol() -> float:
+    """``ATOL`` plus ``ULPS`` float32 rounding steps of the largest committed local coordinate [m]."""
     local = torch.load(EXPECTED, map_location="cpu", weights_only=True)["trajectories"]  # (callers pass subsets)
-    resolution = torch.finfo(torch.float32).eps * float(local.abs().max())  # [m]
+    return ATOL + ULPS * torch.finfo(torch.float32).eps * float(local.abs().max())
+
+
+def _assert_reproduces(found: dict[str, Tensor], expected: dict[str, Tensor]) -> None:
     for name in found:
-        atol = ATOL + ULPS * resolution if "trajectories" in name else ATOL  # world ones: float32 local + origin
+        atol = _trajectory_atol() if "trajectories" in name else ATOL  # world ones: float32 local + origin
         torch.testing.assert_close(found[name], expected[name], rtol=0, atol=atol, msg=lambda text: f"{name}: {text}")
 
 

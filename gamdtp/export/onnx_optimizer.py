@@ -3,8 +3,9 @@
 ``torch.onnx.export(..., optimize=True)`` runs onnxscript's optimizer on the converted graph: constant folding and
 the default pattern rewrite rules, twice, then the clean-up passes and the fusions. On GAMDTP's graphs one of those
 rules, ``SlicesSplit`` (two ``Slice`` nodes of one input that cut its last axis in halves become one ``Split``), is
-about nine tenths of the optimizer's time: it matches a two-output pattern against every pair of nodes, and our
-graphs hold no such pair (the converter writes most slices with a ``steps`` input, which the rule's pattern lacks).
+about nine tenths of the optimizer's time: it matches a two-output pattern against every pair of nodes, and on our
+graphs it rewrites nothing (the converter writes most slices with a ``steps`` input, which the rule's pattern lacks;
+the scene and streaming graphs keep four halves pairs of the others, which the default export keeps too).
 Measured on the test network's scene graph (9060 converted nodes): the optimizer 79.7 s of CPU with the rule, 7.8 s
 without, the two optimised graphs byte-identical (3128 nodes); ``benchmarks/bench_onnx_optimizer.py`` compares whole
 exports.
