@@ -21,7 +21,13 @@ from torch_geometric.data import Batch
 from datamodules.graph import build_graph
 from gamdtp.cli import main
 from gamdtp.export import GAMDTPProgram, prepare
-from gamdtp.export.formats import ExportedGAMDTP, ExportError, example_inputs, export_network, trace
+from gamdtp.export.formats import (
+    ExportedGAMDTP,
+    ExportError,
+    ExportTraces,
+    example_inputs,
+    export_network,
+)
 from gamdtp.export.inputs import check_exportable
 from gamdtp.layers.causal_conv import _shifted_sum, causal_depthwise_conv1d
 from gamdtp.layers.gam import SequenceLayout
@@ -194,15 +200,16 @@ EXPORTED = pytest.mark.xdist_group("export_scene")
 
 
 class _TracedProgram:
-    """The ``torch.export`` graph that the pt2 format compiles with AOTInductor, run as a module (what
-    AOTInductor is given, checked without its minutes of C++ compilation)."""
+    """The ``torch.export`` graph that the pt2 format compiles with AOTInductor (and the onnx format converts),
+    run as a module (what AOTInductor is given, checked without its minutes of C++ compilation)."""
 
     format = "torch.export"
 
-    def __init__(self, network: GAMDTP) -> None:
+    def __init__(self, network: GAMDTP, traces: ExportTraces) -> None:
         inputs = example_inputs(network.config)
         program = GAMDTPProgram(network, list(inputs)).eval()
-        self.module, self.input_names = trace(program, inputs).module(), list(inputs)
+        traces.get("network", program, inputs)
+        self.module, self.input_names = traces.module("network"), list(inputs)
         self.config = network.config
         self.output_names = list(program.output_names)
 
@@ -213,16 +220,19 @@ class _TracedProgram:
 
 @pytest.fixture(scope="module")
 def exported(checkpoint: Path) -> Callable[[str], ExportedGAMDTP | _TracedProgram]:
-    """``gamdtp export`` of the checkpoint, loaded, per format (on first use)."""
+    """The checkpoint's network exported, loaded, per format (on first use), from one ``torch.export`` trace (the
+    formats share an :class:`ExportTraces`; ``gamdtp export`` runs the same :func:`export_network`, its command line
+    is tested in tests/test_export_messages.py)."""
     cache: dict[str, ExportedGAMDTP | _TracedProgram] = {}
+    network = _eager(checkpoint)
+    traces = ExportTraces(network)
 
     def get(format: str) -> ExportedGAMDTP | _TracedProgram:
         if format not in cache:
             if format == "torch.export":
-                cache[format] = _TracedProgram(_eager(checkpoint))
+                cache[format] = _TracedProgram(network, traces)
             else:
-                path = checkpoint.with_name(f"tiny.{format}")
-                assert main(["export", "--ckpt_path", str(checkpoint), "--format", format, "--output", str(path)]) == 0
+                path = export_network(network, format, checkpoint.with_name(f"tiny.{format}"), traces=traces)
                 meta = json.loads(path.with_name(path.name + ".json").read_text())
                 assert meta["format"] == format and meta["config"]["num_historical_steps"] == H
                 cache[format] = ExportedGAMDTP(path)

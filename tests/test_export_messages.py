@@ -39,14 +39,16 @@ class _FakeOnnxProgram:
 
 @pytest.fixture
 def fake_onnx(monkeypatch: pytest.MonkeyPatch) -> list[str]:
-    """``torch.onnx.export`` replaced: it records the programs it was given, waits a little, writes a placeholder."""
+    """``torch.export`` and ``torch.onnx.export`` replaced: the trace is the program's class name, the conversion
+    records the traces it was given, waits a little, writes a placeholder."""
     exported: list[str] = []
 
-    def export(program: torch.nn.Module, *args: object, **kwargs: object) -> _FakeOnnxProgram:
-        exported.append(type(program).__name__)
+    def export(program: str, *args: object, **kwargs: object) -> _FakeOnnxProgram:
+        exported.append(program)
         time.sleep(0.25)  # several heartbeats
         return _FakeOnnxProgram()
 
+    monkeypatch.setattr(formats, "trace", lambda program, inputs: type(program).__name__)
     monkeypatch.setattr(torch.onnx, "export", export)
     monkeypatch.setattr(export_cli, "HEARTBEAT_SECONDS", 0.05)
     return exported
@@ -65,12 +67,14 @@ def test_export_prints_its_phases_and_the_full_paths(
     for phase in (
         "loading",
         "preparing the example inputs",
-        "tracing the network with torch.export and converting it to ONNX",
+        "tracing the network with torch.export",
+        "converting the network to ONNX",
         f"writing {output}",
     ):
         assert phase in text, text
-    assert "... still running: tracing the network" in text  # the heartbeat while the exporter runs
-    assert text.index("loading") < text.index("preparing") < text.index("tracing") < text.index("writing")
+    assert "... still running: converting the network to ONNX" in text  # the heartbeat while the exporter runs
+    order = [text.index(phase) for phase in ("loading", "preparing", "tracing", "converting", "writing")]
+    assert order == sorted(order), text
     (result,) = captured.out.splitlines()
     assert result.startswith(f"gamdtp export: wrote {output} and {output}.json in ")
     assert f"gamdtp.export.formats.ExportedGAMDTP('{output}')" in result
@@ -86,7 +90,7 @@ def test_streaming_export_names_all_three_files(
     assert main([*argv, "--streaming"]) == 0
     captured = capsys.readouterr()
     assert fake_onnx == ["MapProgram", "StreamingProgram"]
-    assert "converting it to ONNX" in captured.err and "the map encoder" in captured.err
+    assert "converting the map encoder to ONNX" in captured.err and "converting the streaming step" in captured.err
     map_file = output.with_name("step.map.onnx")
     assert captured.out.startswith(f"gamdtp export: wrote {output}, {map_file} and {output}.json in ")
     assert "ExportedStreaming(" in captured.out
@@ -103,3 +107,26 @@ def test_pt2_export_says_it_compiles(tmp_path: Path, monkeypatch: pytest.MonkeyP
         "tracing the network with torch.export (every size dynamic)",
         f"compiling the network with AOTInductor (a C++ compilation: the longest step) -> {path}",
     ]
+
+
+def test_one_trace_serves_every_format(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fake_onnx: list[str]) -> None:
+    """An :class:`ExportTraces` passed to several exports traces each program once; another network's is refused."""
+    from gamdtp.network import GAMDTP
+
+    traced: list[str] = []
+
+    def trace(program: torch.nn.Module, inputs: object) -> str:
+        traced.append(type(program).__name__)
+        return type(program).__name__
+
+    monkeypatch.setattr(formats, "trace", trace)
+    monkeypatch.setattr(torch._inductor, "aoti_compile_and_package", lambda _, package_path: Path(package_path).touch())
+    network = GAMDTP(**TINY)
+    traces = formats.ExportTraces(network)
+    formats.export_network(network, "onnx", tmp_path / "m.onnx", traces=traces)
+    formats.export_network(network, "pt2", tmp_path / "m.pt2", traces=traces)
+    assert traced == ["GAMDTPProgram"] and fake_onnx == ["GAMDTPProgram"] and "network" in traces
+    formats.export_network(network, "onnx", tmp_path / "s.onnx", streaming=True, traces=traces)
+    assert traced == ["GAMDTPProgram", "MapProgram", "StreamingProgram"]
+    with pytest.raises(ValueError, match="another network"):
+        formats.export_network(GAMDTP(**TINY), "onnx", tmp_path / "x.onnx", traces=traces)

@@ -17,9 +17,8 @@ import torch
 from torch_geometric.data import Batch
 
 from datamodules.graph import build_graph
-from gamdtp.cli import main
 from gamdtp.export import MapProgram, ProgramStreamingPredictor, StreamingProgram, StreamingSpec
-from gamdtp.export.formats import ExportedGAMDTP, ExportedStreaming, trace
+from gamdtp.export.formats import ExportedGAMDTP, ExportedStreaming, ExportTraces, export_network
 from gamdtp.export.streaming import eager_streaming, example_step_inputs
 from gamdtp.layers.gam import SequenceLayout
 from gamdtp.layers.mamba2 import Mamba2
@@ -153,12 +152,15 @@ FORMATS = ["onnx", "torch.export", pytest.param("pt2", marks=AOTI)]
 EXPORTED = pytest.mark.xdist_group("export_streaming")
 
 
-def _traced(network: GAMDTP) -> Callable[[object], ProgramStreamingPredictor]:
-    """The ``torch.export`` graphs that the pt2 format compiles with AOTInductor, run as modules."""
+def _traced(network: GAMDTP, traces: ExportTraces) -> Callable[[object], ProgramStreamingPredictor]:
+    """The ``torch.export`` graphs that the pt2 format compiles with AOTInductor (and the onnx format converts), run
+    as modules."""
     spec, map_inputs, step_inputs = example_step_inputs(network)
     map_program = MapProgram(network).eval()
     step_program = StreamingProgram(network, spec, list(step_inputs)).eval()
-    map_module, step_module = trace(map_program, map_inputs).module(), trace(step_program, step_inputs).module()
+    traces.get("map", map_program, map_inputs)
+    traces.get("step", step_program, step_inputs)
+    map_module, step_module = traces.module("map"), traces.module("step")
 
     def run(module: torch.nn.Module, program: torch.nn.Module) -> Callable:
         return lambda x: dict(zip(program.output_names, module(*(x[name] for name in program.input_names))))
@@ -170,17 +172,19 @@ def _traced(network: GAMDTP) -> Callable[[object], ProgramStreamingPredictor]:
 
 @pytest.fixture(scope="module")
 def streaming(checkpoint: Path) -> Callable[[str], Callable[[object], ProgramStreamingPredictor]]:
-    """``gamdtp export --streaming`` of the checkpoint, loaded, per format (on first use): scene -> predictor."""
+    """The checkpoint's streaming export, loaded, per format (on first use): scene -> predictor; the formats share
+    one trace of each program (an :class:`ExportTraces`; ``gamdtp export --streaming`` runs the same
+    :func:`export_network`, its command line is tested in tests/test_export_messages.py)."""
     cache: dict[str, Callable[[object], ProgramStreamingPredictor]] = {}
+    network = _eager(checkpoint)
+    traces = ExportTraces(network)
 
     def get(format: str) -> Callable[[object], ProgramStreamingPredictor]:
         if format not in cache:
             if format == "torch.export":
-                cache[format] = _traced(_eager(checkpoint))
+                cache[format] = _traced(network, traces)
             else:
-                path = checkpoint.with_name(f"step.{format}")
-                args = ["export", "--ckpt_path", str(checkpoint), "--format", format, "--output", str(path)]
-                assert main([*args, "--streaming"]) == 0
+                path = export_network(network, format, checkpoint.with_name(f"step.{format}"), True, traces=traces)
                 assert path.is_file() and path.with_name(f"step.map.{format}").is_file()
                 meta = json.loads(path.with_name(path.name + ".json").read_text())
                 assert meta["program"] == "streaming" and meta["map"]["file"] == f"step.map.{format}"

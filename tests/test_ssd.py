@@ -246,3 +246,12 @@ def test_benchmark_script_runs(capsys: pytest.CaptureFixture[str]) -> None:
     assert bench.main(["--nseq", "2", "--lengths", "3", "--repeats", "1", "--chunk-size", "2"]) == 0
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 3 |")]
     assert len(rows) == 2  # one row in the wall-clock table, one in the CPU-time table
+
+
+def test_compute_dtype_is_torchs_promotion_with_float32() -> None:
+    from gamdtp.layers.ssd import cast, compute_dtype
+
+    for dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64):
+        assert compute_dtype(dtype) == torch.promote_types(dtype, torch.float32)
+    x = torch.randn(3)
+    assert cast(x, torch.float32) is x and cast(x, torch.float64).dtype == torch.float64

@@ -16,7 +16,8 @@ config; :class:`ExportedGAMDTP` reads both and runs a :class:`~datamodules.graph
 ``export_network(..., streaming=True)`` exports the streaming step instead
 (:mod:`gamdtp.export.streaming`: the step graph at ``path``, the map encoder's graph at
 ``<stem>.map<suffix>``, the cache keys in the ``.json``); :class:`ExportedStreaming` runs it frame by
-frame.
+frame. An :class:`ExportTraces` passed to several exports of one network (formats) keeps its traced
+programs, so each is traced once.
 
 A failure of the exporter is re-raised as :class:`ExportError`, naming the sub-module (its path in the
 network and its class) and the operator where it happened, not as the exporter's traceback.
@@ -65,12 +66,47 @@ def example_inputs(config: GAMDTPConfig) -> dict[str, Tensor]:
     return {name: value.clone() for name, value in prepare(config, Batch.from_data_list(scenes)).items()}
 
 
+class ExportTraces:
+    """The ``torch.export`` programs of one network's exports, traced on first use and kept by name
+    (``"network"``; ``"map"`` and ``"step"`` for a streaming export).
+
+    Every format converts the same traced program, so exporting one network to several formats (or
+    also running a traced program as a module, :meth:`module`) traces each program once: pass one
+    ``ExportTraces`` to each :func:`export_network` call."""
+
+    def __init__(self, network: GAMDTP) -> None:
+        self.network = network
+        self._programs: dict[str, torch.export.ExportedProgram] = {}
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._programs
+
+    def get(
+        self,
+        name: str,
+        program: nn.Module,
+        inputs: dict[str, Tensor],
+        say: Callable[[str], None] = lambda _: None,
+        what: str = "the program",
+    ) -> torch.export.ExportedProgram:
+        """The program kept as ``name``, or ``program`` traced on ``inputs`` (:func:`trace`) and kept."""
+        if name not in self._programs:
+            say(f"tracing {what} with torch.export (every size dynamic)")
+            self._programs[name] = trace(program, inputs)
+        return self._programs[name]
+
+    def module(self, name: str) -> nn.Module:
+        """The traced program ``name`` as a module (what AOTInductor compiles), run without the model code."""
+        return self._programs[name].module()
+
+
 def export_network(
     network: GAMDTP,
     format: str,
     path: str | Path,
     streaming: bool = False,
     progress: Callable[[str], None] | None = None,
+    traces: ExportTraces | None = None,
 ) -> Path:
     """Export ``network`` (float32, eval mode) to ``path`` in ``format`` and write ``<path>.json``.
 
@@ -78,11 +114,17 @@ def export_network(
     and the map encoder (:class:`~gamdtp.export.streaming.MapProgram`) next to it, at
     ``<stem>.map<suffix>``, instead of the whole network on whole scenes.
 
-    ``progress``: called with a short line as each phase starts (``gamdtp export`` prints them)."""
+    ``progress``: called with a short line as each phase starts (``gamdtp export`` prints them).
+
+    ``traces``: the traced programs of earlier exports of ``network`` (:class:`ExportTraces`): those it
+    holds are converted without tracing again, the others are traced and added to it."""
     if format not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got {format!r}")
+    if traces is not None and traces.network is not network:
+        raise ValueError("export_network: traces holds the programs of another network")
     say = progress or (lambda _: None)
     path = Path(path)
+    traces = ExportTraces(network) if traces is None else traces
     network = network.float().eval()
     meta: dict[str, Any] = {"format": format, "program": "streaming" if streaming else "scene"}
     if streaming:
@@ -90,7 +132,8 @@ def export_network(
         spec, map_inputs, inputs = example_step_inputs(network)
         program: nn.Module = StreamingProgram(network, spec, list(inputs)).eval()
         map_program = MapProgram(network).eval()
-        _write_graph(map_program, map_inputs, format, _map_path(path), say, "the map encoder")
+        exported = traces.get("map", map_program, map_inputs, say, "the map encoder")
+        _write_graph(exported, map_program, format, _map_path(path), say, "the map encoder")
         meta["map"] = {
             "file": _map_path(path).name,
             "inputs": list(map_program.input_names),
@@ -101,7 +144,10 @@ def export_network(
         say("preparing the example inputs (two synthetic scenes)")
         inputs = example_inputs(network.config)
         program = GAMDTPProgram(network, list(inputs)).eval()
-    _write_graph(program, inputs, format, path, say, "the streaming step" if streaming else "the network")
+    what = "the streaming step" if streaming else "the network"
+    _write_graph(
+        traces.get("step" if streaming else "network", program, inputs, say, what), program, format, path, say, what
+    )
     meta.update(
         {
             "inputs": list(inputs),
@@ -115,47 +161,32 @@ def export_network(
 
 
 def _write_graph(
+    exported: torch.export.ExportedProgram,
     program: nn.Module,
-    inputs: dict[str, Tensor],
     format: str,
     path: Path,
     say: Callable[[str], None] = lambda _: None,
     what: str = "the program",
 ) -> None:
-    """``program`` (its ``output_names``) traced on ``inputs`` and written to ``path`` in ``format``;
-    ``say`` is told of each phase (``what``: the program's name in those lines)."""
+    """``exported`` (the trace of ``program``, named by its ``input_names`` and ``output_names``) written to
+    ``path`` in ``format``; ``say`` is told of each phase (``what``: the program's name in those lines)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     if format == "pt2":
-        say(f"tracing {what} with torch.export (every size dynamic)")
-        exported = trace(program, inputs)
         say(f"compiling {what} with AOTInductor (a C++ compilation: the longest step) -> {path}")
-        with _exporter_errors("AOTInductor", lambda: exported):
+        with _exporter_errors("AOTInductor", exported):
             torch._inductor.aoti_compile_and_package(exported, package_path=str(path))
         return
     for module in ("onnx", "onnxscript"):
         require(module, "ONNX export")
-    say(f"tracing {what} with torch.export and converting it to ONNX (the longest step)")
-    # the exporter traces the module itself (an ExportedProgram's guard function breaks its decompositions)
-    with (
-        _exporter_errors("the ONNX exporter", lambda: trace(program, inputs)),
-        _ModuleStack(program) as stack,
-        _size_oblivious(),
-        onnx_optimizer.without_slices_split(),
-    ):
-        try:
-            onnx_program = torch.onnx.export(
-                program,
-                tuple(inputs.values()),
-                dynamic_shapes=(_dynamic(inputs),),
-                dynamo=True,
-                input_names=list(inputs),
-                output_names=list(program.output_names),
-                verbose=False,
-            )
-        except Exception as error:
-            if stack.stack:  # failed while tracing
-                raise _trace_error(stack, error) from error
-            raise
+    say(f"converting {what} to ONNX (decompositions, translation, the optimizer: the longest step)")
+    with _exporter_errors("the ONNX exporter", exported), _size_oblivious(), onnx_optimizer.without_slices_split():
+        onnx_program = torch.onnx.export(
+            exported,
+            input_names=list(program.input_names),
+            output_names=list(program.output_names),
+            dynamo=True,
+            verbose=False,
+        )
     say(f"writing {path}")
     onnx_program.save(str(path))
 
@@ -304,9 +335,9 @@ class _ModuleStack:
 
 
 @contextlib.contextmanager
-def _exporter_errors(exporter: str, traced: Callable[[], torch.export.ExportedProgram]) -> Iterator[None]:
+def _exporter_errors(exporter: str, traced: torch.export.ExportedProgram) -> Iterator[None]:
     """Re-raise a failure of ``exporter`` as :class:`ExportError` naming the module that holds the graph
-    node it names (``nn_module_stack`` of that node in the program ``traced()`` returns)."""
+    node it names (``nn_module_stack`` of that node in ``traced``, the program it converts)."""
     try:
         yield
     except ExportError:
@@ -316,7 +347,7 @@ def _exporter_errors(exporter: str, traced: Callable[[], torch.export.ExportedPr
         node = re.search(r"node %(\w+)", text)
         where, operator = "the program", ""
         if node is not None:
-            found = [n for n in traced().graph.nodes if n.name == node.group(1)]
+            found = [n for n in traced.graph.nodes if n.name == node.group(1)]
             if found:
                 operator = f" at {found[0].target}"
                 stack = found[0].meta.get("nn_module_stack") or {}

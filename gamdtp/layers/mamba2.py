@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from gamdtp.layers.causal_conv import causal_depthwise_conv1d
-from gamdtp.layers.ssd import ssd_step
+from gamdtp.layers.ssd import cast, compute_dtype, ssd_step
 from gamdtp.layers.ssd_backends import ssd_scan_auto
 
 __all__ = ["GatedRMSNorm", "Mamba2", "Mamba2State"]
@@ -55,11 +55,11 @@ class GatedRMSNorm(nn.Module):
 
     def forward(self, y: Tensor, z: Tensor) -> Tensor:
         """``y``, ``z``: ``[..., dim]`` -> ``[..., dim]``."""
-        cdtype = torch.promote_types(y.dtype, torch.float32)
-        u = y.to(cdtype) * F.silu(z.to(cdtype))  # [..., dim]
+        cdtype = compute_dtype(y.dtype)
+        u = cast(y, cdtype) * F.silu(cast(z, cdtype))  # [..., dim]
         u = u.unflatten(-1, (self.dim // self.group_size, self.group_size))  # [..., groups, group_size]
         u = u * torch.rsqrt(u.pow(2).mean(dim=-1, keepdim=True) + self.eps)
-        return (u.flatten(-2) * self.weight.to(cdtype)).to(y.dtype)  # [..., dim]
+        return cast(u.flatten(-2) * cast(self.weight, cdtype), y.dtype)  # [..., dim]
 
 
 class Mamba2(nn.Module):
@@ -307,7 +307,7 @@ class Mamba2(nn.Module):
             mask=mask,
             return_final_state=return_state,
         )  # [b, L, H, P], [b, H, P, N] | None
-        y = y + x_ssm * self.D.unsqueeze(-1).to(x_ssm.dtype)  # D skip, [b, L, H, P]
+        y = y + x_ssm * cast(self.D, x_ssm.dtype).unsqueeze(-1)  # D skip, [b, L, H, P]
         normed = self.norm(y.flatten(-2), z)  # [b, L, d_inner]
         return normed, new_ssm_state
 
@@ -342,7 +342,7 @@ class Mamba2(nn.Module):
             ssm_state,
             mask_t,
         )  # [b, H, P], [b, H, P, N]
-        y = y + x_ssm * self.D.unsqueeze(-1).to(x_ssm.dtype)  # [b, H, P]
+        y = y + x_ssm * cast(self.D, x_ssm.dtype).unsqueeze(-1)  # [b, H, P]
         out = self.out_proj(self.norm(y.flatten(-2), z))  # [b, d_model]
         if mask_t is not None:
             window = torch.where(mask_t[:, None, None], window, conv_state.to(window.dtype))
@@ -351,12 +351,12 @@ class Mamba2(nn.Module):
 
     def _dt(self, dt: Tensor) -> Tensor:
         """Δ = softplus(δ + dt_bias) in at least fp32, ``[..., heads]``."""
-        cdtype = torch.promote_types(dt.dtype, torch.float32)
-        return F.softplus(dt.to(cdtype) + self.dt_bias.to(cdtype))
+        cdtype = compute_dtype(dt.dtype)
+        return F.softplus(cast(dt, cdtype) + cast(self.dt_bias, cdtype))
 
     def _A(self) -> Tensor:
         """A = -exp(A_log) in at least fp32, ``[heads]``."""
-        return -torch.exp(self.A_log.to(torch.promote_types(self.A_log.dtype, torch.float32)))
+        return -torch.exp(cast(self.A_log, compute_dtype(self.A_log.dtype)))
 
     def extra_repr(self) -> str:
         return (

@@ -30,12 +30,18 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-__all__ = ["ssd_scan", "ssd_scan_quadratic", "ssd_scan_reference", "ssd_step"]
+__all__ = ["cast", "compute_dtype", "ssd_scan", "ssd_scan_quadratic", "ssd_scan_reference", "ssd_step"]
 
 
-def _compute_dtype(dtype: torch.dtype) -> torch.dtype:
-    """fp32 for half precision and fp32 inputs, fp64 for fp64 inputs (never downcast)."""
-    return torch.promote_types(dtype, torch.float32)
+def compute_dtype(dtype: torch.dtype) -> torch.dtype:
+    """fp32 for half precision and fp32 inputs, fp64 for fp64 inputs (never downcast); plain Python, so that a
+    traced graph holds no node for it."""
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def cast(x: Tensor, dtype: torch.dtype) -> Tensor:
+    """``x`` in ``dtype``: ``x`` itself where it already is, so that a traced graph holds no cast for it."""
+    return x if x.dtype == dtype else x.to(dtype)
 
 
 def _log_decay_cutoff(dtype: torch.dtype) -> float:
@@ -160,19 +166,19 @@ def _scan(
     batch, length, heads, head_dim = x.shape
     groups, d_state = B.shape[2:]
     rep = heads // groups  # heads per group
-    cdtype = _compute_dtype(x.dtype)
+    cdtype = compute_dtype(x.dtype)
 
-    dt = dt.to(cdtype)  # [b, L, H]
+    dt = cast(dt, cdtype)  # [b, L, H]
     if mask is not None:
         dt = dt * mask.unsqueeze(-1).to(cdtype)  # Δ_t = 0 at invalid steps: decay 1, no input
-    a = (dt * A.to(cdtype)).view(batch, length, groups, rep).permute(0, 2, 3, 1)  # a_t = Δ_t A, [b, G, R, L]
-    x_dt = (x.to(cdtype) * dt.unsqueeze(-1)).view(batch, length, groups, rep, head_dim)  # x̃_t = Δ_t x_t
+    a = (dt * cast(A, cdtype)).view(batch, length, groups, rep).permute(0, 2, 3, 1)  # a_t = Δ_t A, [b, G, R, L]
+    x_dt = (cast(x, cdtype) * dt.unsqueeze(-1)).view(batch, length, groups, rep, head_dim)  # x̃_t = Δ_t x_t
     x_dt = x_dt.permute(0, 2, 3, 1, 4).contiguous()  # [b, G, R, L, P]
-    B = B.to(cdtype).transpose(1, 2)  # [b, G, L, N]
-    C = C.to(cdtype).transpose(1, 2)  # [b, G, L, N]
+    B = cast(B, cdtype).transpose(1, 2)  # [b, G, L, N]
+    C = cast(C, cdtype).transpose(1, 2)  # [b, G, L, N]
     state = None
     if initial_state is not None:
-        state = initial_state.to(cdtype).reshape(batch, groups, rep, head_dim, d_state)  # [b, G, R, P, N]
+        state = cast(initial_state, cdtype).reshape(batch, groups, rep, head_dim, d_state)  # [b, G, R, P, N]
 
     cutoff = _log_decay_cutoff(cdtype)
     chunk = length if chunk_size is None else chunk_size
@@ -220,7 +226,7 @@ def _scan(
         if state is None:
             state = x_dt.new_zeros(batch, groups, rep, head_dim, d_state)
         final_state = state.reshape(batch, heads, head_dim, d_state).to(cdtype)  # [b, H, P, N] (bf16 under autocast)
-    return y.to(x.dtype), final_state
+    return cast(y, x.dtype), final_state
 
 
 def ssd_scan_quadratic(
@@ -273,19 +279,19 @@ def ssd_step(
         in the compute dtype.
     """
     heads, groups = x.shape[1], B.shape[1]
-    cdtype = _compute_dtype(x.dtype)
-    dt = dt.to(cdtype)  # [b, H]
-    B_h = B.to(cdtype).repeat_interleave(heads // groups, dim=1)  # B of each head, [b, H, N]
-    C_h = C.to(cdtype).repeat_interleave(heads // groups, dim=1)  # [b, H, N]
-    decay = torch.exp(dt * A.to(cdtype))  # exp(Δ A), [b, H]
-    x_dt = dt.unsqueeze(-1) * x.to(cdtype)  # Δ x, [b, H, P]
-    new_state = torch.addcmul(decay[:, :, None, None] * state.to(cdtype), x_dt.unsqueeze(-1), B_h.unsqueeze(-2))
+    cdtype = compute_dtype(x.dtype)
+    dt = cast(dt, cdtype)  # [b, H]
+    B_h = cast(B, cdtype).repeat_interleave(heads // groups, dim=1)  # B of each head, [b, H, N]
+    C_h = cast(C, cdtype).repeat_interleave(heads // groups, dim=1)  # [b, H, N]
+    decay = torch.exp(dt * cast(A, cdtype))  # exp(Δ A), [b, H]
+    x_dt = dt.unsqueeze(-1) * cast(x, cdtype)  # Δ x, [b, H, P]
+    new_state = torch.addcmul(decay[:, :, None, None] * cast(state, cdtype), x_dt.unsqueeze(-1), B_h.unsqueeze(-2))
     if mask is not None:
-        new_state = torch.where(mask[:, None, None, None], new_state, state.to(cdtype))
+        new_state = torch.where(mask[:, None, None, None], new_state, cast(state, cdtype))
     y = (new_state @ C_h.unsqueeze(-1)).squeeze(-1)  # h C, [b, H, P]
     if mask is not None:
         y = y.masked_fill(~mask[:, None, None], 0.0)
-    return y.to(x.dtype), new_state
+    return cast(y, x.dtype), new_state
 
 
 def ssd_scan_reference(
@@ -305,7 +311,7 @@ def ssd_scan_reference(
     graph keeps one state per step."""
     _check_inputs(x, dt, A, B, C, initial_state, mask)
     batch, length, heads, head_dim = x.shape
-    cdtype = _compute_dtype(x.dtype)
+    cdtype = compute_dtype(x.dtype)
     state = x.new_zeros(batch, heads, head_dim, B.shape[-1], dtype=cdtype)  # [b, H, P, N]
     if initial_state is not None:
         state = initial_state.to(cdtype)
