@@ -87,3 +87,37 @@ def test_the_development_section_names_the_ci_test_command_and_a_fast_loop() -> 
     ci = next(line for line in (ROOT / ".ci" / "run").read_text().splitlines() if "python -m pytest" in line)
     assert ci[ci.index("python -m pytest") :].strip() in commands, "the Development section's full suite is not CI's"
     assert any('-m "not slow"' in command for command in commands), "no fast loop in the Development section"
+
+
+def _pinned(args: list[object]) -> dict[tuple[str, ...], object]:
+    """A plan variant's ``--model.init_args.X value`` / ``--data.X value`` arguments as config paths -> values."""
+    import yaml
+
+    pins, args = {}, [str(arg) for arg in args]
+    for key, value in zip(args[::2], args[1::2]):
+        path = tuple(key.removeprefix("--").split("."))
+        if path[0] in ("model", "data"):
+            pins[path] = yaml.safe_load(value)
+    return pins
+
+
+def test_every_kept_run_was_trained_with_what_its_variant_pins() -> None:
+    """A plan variant states the settings it differs in: every kept run of it has those values in its config (a
+    recipe default changed after a run would otherwise relabel the run). Runs are kept under
+    ``benchmarks/results/<plan>[_<suffix>]/<variant>/seedN``."""
+    from benchmarks.compare import load_plan
+
+    plans = {path.stem: load_plan(path) for path in (ROOT / "benchmarks" / "plans").glob("*.yaml")}
+    checked = 0
+    for path in sorted((ROOT / "benchmarks" / "results").glob("*/*/seed*/result.json")):
+        folder, variant = path.parents[2].name, path.parents[1].name
+        plan = next((plans[name] for name in sorted(plans, key=len, reverse=True) if folder.startswith(name)), None)
+        assert plan is not None and variant in plan["variants"], path.relative_to(ROOT)
+        config = json.loads(path.read_text())["config"]
+        for keys, value in _pinned(plan["variants"][variant].get("args", [])).items():
+            got = config
+            for key in keys:
+                got = got[key]
+            assert got == value, (str(path.relative_to(ROOT)), ".".join(keys), got, value)
+            checked += 1
+    assert checked > 0
