@@ -18,6 +18,7 @@ returns). Measured on a busy 2-core machine (in brackets the bound):
 
 from __future__ import annotations
 
+import gc
 import json
 import multiprocessing
 import os
@@ -53,6 +54,7 @@ def _tiny_scenes(root: Path, split: str, count: int, seed: int = 0) -> None:
 def _child(function: Callable[..., Any], args: tuple, out: str) -> None:
     code = 1
     try:
+        gc.collect()  # the parent's garbage, freed now: not by a collection halfway through the measured run
         Path(out).write_text(json.dumps(function(*args)))
         code = 0
     except BaseException:  # noqa: BLE001 - printed for the test's report
