@@ -31,7 +31,11 @@ model:
     hidden_dim: 64
     num_heads: 4
     num_rep: 1
-    dropout: 0.1
+    # no dropout and no occlusion augmentation (below): at this budget (~2600 steps) they cost more than
+    # they give. Three seeds at 8d3b3db: EP0 minJointFDE 1.013 +- 0.042, GL 33-40 1.488 +- 0.072 without
+    # them, 1.208 +- 0.012 / 1.673 +- 0.124 with dropout 0.1 and occlusion 0.1 / 0.2 (docs/results.md,
+    # "Regularisation on the two-site recipe"; benchmarks/plans/two_sites_screen.yaml)
+    dropout: 0.0
     lane_radius: 30.0
     agent_radius: 30.0
     history_window: 10
@@ -64,8 +68,8 @@ data:
   num_workers: 0
   num_visible_steps: 3
   flip_p: 0.5
-  agent_occlusion_ratio: 0.1
-  lane_occlusion_ratio: 0.2
+  agent_occlusion_ratio: 0.0
+  lane_occlusion_ratio: 0.0
   source_options: {window_stride: 10}
   parts:
     train:

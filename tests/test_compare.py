@@ -145,12 +145,19 @@ PAPER = {"agent_order": "forward", "mode_order": "forward", "loss_agents": "all"
 BEST = {"agent_order": "reverse", "mode_order": "reverse", "loss_agents": "scored"}  # the measured best
 
 
+# dropout, agent and lane occlusion: the two-site recipe's measured best is none (docs/results.md, "Regularisation
+# on the two-site recipe"); the EP0 recipe keeps its own
+REGULARISATION = {"interaction_ep0_cpu.yaml": (0.1, 0.1, 0.2), "interaction_two_sites_cpu.yaml": (0.0, 0.0, 0.0)}
+
+
 @pytest.mark.parametrize("recipe", ["interaction_ep0_cpu.yaml", "interaction_two_sites_cpu.yaml"])
 def test_the_cpu_recipes_default_to_the_measured_best(recipe: str, tmp_path: Path) -> None:
     from gamdtp.lightning_cli import build
 
     cli = build(["--config", str(ROOT / "configs" / recipe), "--data.root", str(tmp_path)])
     assert {name: cli.model.hparams[name] for name in BEST} == BEST
+    got = (cli.model.hparams["dropout"], cli.datamodule.agent_occlusion_ratio, cli.datamodule.lane_occlusion_ratio)
+    assert got == REGULARISATION[recipe]
 
 
 @pytest.mark.slow

@@ -6,14 +6,16 @@ cpu_time: "00:00:30:00"
 seeds: [0, 1, 2]
 monitor: val_minJointFDE
 # the recipes now default to agent_order / mode_order reverse and loss_agents scored (the measured
-# best); every variant pins what its kept runs were trained with
+# best); every variant pins what its kept runs were trained with. The four that the README sets beside
+# benchmarks/plans/two_sites.yaml also pin the regularisation, as those do (the two-site recipe's default
+# changed to none after its runs; this recipe's is unchanged), so that each row has one set of settings
 variants:
-  hpnet: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, all]}
+  hpnet: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, all, --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
   # HPNet's own supervision rule (the cars the benchmark scores), the same rule as gamdtp_best
-  hpnet_scored: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, scored]}
-  gamdtp: {args: [--model.init_args.agent_order, forward, --model.init_args.mode_order, forward, --model.init_args.loss_agents, all]}
+  hpnet_scored: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, scored, --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
+  gamdtp: {args: [--model.init_args.agent_order, forward, --model.init_args.mode_order, forward, --model.init_args.loss_agents, all, --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
   # the EP0 screening's closest options together (benchmarks/plans/ep0_screen.yaml): both orders reversed, cars only in the loss
-  gamdtp_best: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored]}
+  gamdtp_best: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored, --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
   gamdtp_agent_reverse: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, forward, --model.init_args.loss_agents, all]}
   gamdtp_agent_bidirectional: {args: [--model.init_args.agent_order, bidirectional, --model.init_args.mode_order, bidirectional, --model.init_args.loss_agents, all]}
   gamdtp_neighbourhood: {args: [--model.init_args.agent_order, neighbourhood, --model.init_args.mode_order, neighbourhood, --model.init_args.loss_agents, all]}

@@ -8,11 +8,12 @@ cpu_time: "00:00:30:00"
 seeds: [0, 1, 2]
 monitor: val_minJointFDE
 # the recipes now default to agent_order / mode_order reverse and loss_agents scored (the measured
-# best); every variant pins what its kept runs were trained with
+# best), and the two-site recipe to no dropout or occlusion; every variant pins what its kept runs were
+# trained with (dropout 0.1, agent / lane occlusion 0.1 / 0.2: the recipe's defaults when they ran)
 variants:
-  hpnet: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, all]}
+  hpnet: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, all, --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
   # HPNet's own supervision rule (the cars the benchmark scores), the same rule as gamdtp_best
-  hpnet_scored: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, scored]}
-  gamdtp: {args: [--model.init_args.agent_order, forward, --model.init_args.mode_order, forward, --model.init_args.loss_agents, all]}
+  hpnet_scored: {configs: [configs/ablation/hpnet.yaml], args: [--model.init_args.loss_agents, scored, --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
+  gamdtp: {args: [--model.init_args.agent_order, forward, --model.init_args.mode_order, forward, --model.init_args.loss_agents, all, --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
   # the EP0 screening's closest options together (benchmarks/plans/ep0_screen.yaml): both orders reversed, cars only in the loss
-  gamdtp_best: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored]}
+  gamdtp_best: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored, --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}

@@ -1,7 +1,8 @@
 # Mixing weights of the two-site recipe's training parts (issue 29): configs/interaction_two_sites_cpu.yaml trains on
 # EP0 recording windows (761) and GL cases 1-32 (32); without data.part_weights the parts are concatenated, so GL is
-# 4 % of an epoch. Every variant keeps the recipe's defaults (agent_order / mode_order reverse, loss_agents scored,
-# pinned here) and the epoch length (793 samples); it changes only how the epoch is drawn from the parts.
+# 4 % of an epoch. Every variant keeps the recipe's defaults when they ran (agent_order / mode_order reverse,
+# loss_agents scored, dropout 0.1, agent / lane occlusion 0.1 / 0.2: pinned here, the recipe has no regularisation
+# since) and the epoch length (793 samples); it changes only how the epoch is drawn from the parts.
 #   python benchmarks/compare.py benchmarks/plans/two_sites_mixing.yaml --root $D --cache-dir <tmp> \
 #       --out runs/compare/two_sites_mixing --parts "" ep0_ gl_
 recipe: configs/interaction_two_sites_cpu.yaml
@@ -13,8 +14,8 @@ monitor: val_minJointFDE
 keep_last: 5
 variants:
   # GL at the same share as EP0 (each GL case 12-13 times an epoch)
-  balanced: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored, --data.part_weights, balanced]}
+  balanced: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored, --data.part_weights, balanced, --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
   # GL at half the share of EP0 (each GL case 8-9 times an epoch)
-  gl_half: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored, --data.part_weights, "{ep0: 2, gl: 1}"]}
+  gl_half: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored, --data.part_weights, "{ep0: 2, gl: 1}", --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
   # today's default: the parts concatenated (the same settings as two_sites.yaml's gamdtp_best)
-  concat: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored]}
+  concat: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored, --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
