@@ -94,9 +94,10 @@ def _pinned(args: list[object]) -> dict[tuple[str, ...], object]:
     import yaml
 
     pins, args = {}, [str(arg) for arg in args]
-    for key, value in zip(args[::2], args[1::2]):
-        path = tuple(key.removeprefix("--").split("."))
-        if path[0] in ("model", "data"):
+    while args:  # read as compare.variant_settings reads them: a flag takes no value
+        path = tuple(args.pop(0).removeprefix("--").split("."))
+        value = args.pop(0) if args and not args[0].startswith("--") else None
+        if path[0] in ("model", "data") and value is not None:
             pins[path] = yaml.safe_load(value)
     return pins
 

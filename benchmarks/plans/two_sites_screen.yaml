@@ -11,7 +11,7 @@ seeds: [0]
 monitor: val_minJointFDE
 keep_last: 5
 variants:
-  # no regularisation: the 30-minute budget trains ~2000 steps, an under-fitted regime (training loss still falling)
+  # no regularisation (no attention dropout, no agent or lane occlusion): the 30-minute budget trains ~2000-2900 steps
   noreg: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored, --model.init_args.dropout, "0.0", --data.agent_occlusion_ratio, "0.0", --data.lane_occlusion_ratio, "0.0"]}
   # twice the peak learning rate
   lr2x: {args: [--model.init_args.agent_order, reverse, --model.init_args.mode_order, reverse, --model.init_args.loss_agents, scored, --model.init_args.lr, "2.0e-3", --model.init_args.dropout, "0.1", --data.agent_occlusion_ratio, "0.1", --data.lane_occlusion_ratio, "0.2"]}
