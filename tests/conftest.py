@@ -7,11 +7,16 @@ derive every expected count from the raw files themselves, never from these part
 
 from __future__ import annotations
 
+import gc
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import pytest
 import torch
+
+if TYPE_CHECKING:
+    from clean_fork import CleanForks
 
 SAMPLE_DATA_VARIABLE = "GAMDTP_SAMPLE_DATA"
 
@@ -80,3 +85,31 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     """The tests marked ``slow`` first, each group in its collection order: under pytest-xdist the long tests start
     early and the short ones fill the workers at the end, instead of one long test keeping a worker busy alone."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+CLEAN_FORKS = pytest.StashKey["CleanForks"]()
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Where a collected test takes ``clean_forks``, fork its server now: the modules imported, no test run yet."""
+    if any("clean_forks" in getattr(item, "fixturenames", ()) for item in session.items):
+        from clean_fork import CleanForks
+
+        session.config.stash[CLEAN_FORKS] = CleanForks()
+
+
+@pytest.fixture(scope="session")
+def clean_forks(request: pytest.FixtureRequest) -> CleanForks:
+    """Children forked from a copy of this process taken before any test ran (:mod:`clean_fork`)."""
+    return request.config.stash[CLEAN_FORKS]
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    """Leave the test process's heap to the operating system at exit. A worker that ran hundreds of tests holds
+    millions of objects in reference cycles (traced graphs, symbolic shapes); the collection that Python runs as
+    it shuts down walked them for 6-7 s per process (measured), and pytest-xdist waits for every worker to exit.
+    Frozen objects are left out of every later collection; nothing after this point needs their memory back."""
+    gc.freeze()
+    forks = config.stash.get(CLEAN_FORKS, None)
+    if forks is not None:
+        forks.close()

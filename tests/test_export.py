@@ -8,6 +8,7 @@ on (one agent, no lanes, batches) and on the real samples of the three datasets.
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 from collections.abc import Callable
@@ -25,8 +26,10 @@ from gamdtp.export.formats import (
     ExportedGAMDTP,
     ExportError,
     ExportTraces,
+    collection_paused,
     example_inputs,
     export_network,
+    trace,
 )
 from gamdtp.export.inputs import check_exportable
 from gamdtp.layers.causal_conv import _shifted_sum, causal_depthwise_conv1d
@@ -179,6 +182,27 @@ def test_unexportable_configs_are_refused_by_name() -> None:
     for overrides, word in (({"agent_order": "neighbourhood"}, "agent_order"), ({"max_num_neighbors": 8}, "max_num")):
         with pytest.raises(ValueError, match=word):
             check_exportable(GAMDTPConfig(**{**EXPORT_NET, **overrides}))
+
+
+def test_tracing_pauses_the_garbage_collector_and_restores_it_after_an_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    enabled_during: list[bool] = []
+
+    def failing_export(*args: object, **kwargs: object) -> None:
+        enabled_during.append(gc.isenabled())
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr(torch.export, "export", failing_export)
+    assert gc.isenabled()
+    with pytest.raises(ExportError, match="stop"):
+        trace(torch.nn.Linear(2, 2), {"x": torch.zeros(3, 2)})
+    assert enabled_during == [False] and gc.isenabled()
+    gc.disable()  # a caller that paused it itself keeps it paused
+    try:
+        with collection_paused():
+            pass
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
 
 
 def test_the_export_example_has_no_dimension_below_two() -> None:

@@ -79,6 +79,7 @@ def test_quickstart_notebook_runs(
         kernel_name="python3",
         resources={"metadata": {"path": str(tmp_path)}},  # the kernel's working folder
         allow_errors=False,
+        shutdown_kernel="immediate",  # the kernel is killed after the last cell: a graceful exit waited 3.6 s
     )
     start = time.perf_counter()
     try:

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import gc
 import json
-import multiprocessing
-import os
 import statistics
 import traceback
 from collections.abc import Callable
@@ -29,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from clean_fork import CleanForks
 from synthetic_av2 import write_av2_scenario
 
 from benchmarks.bench_steady_memory import fit_part, heap_mib, predict_part, stream_part, summary
@@ -51,28 +50,23 @@ def _tiny_scenes(root: Path, split: str, count: int, seed: int = 0) -> None:
         )
 
 
-def _child(function: Callable[..., Any], args: tuple, out: str) -> None:
-    code = 1
+def _measured(function: Callable[..., Any], args: tuple, out: str) -> None:
+    """In the child: ``function(*args)``'s JSON result written to ``out`` (a failure's traceback to ``<out>.error``)."""
+    gc.collect()  # the server's garbage, freed now: not by a collection halfway through the measured run
     try:
-        gc.collect()  # the parent's garbage, freed now: not by a collection halfway through the measured run
         Path(out).write_text(json.dumps(function(*args)))
-        code = 0
-    except BaseException:  # noqa: BLE001 - printed for the test's report
-        traceback.print_exc()
-    finally:
-        os._exit(code)
+    except BaseException:
+        Path(out + ".error").write_text(traceback.format_exc())
+        raise
 
 
-def _forked(tmp_path: Path, function: Callable[..., Any], *args: Any) -> Any:
-    """``function(*args)`` in a forked child process (its own memory): its JSON result."""
+def _forked(clean_forks: CleanForks, tmp_path: Path, function: Callable[..., Any], *args: Any) -> Any:
+    """``function(*args)`` in a child process of its own memory, forked from the state before any test ran
+    (:mod:`clean_fork`): its JSON result."""
     out = tmp_path / "result.json"
-    process = multiprocessing.get_context("fork").Process(target=_child, args=(function, args, str(out)))
-    process.start()
-    process.join(TIMEOUT_S)
-    if process.exitcode is None:
-        process.kill()
-        process.join()
-    assert process.exitcode == 0, f"the child failed ({process.exitcode}); its output is above"
+    code = clean_forks.run(_measured, (function, args, str(out)), TIMEOUT_S)
+    error = out.with_name(out.name + ".error")
+    assert code == 0, f"the child failed ({code}):\n{error.read_text() if error.exists() else 'no traceback'}"
     return json.loads(out.read_text())
 
 
@@ -82,9 +76,9 @@ def _heap_available() -> None:
 
 
 @pytest.mark.slow
-def test_training_memory_stays_flat(tmp_path: Path) -> None:
+def test_training_memory_stays_flat(clean_forks: CleanForks, tmp_path: Path) -> None:
     _heap_available()
-    result = _forked(tmp_path, fit_part, 24, tmp_path / "work", _tiny_scenes, 6)
+    result = _forked(clean_forks, tmp_path, fit_part, 24, tmp_path / "work", _tiny_scenes, 6)
     steps = [row[0] for row in result["samples"]]
     assert steps == list(range(3, 25, 3)), steps
     heap, rss = summary(result["samples"], 0.3, column=2), summary(result["samples"], 0.3)  # after the 1st validation
@@ -93,9 +87,9 @@ def test_training_memory_stays_flat(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_predict_pass_keeps_nothing_per_scene(tmp_path: Path) -> None:
+def test_predict_pass_keeps_nothing_per_scene(clean_forks: CleanForks, tmp_path: Path) -> None:
     _heap_available()
-    result = _forked(tmp_path, predict_part, 30, tmp_path / "work", _tiny_scenes, (), 1)
+    result = _forked(clean_forks, tmp_path, predict_part, 30, tmp_path / "work", _tiny_scenes, (), 1)
     assert result["samples"][-1][0] == 30
     heap, rss = summary(result["samples"], 0.25, column=2), summary(result["samples"], 0.25)
     assert heap["slope_mib_per_1000"] < 4.0, heap  # MiB per 1000 scenes: KiB per scene
@@ -103,12 +97,12 @@ def test_predict_pass_keeps_nothing_per_scene(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_stream_keeps_bounded_caches_and_a_flat_frame_time(tmp_path: Path) -> None:
+def test_stream_keeps_bounded_caches_and_a_flat_frame_time(clean_forks: CleanForks, tmp_path: Path) -> None:
     _heap_available()
     from benchmarks.common import batches, uniform_scene
 
     scene = batches([uniform_scene(num_agents=5, num_lanes=4, num_steps=20, side=60.0)], 1)[0]
-    result = _forked(tmp_path, stream_part, 200, scene, 10.0)  # the scene repeats every 100 frames
+    result = _forked(clean_forks, tmp_path, stream_part, 200, scene, 10.0)  # the scene repeats every 100 frames
     cached = {t: size for t, size in result["cached_bytes"]}
     # slot 3 is hidden in frames 0-19: from frame 30 on, the windows (10 frames) hold the same rows
     assert cached[100] == cached[199], cached

@@ -19,6 +19,9 @@ config; :class:`ExportedGAMDTP` reads both and runs a :class:`~datamodules.graph
 frame. An :class:`ExportTraces` passed to several exports of one network (formats) keeps its traced
 programs, so each is traced once.
 
+Tracing and converting run with Python's cyclic garbage collector paused (:func:`collection_paused`): they
+allocate millions of short-lived objects, and the collections walking them were about a sixth of an export.
+
 A failure of the exporter is re-raised as :class:`ExportError`, naming the sub-module (its path in the
 network and its class) and the operator where it happened, not as the exporter's traceback.
 """
@@ -26,6 +29,7 @@ network and its class) and the operator where it happened, not as the exporter's
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import re
 from collections.abc import Callable, Iterator
@@ -173,13 +177,18 @@ def _write_graph(
     path.parent.mkdir(parents=True, exist_ok=True)
     if format == "pt2":
         say(f"compiling {what} with AOTInductor (a C++ compilation: the longest step) -> {path}")
-        with _exporter_errors("AOTInductor", exported):
+        with _exporter_errors("AOTInductor", exported), collection_paused():
             torch._inductor.aoti_compile_and_package(exported, package_path=str(path))
         return
     for module in ("onnx", "onnxscript"):
         require(module, "ONNX export")
     say(f"converting {what} to ONNX (decompositions, translation, the optimizer: the longest step)")
-    with _exporter_errors("the ONNX exporter", exported), _size_oblivious(), onnx_optimizer.without_slices_split():
+    with (
+        _exporter_errors("the ONNX exporter", exported),
+        _size_oblivious(),
+        onnx_optimizer.without_slices_split(),
+        collection_paused(),
+    ):
         onnx_program = torch.onnx.export(
             exported,
             input_names=list(program.input_names),
@@ -194,13 +203,34 @@ def _write_graph(
 def trace(program: nn.Module, inputs: dict[str, Tensor]) -> torch.export.ExportedProgram:
     """``torch.export`` of ``program`` on ``inputs`` with every dimension dynamic (:class:`ExportError`
     naming the innermost module being traced when it fails)."""
-    with _ModuleStack(program) as stack, torch.no_grad(), _size_oblivious():
+    with _ModuleStack(program) as stack, torch.no_grad(), _size_oblivious(), collection_paused():
         try:
             return torch.export.export(
                 program, tuple(inputs.values()), dynamic_shapes=(_dynamic(inputs),), strict=False
             )
         except Exception as error:
             raise _trace_error(stack, error) from error
+
+
+@contextlib.contextmanager
+def collection_paused() -> Iterator[None]:
+    """Python's cyclic garbage collector paused while the block runs (as it was after it, also on an error).
+
+    Tracing and converting allocate millions of short-lived objects (graph nodes, fake tensors, symbolic
+    sizes) in reference cycles, and the collector walked them over and over. Measured on the test network
+    (``tests.test_network.TINY``), one ONNX scene export per new process: 55.0 s with the collector, 47.3 s
+    without (trace 16.8 -> 13.6 s, conversion 38.2 -> 33.7 s), peak memory 959 -> 1032 MB;
+    ``benchmarks/bench_export_gc.py`` (each export in a child forked before any export, as a new ``gamdtp
+    export`` process starts): median 66.6 s collecting, 53.6 s paused (ratio 0.805). The cycles are collected
+    after the block by the collector's next run.
+    """
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            gc.enable()
 
 
 def _size_oblivious() -> contextlib.AbstractContextManager:
