@@ -92,7 +92,7 @@ CLEAN_FORKS = pytest.StashKey["CleanForks"]()
 
 def pytest_collection_finish(session: pytest.Session) -> None:
     """Where a collected test takes ``clean_forks``, fork its server now: the modules imported, no test run yet."""
-    if any("clean_forks" in getattr(item, "fixturenames", ()) for item in session.items):
+    if hasattr(os, "fork") and any("clean_forks" in getattr(item, "fixturenames", ()) for item in session.items):
         from clean_fork import CleanForks
 
         session.config.stash[CLEAN_FORKS] = CleanForks()
@@ -100,8 +100,12 @@ def pytest_collection_finish(session: pytest.Session) -> None:
 
 @pytest.fixture(scope="session")
 def clean_forks(request: pytest.FixtureRequest) -> CleanForks:
-    """Children forked from a copy of this process taken before any test ran (:mod:`clean_fork`)."""
-    return request.config.stash[CLEAN_FORKS]
+    """Children forked from a copy of this process taken before any test ran (:mod:`clean_fork`; skips without
+    ``os.fork``)."""
+    forks = request.config.stash.get(CLEAN_FORKS, None)
+    if forks is None:
+        pytest.skip("forking a clean child needs os.fork (not on this platform)")
+    return forks
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
