@@ -101,19 +101,24 @@ def load_plan(path: Path) -> dict[str, Any]:
     return plan
 
 
+def variant_arguments(args: list[Any]) -> list[tuple[str, str | None]]:
+    """A plan variant's command-line arguments as ``(option without "--", value)`` pairs; a flag (an option
+    followed by another option or by nothing) has the value ``None``."""
+    args, pairs = [str(arg) for arg in args], []
+    while args:
+        key = args.pop(0).removeprefix("--")
+        pairs.append((key, args.pop(0) if args and not args[0].startswith("--") else None))
+    return pairs
+
+
 def variant_settings(variant: dict[str, Any] | None) -> str:
     """What a plan variant changes on top of the recipe, as a table label: its config files by name, then
     its arguments (``--model.init_args.agent_order reverse`` reads ``agent_order reverse``)."""
     variant = variant or {}
     parts = [f"`{Path(config).name}`" for config in variant.get("configs", [])]
-    args = [str(arg) for arg in variant.get("args", [])]
-    while args:
-        key = args.pop(0)
-        name = key.removeprefix("--").removeprefix("model.init_args.").removeprefix("model.")
-        if args and not args[0].startswith("--"):
-            parts.append(f"{name} {args.pop(0)}")
-        else:
-            parts.append(name)
+    for key, value in variant_arguments(variant.get("args", [])):
+        name = key.removeprefix("model.init_args.").removeprefix("model.")
+        parts.append(name if value is None else f"{name} {value}")
     return ", ".join(parts) or "the recipe"
 
 

@@ -93,10 +93,11 @@ def _pinned(args: list[object]) -> dict[tuple[str, ...], object]:
     """A plan variant's ``--model.init_args.X value`` / ``--data.X value`` arguments as config paths -> values."""
     import yaml
 
-    pins, args = {}, [str(arg) for arg in args]
-    while args:  # read as compare.variant_settings reads them: a flag takes no value
-        path = tuple(args.pop(0).removeprefix("--").split("."))
-        value = args.pop(0) if args and not args[0].startswith("--") else None
+    from benchmarks.compare import variant_arguments
+
+    pins = {}
+    for key, value in variant_arguments(args):  # as the tables' labels read them: a flag takes no value
+        path = tuple(key.split("."))
         if path[0] in ("model", "data") and value is not None:
             pins[path] = yaml.safe_load(value)
     return pins
