@@ -20,27 +20,37 @@ from typing import Any
 
 
 def _serve(requests: multiprocessing.connection.Connection) -> None:
-    """The server: forks one child per request (``(function, args)``), replies with its pid and then its exit status
-    (the child's ``function(*args)`` result comes back through the file it writes); ends with its connection."""
+    """The server: forks one child per request (``(function, args)``), replies with its pid and then with its exit
+    status and the traceback it failed with (``""`` when it did not; the child's ``function(*args)`` result comes
+    back through what it writes); ends with its connection."""
     while True:
         try:
             function, args = requests.recv()
         except EOFError:  # the test process has gone
             os._exit(0)
+        failure, child_failure = multiprocessing.Pipe(duplex=False)
         pid = os.fork()
         if pid == 0:
             requests.close()
-            code = 1
+            failure.close()
+            code, error = 1, ""
             try:
                 function(*args)
                 code = 0
-            except BaseException:  # noqa: BLE001 - printed for the test's report
-                traceback.print_exc()
+            except BaseException:  # noqa: BLE001 - sent back for the test's report
+                error = traceback.format_exc()
             finally:
+                child_failure.send(error)
                 os._exit(code)
+        child_failure.close()
         requests.send(pid)
+        try:
+            error = failure.recv()  # before waiting: a long traceback fills the pipe until it is read
+        except EOFError:  # killed before it could say
+            error = ""
+        failure.close()
         _, status = os.waitpid(pid, 0)
-        requests.send(os.waitstatus_to_exitcode(status))
+        requests.send((os.waitstatus_to_exitcode(status), error))
 
 
 class CleanForks:
@@ -58,9 +68,9 @@ class CleanForks:
         server_end.close()
         self._server = pid
 
-    def run(self, function: Callable[..., Any], args: tuple, timeout: float) -> int:
+    def run(self, function: Callable[..., Any], args: tuple, timeout: float) -> tuple[int, str]:
         """``function(*args)`` in a child forked from the server; its exit status (``-9`` when it ran past
-        ``timeout`` seconds and was killed)."""
+        ``timeout`` seconds and was killed) and the traceback of what it raised (``""`` if nothing)."""
         self._requests.send((function, args))
         pid = self._requests.recv()
         if not self._requests.poll(timeout):

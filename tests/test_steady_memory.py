@@ -21,7 +21,6 @@ from __future__ import annotations
 import gc
 import json
 import statistics
-import traceback
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -51,22 +50,17 @@ def _tiny_scenes(root: Path, split: str, count: int, seed: int = 0) -> None:
 
 
 def _measured(function: Callable[..., Any], args: tuple, out: str) -> None:
-    """In the child: ``function(*args)``'s JSON result written to ``out`` (a failure's traceback to ``<out>.error``)."""
+    """In the child: ``function(*args)``'s JSON result written to ``out``."""
     gc.collect()  # the server's garbage, freed now: not by a collection halfway through the measured run
-    try:
-        Path(out).write_text(json.dumps(function(*args)))
-    except BaseException:
-        Path(out + ".error").write_text(traceback.format_exc())
-        raise
+    Path(out).write_text(json.dumps(function(*args)))
 
 
 def _forked(clean_forks: CleanForks, tmp_path: Path, function: Callable[..., Any], *args: Any) -> Any:
     """``function(*args)`` in a child process of its own memory, forked from the state before any test ran
     (:mod:`clean_fork`): its JSON result."""
     out = tmp_path / "result.json"
-    code = clean_forks.run(_measured, (function, args, str(out)), TIMEOUT_S)
-    error = out.with_name(out.name + ".error")
-    assert code == 0, f"the child failed ({code}):\n{error.read_text() if error.exists() else 'no traceback'}"
+    code, error = clean_forks.run(_measured, (function, args, str(out)), TIMEOUT_S)
+    assert code == 0, f"the child failed ({code}):\n{error or 'no traceback (killed)'}"
     return json.loads(out.read_text())
 
 
