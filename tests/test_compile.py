@@ -108,3 +108,15 @@ def test_compiled_mamba2_matches_eager_over_two_lengths(recompute: bool) -> None
 @SLOW
 def test_inductor_mamba2_matches_eager_over_two_lengths() -> None:
     _mamba2_matches_eager_over_two_lengths("inductor", 1e-5)
+
+
+def test_a_compiled_mamba2_layer_is_one_graph_whatever_its_mask() -> None:
+    """No graph break (and so no host sync on a GPU) from the mask's values: eager branches on them (all valid,
+    right-padded or not), a compiled layer always takes the branch-free compaction (its outputs against eager:
+    ``test_compiled_mamba2_matches_eager_over_two_lengths``)."""
+    torch.manual_seed(0)
+    layer = Mamba2(16, d_state=8, head_dim=8, chunk_size=4)
+    x = torch.randn(3, 6, 16)
+    for mask in (torch.ones(3, 6, dtype=torch.bool), torch.tensor([[True, False] * 3] * 3)):  # all valid, gaps
+        explanation = torch._dynamo.explain(layer)(x, mask)
+        assert explanation.graph_break_count == 0 and explanation.graph_count == 1, explanation.break_reasons

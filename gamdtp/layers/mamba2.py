@@ -232,7 +232,7 @@ class Mamba2(nn.Module):
             return (x.new_zeros(x.shape), state) if return_state else x.new_zeros(x.shape)
         order = None
         if mask is not None:
-            if torch.compiler.is_exporting():  # exported: no branch on the mask's values, always compact
+            if torch.compiler.is_compiling():  # exported or compiled: no branch on the values, always compact
                 order = _compaction(mask)
             elif bool(mask.all()):
                 mask = None
