@@ -288,12 +288,17 @@ def cached_bytes(predictor: Any) -> int:
     return sum(tensor.numel() * tensor.element_size() for tensor in tensors)
 
 
-def stream_part(frames: int, data: Any = None, period_s: float = 60.0) -> dict[str, Any]:
+def stream_part(frames: int, data: Any = None, period_s: float = 60.0, twin_frames: int = 0) -> dict[str, Any]:
     """The streaming predictor (the :data:`STREAM_NET` network) over ``frames`` :func:`circling_frames` of ``data`` (a
     one-scene batch; default a :mod:`datamodules.synthetic` scene) repeating every ``period_s``: :func:`sample` ``s
-    [(frame, RSS, heap)]`` every
-    100 frames with the predictor's :func:`cached_bytes`, and every frame's milliseconds (wall clock, and CPU time
-    of this thread, which other processes on the machine do not stretch)."""
+    [(frame, RSS, heap)]`` every 100 frames with the predictor's :func:`cached_bytes`, and every frame's milliseconds
+    (wall clock, and CPU time of this thread).
+
+    ``twin_frames``: then a second predictor of the same network and scene starts, and the two step by turns for
+    ``twin_frames`` more frames (the first's frame ``frames + k``, then the twin's frame ``k``): ``twin_cpu_ms``
+    holds their CPU times ``[first's, twin's]`` per ``k``, late frames of a long stream and early frames of a new
+    one measured back to back, so that the load of the rest of the machine (which stretches CPU time too: shared
+    caches and cores) is the same for both."""
     from benchmarks.bench_model import build
     from benchmarks.common import batches, synthetic_scenarios
     from gamdtp.streaming import StreamingPredictor
@@ -304,18 +309,27 @@ def stream_part(frames: int, data: Any = None, period_s: float = 60.0) -> dict[s
     predictor = StreamingPredictor(net.eval(), data)
     samples, cached = [], []
     latency, cpu = torch.zeros(frames, dtype=torch.float64), torch.zeros(frames, dtype=torch.float64)  # [frames]
-    for t, frame in enumerate(circling_frames(data, frames, period_s)):  # nothing of this loop grows but samples
+    stream = circling_frames(data, frames + twin_frames, period_s)
+    for t, frame in zip(range(frames), stream):  # nothing of this loop grows but samples
         start, start_cpu = time.perf_counter(), time.thread_time()
         predictor.step(frame)
         latency[t], cpu[t] = 1e3 * (time.perf_counter() - start), 1e3 * (time.thread_time() - start_cpu)
         if t % 100 == 0 or t == frames - 1:
             samples.append(sample(t))
             cached.append((t, cached_bytes(predictor)))
+    twin = StreamingPredictor(net, data) if twin_frames else None
+    twin_cpu = torch.zeros(twin_frames, 2, dtype=torch.float64)  # [twin_frames, (first, twin)]
+    for k, late, early in zip(range(twin_frames), stream, circling_frames(data, twin_frames, period_s)):
+        for column, (runner, frame) in enumerate(((predictor, late), (twin, early))):
+            start_cpu = time.thread_time()
+            runner.step(frame)
+            twin_cpu[k, column] = 1e3 * (time.thread_time() - start_cpu)
     return {
         "samples": samples,
         "cached_bytes": cached,
         "latency_ms": latency.tolist(),
         "cpu_ms": cpu.tolist(),
+        "twin_cpu_ms": twin_cpu.tolist(),
         "agents": int(data["agent"].num_nodes),
     }
 

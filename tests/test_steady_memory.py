@@ -96,11 +96,11 @@ def test_stream_keeps_bounded_caches_and_a_flat_frame_time(clean_forks: CleanFor
     from benchmarks.common import batches, uniform_scene
 
     scene = batches([uniform_scene(num_agents=5, num_lanes=4, num_steps=20, side=60.0)], 1)[0]
-    result = _forked(clean_forks, tmp_path, stream_part, 200, scene, 10.0)  # the scene repeats every 100 frames
+    result = _forked(clean_forks, tmp_path, stream_part, 200, scene, 10.0, 100)  # the scene repeats every 100 frames
     cached = {t: size for t, size in result["cached_bytes"]}
     # slot 3 is hidden in frames 0-19: from frame 30 on, the windows (10 frames) hold the same rows
     assert cached[100] == cached[199], cached
     heap = summary(result["samples"], 0.5, column=2)
     assert abs(heap["growth_mib"]) < 0.25, heap
-    cpu = result["cpu_ms"]  # frames 40-99 and 140-199 are the same scene
-    assert statistics.median(cpu[140:]) < 1.5 * statistics.median(cpu[40:100]), (cpu[40:100], cpu[140:])
+    late, early = zip(*result["twin_cpu_ms"][40:])  # frames 240-299 of the stream, 40-99 of a new one: one scene
+    assert statistics.median(late) < 1.5 * statistics.median(early), (late, early)  # each pair measured back to back
