@@ -14,8 +14,8 @@ returns). Measured on a busy 2-core machine (in brackets the bound):
 * :class:`~gamdtp.streaming.StreamingPredictor`, 200 frames of a scene that repeats every 100 frames: the caches
   it carries have the same size at frames 100 and 199 (317 KiB), heap +0.002 MiB (0.25); then it goes on for 100
   frames by turns with a second predictor that starts on the same scene, and the median CPU time of its frames
-  240-299 is 23.0 ms against 23.0 ms for the same frames 40-99 of the second (bound: 1.5x; each pair measured back to
-  back, so that the rest of the machine's load is the same for both).
+  240-299 is 23.0 ms against 23.0 ms for the same frames 40-99 of the second (measured with the machine otherwise idle;
+  bound: 1.5x; each pair measured back to back, so that the rest of the machine's load is the same for both).
 """
 
 from __future__ import annotations
