@@ -35,7 +35,7 @@ def _constant_velocity_by_hand(val_dir: Path) -> dict[str, float]:
 @pytest.mark.slow
 def test_demo_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     output = tmp_path / "demo"
-    argv = ["--num-train", "3", "--num-val", "2", "--time-budget", "8", "--output", str(output), "--seed", "5"]
+    argv = ["--num-train", "3", "--num-val", "2", "--time-budget", "3", "--output", str(output), "--seed", "5"]
     assert demo.main(argv) == 0
     printed = capsys.readouterr().out
     report = json.loads((output / "results.json").read_text())
@@ -49,7 +49,7 @@ def test_demo_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
         assert any(line.startswith(name) for line in printed.splitlines())
     assert "brier-minFDE" in printed and "[demo" in printed
     # training progress against the time budget, with the loss (not Lightning's "Epoch 2/9999", "v_num")
-    progress = [line for line in printed.splitlines() if "] training " in line and " / 8 s, " in line]
+    progress = [line for line in printed.splitlines() if "] training " in line and " / 3 s, " in line]
     assert progress and all("loss " in line for line in progress), printed
     assert "/9999" not in printed and "v_num" not in printed
     # the baseline's row is the official metric of the plain extrapolation (one mode, probability 1)
