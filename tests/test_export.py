@@ -219,8 +219,10 @@ AOTI = pytest.mark.skipif(
     not SLOW, reason="an AOTInductor compile takes 4-7 minutes on this CPU; GAMDTP_SLOW_TESTS=1 runs it"
 )
 FORMATS = ["onnx", "torch.export", pytest.param("pt2", marks=AOTI)]
-# every test of the exported files in one pytest-xdist group: each format is exported once, on one worker
-EXPORTED = pytest.mark.xdist_group("export_scene")
+# every test of the exported files, scene and streaming (tests/test_export_streaming.py), in one pytest-xdist group:
+# each format is exported once, and the exports share one worker's warmed-up exporter (a second export of the test
+# network in the same process took 52.9 s of CPU against 59.9 s for the first)
+EXPORTED = pytest.mark.xdist_group("exports")
 
 
 class _TracedProgram:

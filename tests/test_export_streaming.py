@@ -24,7 +24,7 @@ from gamdtp.layers.gam import SequenceLayout
 from gamdtp.layers.mamba2 import Mamba2
 from gamdtp.network import GAMDTP, GAMDTPConfig
 from gamdtp.streaming import Frame, FramePrediction, StreamingPredictor
-from tests.test_export import AOTI, EXPORT_NET, TOLERANCE, _eager, _scene
+from tests.test_export import AOTI, EXPORT_NET, EXPORTED, TOLERANCE, _eager, _scene
 from tests.test_network import real_samples
 from tests.test_streaming import _double
 
@@ -148,8 +148,6 @@ def test_a_length_one_layout_is_padded_to_two_steps_with_the_same_outputs(readou
 
 
 FORMATS = ["onnx", "torch.export", pytest.param("pt2", marks=AOTI)]
-# every test of the exported files in one pytest-xdist group: each format is exported once, on one worker
-EXPORTED = pytest.mark.xdist_group("export_streaming")
 
 
 def _traced(network: GAMDTP, traces: ExportTraces) -> Callable[[object], ProgramStreamingPredictor]:
