@@ -4,6 +4,8 @@ rather than at the start of somebody's training run."""
 
 from __future__ import annotations
 
+import functools
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -26,6 +28,22 @@ ABLATIONS = sorted((CONFIGS / "ablation").glob("*.yaml"))
 def _build(configs: list[Path], root: Path):
     args = [item for config in configs for item in ("--config", str(config))]
     return build([*args, "--data.root", str(root), "--trainer.default_root_dir", str(root / "run")])
+
+
+def _mamba_layers(model: torch.nn.Module) -> list[str]:
+    return [name for name, module in model.named_modules() if isinstance(module, Mamba2)]
+
+
+OVERLAYS_BUILT = pytest.mark.xdist_group("shipped_overlays")
+"""The overlay tests share one worker, so each config combination is built once (:func:`_built`)."""
+
+
+@functools.cache
+def _built(configs: tuple[Path, ...]) -> tuple[dict, list[str]]:
+    """The hyper-parameters and the Mamba2 module names of the model that ``configs`` build (once per worker)."""
+    with tempfile.TemporaryDirectory() as root:
+        model = _build(list(configs), Path(root)).model
+    return dict(model.hparams), _mamba_layers(model)
 
 
 def test_the_configs_are_found() -> None:
@@ -54,11 +72,12 @@ def test_slurm_requeue_overlay_builds(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@OVERLAYS_BUILT
 @pytest.mark.parametrize("base", ["interaction.yaml", "interaction_ep0_cpu.yaml"])
 @pytest.mark.parametrize("ablation", ABLATIONS, ids=lambda p: p.name)
-def test_ablation_overlay_builds(base: str, ablation: Path, tmp_path: Path) -> None:
-    plain = _build([CONFIGS / base], tmp_path).model.hparams
-    ablated = _build([CONFIGS / base, ablation], tmp_path).model.hparams
+def test_ablation_overlay_builds(base: str, ablation: Path) -> None:
+    plain, _ = _built((CONFIGS / base,))
+    ablated, _ = _built((CONFIGS / base, ablation))
     changed = {key for key in plain if plain[key] != ablated.get(key)}
     assert changed, f"{ablation.name} changes nothing on top of {base}"
     declared = yaml.safe_load(ablation.read_text())["model"]["init_args"]
@@ -66,11 +85,8 @@ def test_ablation_overlay_builds(base: str, ablation: Path, tmp_path: Path) -> N
     assert all(ablated[key] == value for key, value in declared.items())
 
 
-def _mamba_layers(model: torch.nn.Module) -> list[str]:
-    return [name for name, module in model.named_modules() if isinstance(module, Mamba2)]
-
-
 @pytest.mark.slow
+@OVERLAYS_BUILT
 @pytest.mark.parametrize("base", ["interaction.yaml", "interaction_ep0_cpu.yaml", "argoverse1.yaml"])
 def test_hpnet_baseline_holds_no_mamba(base: str, tmp_path: Path) -> None:
     """The HPNet config is attention everywhere: no Mamba2 module anywhere in the network (GAM branches,
@@ -79,8 +95,8 @@ def test_hpnet_baseline_holds_no_mamba(base: str, tmp_path: Path) -> None:
     assert _mamba_layers(hpnet) == []
     assert hpnet.net.quality_score is None and len(hpnet.net.proposal.backbone.mamba_block.layers) == 0
     for overlay in [None, *(p for p in ABLATIONS if p.name != "hpnet.yaml")]:
-        configs = [CONFIGS / base] if overlay is None else [CONFIGS / base, overlay]
-        assert _mamba_layers(_build(configs, tmp_path).model), overlay
+        configs = (CONFIGS / base,) if overlay is None else (CONFIGS / base, overlay)
+        assert _built(configs)[1], overlay
 
 
 @pytest.mark.slow
