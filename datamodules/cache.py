@@ -12,8 +12,11 @@ Every file is written to a hidden temporary file in the same folder, flushed to 
 after a crash a scenario file is either complete or absent (a leftover ``.*.tmp`` is removed on the
 next run). A folder that cannot be written (full, read-only, a file in its place) stops the run with
 :class:`~datamodules.atomic.UnwritableFolderError`, one line naming the folder, and leaves nothing
-half-written. ``manifest.json`` exists only once every key has been converted or counted as a skip,
-so a split's length is known without looking at the raw files again.
+half-written. ``manifest.json`` is written only once every key of its build has been converted or
+counted as a skip, and lists exactly those, so a split's length is known without looking at the raw
+files again. A build that deletes files (a rebuild) removes the manifest first; one that only adds the
+missing scenarios to a current folder leaves the previous manifest, still true, until it replaces it
+(another process reading the folder meanwhile finds a complete cache).
 
 A scenario file is ``torch.save`` of a plain dictionary (strings, ints and tensors only)::
 

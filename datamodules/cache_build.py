@@ -210,9 +210,8 @@ def build_cache(
         raise ValueError(f"{source}: duplicate scenario keys {duplicates[:5]}")
     report = PreprocessReport(source.dataset, source.split, directory, total=len(keys), num_workers=num_workers)
     with building(directory):  # the whole conversion, so that two runs never overlap
-        try:
+        try:  # a rebuild deletes the manifest with the files; a build that only adds files keeps it to the end
             report.rebuilt_reason = _prepare_folder(directory, header, force)
-            (directory / cache.MANIFEST_NAME).unlink(missing_ok=True)
         except OSError as error:  # a read-only folder, for example
             raise unwritable(directory, cache.WHAT, error) from error
         present = {entry.name for entry in os.scandir(directory)}

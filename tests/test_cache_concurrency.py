@@ -19,7 +19,7 @@ from synthetic_av2 import write_av2_scenario
 
 from datamodules import cache, cache_locks
 from datamodules.benchmarks import make_source
-from datamodules.cache import split_cache_dir
+from datamodules.cache import read_manifest, split_cache_dir
 from datamodules.cache_build import build_cache
 
 pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="the cache locks are POSIX flock locks")
@@ -60,9 +60,12 @@ print("read", done, flush=True)
 
 
 def _start(script: str, folder: Path) -> forked.Script:
-    """``script`` in a new process; its stderr in ``<folder>/helpers``."""
+    """``script`` in a new process; its stderr in a file of its own under ``<folder>/helpers`` (created here,
+    before the process starts, so the next helper's file gets the next number)."""
     (folder / "helpers").mkdir(exist_ok=True)
-    return forked.Script(script, folder / "helpers" / f"{len(list((folder / 'helpers').iterdir()))}.err")
+    err = folder / "helpers" / f"{len(list((folder / 'helpers').iterdir()))}.err"
+    err.touch(exist_ok=False)
+    return forked.Script(script, err)
 
 
 def _wait_ready(process: forked.Script, word: str = "ready") -> str:
@@ -163,6 +166,28 @@ def test_no_rebuild_under_a_running_reader(
     assert code == 0 and out.split()[0] == "read" and int(out.split()[1]) >= 2, err
     code, out, err = preprocess()  # with the reader gone, it goes ahead
     assert code == 0 and "rebuilt: cache_version" in out, err
+
+
+def test_adding_scenarios_never_withdraws_the_manifest(tmp_path: Path) -> None:
+    """A build that deletes nothing (the folder is current; it adds the missing scenarios, or none) keeps the
+    manifest until it writes the new one. A process reading the folder meanwhile, e.g. a run that has just built
+    the cache while this one waited for it, finds a complete cache (once it found none and failed with "the cache
+    was built but is not readable")."""
+    cache_dir = tmp_path / "cache"
+    old = FakeSource(tmp_path, count=4)
+    build_cache(old, cache_dir, quiet=True)
+    seen = []
+
+    class Watched(FakeSource):
+        def read(self, key: str) -> object:
+            seen.append(read_manifest(old, cache_dir)[0])  # another process reading the folder now
+            return super().read(key)
+
+    report = build_cache(Watched(tmp_path, count=6), cache_dir, quiet=True)
+    assert (report.written, report.reused, len(seen)) == (2, 4, 2)
+    assert all(manifest is not None and manifest["keys"] == old.keys() for manifest in seen)
+    assert read_manifest(old, cache_dir)[0]["keys"] == FakeSource(tmp_path, count=6).keys()
+    assert build_cache(Watched(tmp_path, count=6), cache_dir, quiet=True).written == 0 and len(seen) == 2
 
 
 @pytest.mark.slow
